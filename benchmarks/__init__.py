@@ -1,0 +1,1 @@
+"""Benchmarks: timings are printed (median, p95, ratios), never asserted."""

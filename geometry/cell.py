@@ -1,0 +1,243 @@
+"""Visibility-limited Voronoi cells (VLVC), their centroids, and the certificate radius.
+
+``V*_{delta,i} = {q in V_i : [p_i, q] in Q_delta}`` (paper eq. 5/7), optionally intersected
+with the sensing disc of radius r (Sec. III-E). Everything here is star-shaped w.r.t.
+``p_i``: the visibility polygon, each Voronoi half-plane (it contains ``p_i``) and the disc.
+So the cell is clipped in place with Sutherland-Hodgman per half-plane (exact for a star
+polygon and a half-plane through which the star centre is kept), and the disc is applied
+by splitting each edge at the circle and replacing the outer parts by arcs (radial
+projection, which is exact for a star-shaped region).
+
+The function takes the agent's own position and only the neighbour positions it was given:
+agentd calls it with what it received, never with the whole swarm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .density import Density, Moments, region_moments
+from .environment import Environment
+from .visibility import visibility_polygon
+
+__all__ = ["Cell", "compute_cell", "radial_extent", "OBSTACLE", "ARC"]
+
+#: Edge label of a visibility (environment or shadow) edge.
+OBSTACLE = -1
+#: Edge label of an arc of the sensing disc.
+ARC = -2
+
+
+@dataclass(frozen=True, eq=False)
+class Cell:
+    """One agent's VLVC.
+
+    ``ring`` is the polygon (visibility ∩ Voronoi) relative to nothing: absolute
+    coordinates, CCW around ``position``; ``labels[k]`` names the source of edge
+    ``ring[k] -> ring[k+1]`` (a neighbour index into the given list, or OBSTACLE). With a
+    sensing range the true cell is ``ring`` ∩ disc(position, r); ``seg_a/seg_b`` and the
+    arc angles describe that boundary exactly (relative to ``position``).
+    """
+
+    position: np.ndarray
+    ring: np.ndarray
+    labels: np.ndarray
+    sensing_range: float | None
+    seg_a: np.ndarray
+    seg_b: np.ndarray
+    seg_labels: np.ndarray
+    arc_theta1: np.ndarray
+    arc_theta2: np.ndarray
+    moments: Moments
+    rho: float
+    neighbor_index: tuple[int, ...]
+
+    @property
+    def mass(self) -> float:
+        return self.moments.mass
+
+    @property
+    def area(self) -> float:
+        return self.moments.area
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.moments.centroid(self.position)
+
+    @property
+    def polar_moment(self) -> float:
+        """int over the cell of |q - p|^2 phi(q) dq (the cell's term of H_vis)."""
+        return self.moments.polar
+
+    def outline(self, *, arc_segments: int = 64):
+        """A shapely polygon of the cell (range disc sampled finely), for plots and tests."""
+        import shapely
+        from shapely.geometry import Point, Polygon
+
+        if len(self.ring) < 3:
+            return Polygon()
+        poly = shapely.make_valid(Polygon(self.ring))
+        if self.sensing_range is not None:
+            disc = Point(*self.position).buffer(self.sensing_range, quad_segs=arc_segments)
+            poly = poly.intersection(disc)
+        return poly
+
+
+def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
+                    offset: float, label: int):
+    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, vectorised, labels carried."""
+    s = ring @ normal - offset
+    inside = s <= 0
+    if inside.all():
+        return ring, labels
+    if not inside.any():
+        return ring[:0], labels[:0]
+    nxt = np.roll(np.arange(len(ring)), -1)
+    s_next = s[nxt]
+    crossing = inside != inside[nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(crossing, s / (s - s_next), 0.0)
+    x = ring + f[:, None] * (ring[nxt] - ring)
+    exiting = crossing & inside
+    pts = np.empty((len(ring), 2, 2))
+    pts[:, 0] = ring
+    pts[:, 1] = x
+    lab = np.empty((len(ring), 2), dtype=labels.dtype)
+    lab[:, 0] = labels
+    lab[:, 1] = np.where(exiting, label, labels)
+    keep = np.stack([inside, crossing], axis=1)
+    return pts[keep], lab[keep]
+
+
+def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
+    """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
+    a = ring
+    b = np.roll(ring, -1, axis=0)
+    d = b - a
+    qa = (d * d).sum(1)
+    qb = 2.0 * (a * d).sum(1)
+    qc = (a * a).sum(1) - r * r
+    disc = qb * qb - 4.0 * qa * qc
+    real = (disc > 0) & (qa > 0)
+    sq = np.sqrt(np.where(real, disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1 = np.where(real, (-qb - sq) / (2.0 * qa), 1.0)
+        s2 = np.where(real, (-qb + sq) / (2.0 * qa), 1.0)
+    s1 = np.clip(s1, 0.0, 1.0)
+    s2 = np.clip(s2, s1, 1.0)
+    p1 = a + s1[:, None] * d
+    p2 = a + s2[:, None] * d
+    # inner piece [p1, p2]; outer pieces [a, p1] and [p2, b] become arcs
+    inner_len = (s2 - s1) * np.sqrt(qa)
+    keep = inner_len > 0
+    seg_a, seg_b, seg_lab = p1[keep], p2[keep], labels[keep]
+
+    def arcs(u, v):
+        th1 = np.arctan2(u[:, 1], u[:, 0])
+        sweep = np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], (u * v).sum(1))
+        return th1, th1 + sweep
+
+    outer_u = np.concatenate([a, p2])
+    outer_v = np.concatenate([p1, b])
+    olen = np.hypot(*(outer_v - outer_u).T)
+    sel = olen > 0
+    th1, th2 = arcs(outer_u[sel], outer_v[sel])
+    nonzero = np.abs(th2 - th1) > 0
+    return seg_a, seg_b, seg_lab, th1[nonzero], th2[nonzero]
+
+
+def compute_cell(env: Environment, position, neighbors, *, density: Density | None = None,
+                 sensing_range: float | None = None) -> Cell:
+    """The VLVC of the agent at ``position`` given the ``neighbors`` it knows.
+
+    Parameters
+    ----------
+    env : Environment
+    position : (2,) the agent's position, in Q_delta (its boundary included).
+    neighbors : (n, 2) positions of the other agents this agent knows (may be empty).
+        Agents farther than twice the resulting ``rho`` cannot change the cell.
+    density : Density, keyword-only; uniform by default.
+    sensing_range : float or None, keyword-only; r of eq. (13)/(14).
+
+    Returns
+    -------
+    Cell. ``neighbor_index`` lists the indices (into ``neighbors``) whose bisector bounds
+    the cell along an edge of positive length. A neighbour at exactly ``position`` is
+    ignored (the scenario forbids coincident agents).
+    """
+    density = density or Density.uniform()
+    p = np.asarray(position, dtype=float).reshape(2)
+    nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
+    vis = visibility_polygon(env, p, max_range=sensing_range) - p
+    labels = np.full(len(vis), OBSTACLE, dtype=int)
+    ring = vis
+    rel = nb - p
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    order = np.argsort(dist, kind="stable")
+    rad = float(np.hypot(ring[:, 0], ring[:, 1]).max(initial=0.0))
+    if sensing_range is not None:
+        rad = min(rad, sensing_range)
+    for j in order:
+        if dist[j] == 0:
+            continue
+        if dist[j] >= 2.0 * rad:
+            break  # sorted by distance: nobody farther can cut the cell
+        ring, labels = _clip_halfplane(ring, labels, rel[j], 0.5 * dist[j] ** 2, int(j))
+        if len(ring) == 0:
+            break
+        rad = float(np.hypot(ring[:, 0], ring[:, 1]).max())
+        if sensing_range is not None:
+            rad = min(rad, sensing_range)
+    if len(ring) and sensing_range is not None:
+        seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, float(sensing_range))
+    else:
+        seg_a, seg_b, seg_lab = ring, np.roll(ring, -1, axis=0), labels
+        th1 = th2 = np.zeros(0)
+    mom = region_moments(density, p, seg_a, seg_b, radius=float(sensing_range or 0.0),
+                         arc_theta1=th1, arc_theta2=th2)
+    if len(th1):
+        rho = float(sensing_range)
+    else:
+        rho = float(np.hypot(seg_a[:, 0], seg_a[:, 1]).max(initial=0.0)) if len(seg_a) else 0.0
+        if len(seg_b):
+            rho = max(rho, float(np.hypot(seg_b[:, 0], seg_b[:, 1]).max()))
+    lengths = np.hypot(*(seg_b - seg_a).T) if len(seg_a) else np.zeros(0)
+    nbr = sorted({int(l) for l, ln in zip(seg_lab, lengths) if l >= 0 and ln > env.tol})
+    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=sensing_range,
+                seg_a=seg_a, seg_b=seg_b, seg_labels=seg_lab, arc_theta1=th1,
+                arc_theta2=th2, moments=mom, rho=rho, neighbor_index=tuple(nbr))
+
+
+def radial_extent(cell: Cell, direction, tol: float) -> float:
+    """Distance from the cell's position to its boundary along ``direction``.
+
+    The cell is star-shaped w.r.t. its position, so the ray leaves it once: this is the
+    largest step the agent can take toward ``direction`` without leaving the cell (and
+    hence Q_delta). Edges through the position itself (the agent on dQ_delta) are not
+    exits. Returns 0 for a direction that leaves the cell at once.
+    """
+    d = np.asarray(direction, dtype=float)
+    n = float(np.hypot(*d))
+    if n == 0:
+        return 0.0
+    d = d / n
+    a, b = cell.seg_a, cell.seg_b
+    best = np.inf
+    if len(a):
+        e = b - a
+        denom = d[0] * e[:, 1] - d[1] * e[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]) / denom
+            u = (a[:, 0] * d[1] - a[:, 1] * d[0]) / denom
+        # exclude edges that pass through the position (distance <= tol)
+        ee = np.einsum("ij,ij->i", e, e)
+        w = np.clip(-np.einsum("ij,ij->i", a, e) / np.where(ee > 0, ee, 1.0), 0, 1)
+        through = np.hypot(*(a + w[:, None] * e).T) <= tol
+        ok = (denom != 0) & (t > tol) & (u >= -1e-12) & (u <= 1 + 1e-12) & ~through
+        if ok.any():
+            best = float(t[ok].min())
+    if cell.sensing_range is not None and len(cell.arc_theta1):
+        best = min(best, float(cell.sensing_range))
+    return 0.0 if not np.isfinite(best) else best

@@ -1,0 +1,172 @@
+"""The environment Q and its delta-contraction Q_delta, prepared once for fast queries.
+
+Q = B minus the obstacles. Q_delta = {q in Q : dist(q, dQ) >= delta}. Its exact boundary
+has circular arcs of radius delta around the concave vertices of Q; we approximate each
+arc by a *circumscribed* polyline, so the polygon we return lies inside the true Q_delta
+and Theorem 1's guarantee (agents stay at least delta from every wall) holds for the true
+delta, not only for the polygon.
+
+Why circumscribed: an inscribed chord of a quarter arc split into ``q`` pieces cuts
+``delta * (1 - cos(pi / 4q))`` into the clearance. Offsetting by
+``delta / cos(pi / 4q)`` instead makes every chord tangent to (or outside) the true arc.
+GEOS rounds the number of pieces per fillet, so the first guess can still cut in by a
+hair; :func:`contract` measures the clearance exactly (segment-to-segment distances in
+GEOS) and enlarges the offset until the polygon's boundary is at least delta from dQ.
+
+This module does no I/O: it takes arrays, returns new objects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.polygon import orient
+
+__all__ = ["Environment", "build_environment", "contract", "DEFAULT_ARC_SEGMENTS"]
+
+#: Segments per quarter circle on the arcs of Q_delta (GEOS ``quad_segs``).
+DEFAULT_ARC_SEGMENTS = 8
+
+
+def _polygons(geom) -> list[Polygon]:
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    if isinstance(geom, MultiPolygon):
+        return list(geom.geoms)
+    # GeometryCollection from a degenerate buffer: keep the areal parts only.
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
+
+
+def contract(region: Polygon, delta: float, *, arc_segments: int = DEFAULT_ARC_SEGMENTS):
+    """Return the polygonal delta-contraction of ``region``, lying inside the true one.
+
+    Parameters
+    ----------
+    region : shapely Polygon (with holes)
+        The environment Q.
+    delta : float
+        Clearance, > 0, in the scenario's length unit.
+    arc_segments : int, keyword-only
+        Segments per quarter circle on the concave arcs.
+
+    Returns
+    -------
+    (geometry, offset) : the contracted (Multi)Polygon, possibly empty when delta is larger
+        than Q's inradius, and the offset actually used (>= delta).
+    """
+    if not delta > 0:
+        raise ValueError(f"delta must be > 0, got {delta!r}")
+    if arc_segments < 1:
+        raise ValueError(f"arc_segments must be >= 1, got {arc_segments!r}")
+    offset = delta / math.cos(math.pi / (4 * arc_segments))
+    boundary = region.boundary
+    for _ in range(8):
+        free = region.buffer(-offset, quad_segs=arc_segments)
+        if free.is_empty:
+            return free, offset
+        clearance = shapely.distance(free.boundary, boundary)
+        if clearance >= delta * (1 - 1e-12):
+            return free, offset
+        offset += (delta - clearance) * 1.01 + delta * 1e-9
+    raise RuntimeError("could not contract the region to the requested clearance")
+
+
+@dataclass(frozen=True, eq=False)
+class Environment:
+    """Q and Q_delta with the edge arrays that the visibility sweep needs.
+
+    Edges of Q_delta are oriented so that the free space is on their *left* (exterior
+    rings counter-clockwise, holes clockwise). ``edge_prev[k]`` is the edge that ends where
+    edge ``k`` starts, so the free-space wedge at vertex ``edge_a[k]`` is known.
+    """
+
+    region: Polygon
+    delta: float
+    arc_segments: int
+    offset: float
+    free: Polygon | MultiPolygon
+    components: tuple[Polygon, ...]
+    edge_a: np.ndarray
+    edge_b: np.ndarray
+    edge_prev: np.ndarray
+    edge_component: np.ndarray
+    scale: float
+    tol: float
+    _region_boundary: object = field(repr=False)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.edge_a)
+
+    def clearance(self, points) -> np.ndarray:
+        """Signed distance to dQ: positive inside Q, negative outside (exact, GEOS)."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        geoms = shapely.points(pts)
+        d = shapely.distance(geoms, self._region_boundary)
+        inside = shapely.contains_xy(self.region, pts[:, 0], pts[:, 1]) | (d == 0)
+        return np.where(inside, d, -d)
+
+    def in_true_free_space(self, points, *, atol: float = 1e-9) -> np.ndarray:
+        """Theorem 1's test: clearance >= delta - atol, for the true delta."""
+        return self.clearance(points) >= self.delta - atol
+
+    def distance_to_free(self, points) -> np.ndarray:
+        """Distance from each point to the polygonal Q_delta (0 inside)."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        return shapely.distance(shapely.points(pts), self.free)
+
+    def component_of(self, point) -> int:
+        """Index of the Q_delta component holding ``point`` (nearest one if on its edge)."""
+        pt = shapely.Point(float(point[0]), float(point[1]))
+        d = [c.distance(pt) for c in self.components]
+        return int(np.argmin(d))
+
+
+def build_environment(boundary, obstacles=(), *, delta: float,
+                      arc_segments: int = DEFAULT_ARC_SEGMENTS) -> Environment:
+    """Build Q from rings (either orientation) and contract it by ``delta``.
+
+    The rings must already be valid (the scenario model checks that); this function only
+    orients and prepares them.
+    """
+    region = orient(Polygon(boundary, [list(o) for o in obstacles]), sign=1.0)
+    free, offset = contract(region, delta, arc_segments=arc_segments)
+    comps = tuple(orient(p, sign=1.0) for p in _polygons(free))
+    a_list, b_list, prev_list, comp_list = [], [], [], []
+    base = 0
+    for ci, poly in enumerate(comps):
+        for ring in [poly.exterior, *poly.interiors]:
+            xy = np.asarray(ring.coords, dtype=float)[:-1]
+            n = len(xy)
+            a_list.append(xy)
+            b_list.append(np.roll(xy, -1, axis=0))
+            prev_list.append(base + (np.arange(n) - 1) % n)
+            comp_list.append(np.full(n, ci))
+            base += n
+    minx, miny, maxx, maxy = region.bounds
+    scale = float(math.hypot(maxx - minx, maxy - miny))
+    shapely.prepare(region)
+    if comps:
+        edge_a = np.concatenate(a_list)
+        edge_b = np.concatenate(b_list)
+        edge_prev = np.concatenate(prev_list)
+        edge_comp = np.concatenate(comp_list)
+    else:
+        edge_a = edge_b = np.zeros((0, 2))
+        edge_prev = edge_comp = np.zeros(0, dtype=int)
+    if not free.is_empty:
+        shapely.prepare(free)
+    boundary_geom = region.boundary
+    shapely.prepare(boundary_geom)
+    return Environment(
+        region=region, delta=float(delta), arc_segments=int(arc_segments), offset=offset,
+        free=free, components=comps, edge_a=edge_a, edge_b=edge_b, edge_prev=edge_prev,
+        edge_component=edge_comp, scale=scale, tol=1e-9 * max(1.0, scale),
+        _region_boundary=boundary_geom,
+    )

@@ -1,0 +1,234 @@
+"""Visibility polygon of a point in Q_delta by an exact angular sweep.
+
+Algorithm (why it is exact and robust):
+
+1. Every edge endpoint, seen from ``p``, gives an event angle. Between two consecutive
+   event angles no edge starts or ends, and edges never cross, so one and the same edge is
+   the nearest along every ray of that open interval. We find it with a single ray at the
+   interval's *midpoint* (not at event angle +/- epsilon), then intersect the interval's
+   two bounding rays with that edge's supporting line. The output vertices are therefore
+   exact intersections, whatever the collinearities at the event angles.
+2. A point ``p`` on the boundary of Q_delta (Theorem 1 drives agents onto the arcs) is
+   handled explicitly: the edges through ``p`` are removed from the ray cast, and the set
+   of directions that enter Q_delta at ``p`` (a half-plane on an edge, a wedge at a
+   vertex) is added to the events; intervals outside it see nothing (radius 0).
+3. Only front-facing edges (``p`` on their free-space side) can be the first hit, and
+   each is tested only against the rays of the intervals its angular span covers (found
+   by ``searchsorted``), so the work grows with n log n plus the depth complexity of the
+   scene rather than with rays x edges. With a sensing range ``r`` edges farther than
+   ``r`` are never looked at.
+
+The result is a star-shaped polygon, counter-clockwise in angle around ``p``, that may
+contain ``p`` itself as a vertex (when ``p`` is on the boundary).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .environment import Environment
+
+__all__ = ["visibility_polygon", "point_segment_distance", "OutsideFreeSpaceError"]
+
+_TWO_PI = 2.0 * math.pi
+_ANGLE_MERGE = 1e-12
+
+
+class OutsideFreeSpaceError(ValueError):
+    """Raised when the query point lies outside Q_delta (beyond the tolerance)."""
+
+
+def point_segment_distance(p, a, b) -> np.ndarray:
+    """Euclidean distance from point ``p`` to each segment ``[a_k, b_k]`` (vectorised)."""
+    d = b - a
+    w = p - a
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", w, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    c = a + t[:, None] * d
+    return np.hypot(c[:, 0] - p[0], c[:, 1] - p[1])
+
+
+def _wedges_at(env: Environment, p, incident: np.ndarray, tol: float) -> list[tuple[float, float]]:
+    """Wedges (start angle, sweep) of directions that enter Q_delta from boundary point p."""
+    a, b, prev = env.edge_a, env.edge_b, env.edge_prev
+    wedges: list[tuple[float, float]] = []
+    seen_vertices: set[int] = set()
+    for k in np.flatnonzero(incident):
+        if math.dist(p, a[k]) <= tol:
+            vertex_edge = k
+        elif math.dist(p, b[k]) <= tol:
+            # the vertex b[k] is the start of the edge that follows k; find it
+            nxt = np.flatnonzero(prev == k)
+            vertex_edge = int(nxt[0])
+        else:
+            ex, ey = b[k] - a[k]
+            wedges.append((math.atan2(ey, ex), math.pi))
+            continue
+        if vertex_edge in seen_vertices:
+            continue
+        seen_vertices.add(vertex_edge)
+        v = a[vertex_edge]
+        out_dir = b[vertex_edge] - v
+        in_dir = a[prev[vertex_edge]] - v
+        start = math.atan2(out_dir[1], out_dir[0])
+        end = math.atan2(in_dir[1], in_dir[0])
+        sweep = (end - start) % _TWO_PI
+        wedges.append((start, sweep))
+    return wedges
+
+
+def _in_wedges(angles: np.ndarray, wedges) -> np.ndarray:
+    if not wedges:
+        return np.ones(len(angles), dtype=bool)
+    ok = np.zeros(len(angles), dtype=bool)
+    for start, sweep in wedges:
+        ok |= ((angles - start) % _TWO_PI) <= sweep
+    return ok
+
+
+def _ranges(starts: np.ndarray, stops: np.ndarray):
+    """Concatenate arange(start, stop) for each pair; returns (index, owner)."""
+    counts = np.maximum(stops - starts, 0)
+    total = int(counts.sum())
+    owner = np.repeat(np.arange(len(starts)), counts)
+    offs = np.cumsum(counts) - counts
+    idx = np.arange(total) - np.repeat(offs, counts) + np.repeat(starts, counts)
+    return idx, owner
+
+
+def _sweep(p, a, b, wedges, far: float):
+    """One angular sweep over the front-facing edges [a, b]; returns (vertices, max radius).
+
+    Each edge is tested only against the rays of the intervals its angular span covers
+    (a searchsorted range), so the work is O((n + P) log n) with P the total depth
+    complexity, instead of rays x edges.
+    """
+    rel_a = a - p
+    rel_b = b - p
+    th_a = np.arctan2(rel_a[:, 1], rel_a[:, 0])
+    th_b = np.arctan2(rel_b[:, 1], rel_b[:, 0])
+    ang = np.concatenate([th_a, th_b, np.linspace(-math.pi, math.pi, 7)[:-1]])
+    for start, sweep in wedges:
+        ang = np.append(ang, [start, start + sweep])
+    ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
+    keep = np.concatenate([[True], np.diff(ang) > _ANGLE_MERGE])
+    ang = ang[keep]
+    if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
+        ang = ang[:-1]
+    lo = ang
+    hi = np.append(ang[1:], ang[0] + _TWO_PI)
+    mid = 0.5 * (lo + hi)
+    n_int = len(lo)
+    t_lo = np.full(n_int, far)
+    t_hi = np.full(n_int, far)
+    if len(a):
+        e = rel_b - rel_a
+        cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
+        span = np.mod(th_b - th_a, _TWO_PI)
+        s0 = lo[0] + np.mod(th_a - lo[0], _TWO_PI)
+        s1 = s0 + span
+        i0 = np.searchsorted(mid, s0, side="right")
+        i1 = np.searchsorted(mid, s1, side="left")
+        j1 = np.searchsorted(mid, s1 - _TWO_PI, side="left")
+        ray1, edge1 = _ranges(i0, i1)
+        ray2, edge2 = _ranges(np.zeros_like(j1), j1)
+        ray = np.concatenate([ray1, ray2])
+        edge = np.concatenate([edge1, edge2])
+        if len(ray):
+            dm_x = np.cos(mid[ray])
+            dm_y = np.sin(mid[ray])
+            den = dm_x * e[edge, 1] - dm_y * e[edge, 0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = cae[edge] / den
+            t = np.where((den != 0) & (t > 0), t, np.inf)
+            order = np.lexsort((t, ray))
+            ray_s = ray[order]
+            first = np.concatenate([[True], ray_s[1:] != ray_s[:-1]])
+            hit_ray = ray_s[first]
+            hit_edge = edge[order][first]
+            hit_t = t[order][first]
+            ok = np.isfinite(hit_t)
+            hit_ray, hit_edge = hit_ray[ok], hit_edge[ok]
+            for arr, angles in ((t_lo, lo[hit_ray]), (t_hi, hi[hit_ray])):
+                eh = e[hit_edge]
+                den_b = np.cos(angles) * eh[:, 1] - np.sin(angles) * eh[:, 0]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    tt = cae[hit_edge] / den_b
+                arr[hit_ray] = np.where(np.isfinite(tt) & (tt >= 0), tt, hit_t[ok])
+    infeasible = ~_in_wedges(mid, wedges)
+    t_lo[infeasible] = 0.0
+    t_hi[infeasible] = 0.0
+    pts = np.empty((2 * n_int, 2))
+    pts[0::2, 0] = p[0] + t_lo * np.cos(lo)
+    pts[0::2, 1] = p[1] + t_lo * np.sin(lo)
+    pts[1::2, 0] = p[0] + t_hi * np.cos(hi)
+    pts[1::2, 1] = p[1] + t_hi * np.sin(hi)
+    radius = float(max(t_lo.max(initial=0.0), t_hi.max(initial=0.0)))
+    return pts, radius
+
+
+def _dedupe_ring(pts: np.ndarray, tol: float) -> np.ndarray:
+    if len(pts) == 0:
+        return pts
+    step = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T)
+    keep = step > tol
+    if not keep.any():
+        return pts[:1]
+    return pts[keep]
+
+
+def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -> np.ndarray:
+    """Vertices of the visibility polygon of ``p`` in Q_delta, CCW around ``p``.
+
+    Parameters
+    ----------
+    env : Environment
+    p : (2,) array-like
+        Query point, in Q_delta (a point on its boundary is fine).
+    max_range : float or None, keyword-only
+        Only edges closer than this can occlude anything of interest (the caller clips the
+        result to the disc of that radius). Rays that see no edge within the range end at
+        ``2 * max_range``, and chords between such points stay outside the disc.
+
+    Returns
+    -------
+    (k, 2) float array. ``p`` appears as a vertex when it lies on dQ_delta. A point
+    whose visible set has no area (e.g. the tip of a zero-width spike) gives a polygon of
+    zero area; it never raises for a point within ``env.tol`` of Q_delta.
+
+    Raises
+    ------
+    OutsideFreeSpaceError
+        If ``p`` is farther than ``env.tol`` outside Q_delta.
+    """
+    p = np.asarray(p, dtype=float).reshape(2)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"query point must be finite, got {p.tolist()}")
+    if env.n_edges == 0:
+        raise OutsideFreeSpaceError("Q_delta is empty")
+    tol = env.tol
+    dist = point_segment_distance(p, env.edge_a, env.edge_b)
+    incident = dist <= tol
+    if not incident.any():
+        import shapely  # local: keeps the hot path free of the import lookup
+
+        if not shapely.contains_xy(env.free, p[0], p[1]):
+            raise OutsideFreeSpaceError(
+                f"point {p.tolist()} is outside Q_delta by {float(dist.min()):.3g}")
+    wedges = _wedges_at(env, p, incident, tol) if incident.any() else []
+    # Only front-facing edges (free space on the side of p) can be the first hit of a
+    # ray that starts in the free space; back faces and edges through p are skipped.
+    e = env.edge_b - env.edge_a
+    w = p - env.edge_a
+    front = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) > 0
+    candidates = front & ~incident
+    if max_range is not None:
+        candidates &= dist <= max_range
+        far = 2.0 * max_range
+    else:
+        far = 4.0 * env.scale
+    sel = np.flatnonzero(candidates)
+    pts, _ = _sweep(p, env.edge_a[sel], env.edge_b[sel], wedges, far)
+    return _dedupe_ring(pts, tol)

@@ -1,0 +1,118 @@
+"""The scenario file format (JSON), as pydantic v2 models.
+
+This module checks everything that can be checked without geometry: types, unknown
+fields (typos), finiteness, signs, ring sizes, coincident agents. The geometric checks
+(self-intersections, obstacles outside or overlapping, agents outside Q_delta) need
+shapely and live in :mod:`geometry.checks`; :func:`tools.scenario_io.load_scenario` runs
+both and turns the first failure into one line naming the field.
+
+Example::
+
+    {
+      "name": "scene_b",
+      "boundary": [[0,0],[15,0],[15,10],[0,10]],
+      "obstacles": [[[3,2],[5,2],[5,6],[3,6]]],
+      "delta": 0.15,
+      "sensing_range": null,
+      "density": {"kind": "uniform"},
+      "agents": [[1,1],[6,8],[12,3],[8,5]],
+      "gain": 1.0,
+      "dt": 0.1,
+      "penalty_D": null
+    }
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "Scenario", "UniformDensity", "GaussianMixtureDensity", "GaussianComponent",
+    "DensitySpec", "Point",
+]
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+Point = tuple[float, float]
+
+
+class UniformDensity(BaseModel):
+    """phi(q) = 1 everywhere."""
+
+    model_config = _STRICT
+    kind: Literal["uniform"] = "uniform"
+
+
+class GaussianComponent(BaseModel):
+    """peak * exp(-((x-mx)^2/sx2 + (y-my)^2/sy2)/2)."""
+
+    model_config = _STRICT
+    mean: Point
+    variance: tuple[Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]]
+    peak: Annotated[float, Field(ge=0, description="height; negative would allow phi < 0")]
+
+
+class GaussianMixtureDensity(BaseModel):
+    """phi(q) = base + sum of Gaussian bumps; base and peaks >= 0 so phi >= 0."""
+
+    model_config = _STRICT
+    kind: Literal["gaussian_mixture"]
+    base: Annotated[float, Field(ge=0)] = 0.0
+    components: list[GaussianComponent] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _not_zero(self):
+        if self.base == 0 and all(c.peak == 0 for c in self.components):
+            raise ValueError("density is zero everywhere (base 0 and no positive peak)")
+        return self
+
+
+DensitySpec = Annotated[Union[UniformDensity, GaussianMixtureDensity],
+                        Field(discriminator="kind")]
+
+
+class Scenario(BaseModel):
+    """A coverage problem: environment, density, agents and controller parameters."""
+
+    model_config = _STRICT
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    boundary: Annotated[list[Point], Field(min_length=3)]
+    obstacles: list[Annotated[list[Point], Field(min_length=3)]] = Field(default_factory=list)
+    delta: Annotated[float, Field(gt=0, description="clearance delta of Q_delta")]
+    sensing_range: Annotated[float, Field(gt=0)] | None = None
+    density: DensitySpec = Field(default_factory=UniformDensity)
+    agents: Annotated[list[Point], Field(min_length=1)]
+    gain: Annotated[float, Field(gt=0, description="k of u = k (c - p)")] = 1.0
+    dt: Annotated[float, Field(gt=0, description="integration step, seconds")] = 0.1
+    penalty_D: Annotated[float, Field(gt=0)] | None = None
+    arc_segments: Annotated[int, Field(ge=1, le=64,
+                            description="segments per quarter circle on Q_delta's arcs")] = 8
+    tolerance: Annotated[float, Field(gt=0, description="convergence: max |c - p|")] = 1e-3
+    max_steps: Annotated[int, Field(ge=1)] = 1000
+
+    @field_validator("agents")
+    @classmethod
+    def _distinct(cls, agents):
+        seen: dict[tuple[float, float], int] = {}
+        for i, a in enumerate(agents):
+            if a in seen:
+                raise ValueError(f"agents {seen[a]} and {i} are at the same point {list(a)}")
+            seen[a] = i
+        return agents
+
+    def penalty(self, bbox_diagonal: float) -> float:
+        """D of eq. (6)/(7): given, else r when range-limited, else Q's bbox diagonal."""
+        if self.penalty_D is not None:
+            return self.penalty_D
+        if self.sensing_range is not None:
+            return self.sensing_range
+        return bbox_diagonal
+
+    def density_components(self):
+        """(base, [(mean, variance, peak), ...]) for the geometry core."""
+        if isinstance(self.density, UniformDensity):
+            return 1.0, []
+        return self.density.base, [(c.mean, c.variance, c.peak) for c in self.density.components]

@@ -1,0 +1,249 @@
+"""The ``viscover`` command line: validate, cells, simulate, bench, run, replay, commload.
+
+Every user error (bad scenario, bad positions file, unwritable output) is one line on
+stderr and exit status 2; no traceback, and no output file is left half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "build_parser"]
+
+log = logging.getLogger("viscover")
+
+
+def _load(path):
+    from tools.scenario_io import load_scenario
+
+    return load_scenario(path)
+
+
+def _positions(path, problem):
+    from geometry.checks import InputError, check_agents
+    from tools.fileio import CliError
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise CliError(f"{path}: not valid JSON: {exc}") from None
+    try:
+        pos = np.asarray(data, dtype=float)
+    except (TypeError, ValueError):
+        raise CliError(f"{path}: positions must be a JSON list of [x, y]") from None
+    if pos.ndim != 2 or pos.shape[1] != 2 or len(pos) == 0:
+        raise CliError(f"{path}: positions must be a non-empty JSON list of [x, y]")
+    if not np.all(np.isfinite(pos)):
+        i = int(np.flatnonzero(~np.all(np.isfinite(pos), axis=1))[0])
+        raise CliError(f"{path}: positions[{i}]: must be finite numbers")
+    uniq, inv, counts = np.unique(pos, axis=0, return_inverse=True, return_counts=True)
+    if (counts > 1).any():
+        dup = np.flatnonzero(counts[inv.ravel()] > 1)[:2]
+        raise CliError(f"{path}: positions[{dup[1]}]: same point as positions[{dup[0]}]")
+    try:
+        check_agents(problem.env, pos)
+    except InputError as exc:
+        raise CliError(f"{path}: {str(exc).replace('agents[', 'positions[')}") from None
+    return pos
+
+
+def cmd_validate(args) -> int:
+    pb = _load(args.scenario)
+    s = pb.scenario
+    env = pb.env
+    print(f"{args.scenario}: ok")
+    print(f"  name          {s.name}")
+    print(f"  environment   {len(s.boundary)}-gon boundary, {len(s.obstacles)} obstacles, "
+          f"area {env.region.area:.4g}")
+    print(f"  Q_delta       delta={s.delta}, {len(env.components)} component(s), "
+          f"{env.n_edges} edges, area {env.free.area:.4g} (arc segments {s.arc_segments}/quarter)")
+    print(f"  agents        {len(s.agents)}")
+    print(f"  sensing range {s.sensing_range if s.sensing_range is not None else 'unlimited'}")
+    print(f"  density       {s.density.kind}")
+    print(f"  control       gain={s.gain}, dt={s.dt}, penalty D={pb.penalty:.4g}")
+    return 0
+
+
+def cells_report(pb, pos) -> dict:
+    from geometry.objective import coverage_cost, free_space_mass
+    from worldsim.simulate import step_all
+
+    cmds = step_all(pb, pos)
+    agents = []
+    for i, c in enumerate(cmds):
+        others = [j for j in range(len(pos)) if j != i]
+        agents.append({
+            "id": i,
+            "position": pos[i].tolist(),
+            "area": c.cell.area,
+            "mass": c.cell.mass,
+            "centroid": c.centroid.tolist(),
+            "neighbors": [others[k] for k in c.cell.neighbor_index],
+            "rho": c.cell.rho,
+        })
+    total = free_space_mass(pb.env, pb.density)
+    H = coverage_cost([c.cell for c in cmds], penalty=pb.penalty, total_mass=total)
+    return {"scenario": pb.scenario.name, "agents": agents, "H_vis": H,
+            "free_space_mass": total, "penalty_D": pb.penalty}
+
+
+def cmd_cells(args) -> int:
+    pb = _load(args.scenario)
+    pos = _positions(args.positions, pb) if args.positions else np.asarray(pb.scenario.agents, float)
+    rep = cells_report(pb, pos)
+    if args.json:
+        print(json.dumps(rep, indent=1))
+    else:
+        print(f"{'id':>3} {'area':>9} {'mass':>9} {'centroid':>22} {'rho':>7}  neighbors")
+        for a in rep["agents"]:
+            c = a["centroid"]
+            print(f"{a['id']:>3} {a['area']:9.4f} {a['mass']:9.4f} "
+                  f"({c[0]:9.4f}, {c[1]:9.4f}) {a['rho']:7.3f}  {a['neighbors']}")
+        print(f"H_vis = {rep['H_vis']:.6g}")
+    return 0
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="step", file=sys.stderr, leave=False)
+
+    def update(t, err):
+        bar.n = t
+        bar.set_postfix_str(f"max|c-p|={err:.2e}", refresh=False)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def cmd_simulate(args) -> int:
+    from tools.fileio import atomic_output, atomic_write_json
+    from worldsim.simulate import simulate
+
+    pb = _load(args.scenario)
+    steps = args.steps if args.steps is not None else pb.scenario.max_steps
+    show = sys.stderr.isatty() and not args.quiet
+    update, close = _progress(steps, pb.scenario.name, show)
+    try:
+        res = simulate(pb, steps=steps, progress=update)
+    finally:
+        close()
+    out = res.to_json()
+    out["scenario"] = pb.scenario.name
+    if args.out:
+        atomic_write_json(args.out, out)
+    if args.plot:
+        from tools.plot import plot_run
+
+        atomic_output(args.plot, lambda tmp: plot_run(
+            pb.env, res.positions, [c.cell for c in res.final_commands], res.H_vis, tmp,
+            title=f"{pb.scenario.name}: {res.steps} steps, "
+                  f"{'converged' if res.converged else 'not converged'}",
+            sensing_range=pb.scenario.sensing_range))
+    status = "converged" if res.converged else "did not converge"
+    print(f"{pb.scenario.name}: {status} after {res.steps} steps; max|c-p|={res.errors[-1]:.3g}; "
+          f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from benchmarks import bench_cells
+
+    if args.what == "cells":
+        rep = bench_cells.bench_scenario(_load(args.scenario), repeat=args.repeat)
+        rep["scenario"] = args.scenario
+        if args.json:
+            print(json.dumps(rep, indent=1))
+        else:
+            print(bench_cells.format_report(rep))
+        return 0
+    from benchmarks import bench_run
+
+    return bench_run.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="viscover",
+        description="Distributed coverage control on visibility-limited Voronoi cells "
+                    "(Voronoi cell ∩ visibility polygon in the delta-contracted environment).")
+    p.add_argument("--log-level", default="WARNING",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging verbosity")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    v = sub.add_parser("validate", help="check a scenario file and summarise it",
+                       description="Check a scenario file; print a summary or one error line "
+                                   "(exit 2).")
+    v.add_argument("scenario", help="scenario JSON file")
+    v.set_defaults(func=cmd_validate)
+
+    c = sub.add_parser("cells", help="every agent's VLVC: area, mass, centroid, neighbours, rho",
+                       description="Compute each agent's visibility-limited Voronoi cell at the "
+                                   "scenario's start positions (or POS.json) and H_vis.")
+    c.add_argument("scenario")
+    c.add_argument("--positions", metavar="POS.json",
+                   help="JSON list of [x, y], one per agent (default: the scenario's agents)")
+    c.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    c.set_defaults(func=cmd_cells)
+
+    s = sub.add_parser("simulate", help="in-process run of the control law (no network)",
+                       description="Integrate p' = k (c* - p) until max |c* - p| < tolerance "
+                                   "or --steps steps; check Theorem 1 at every step.")
+    s.add_argument("scenario")
+    s.add_argument("--steps", type=int, metavar="N", help="step limit (default: max_steps)")
+    s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
+    s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",
+                       description="'bench cells SCENARIO': time per agent-cell. "
+                                   "'bench run': distributed vs in-process steps per second.")
+    b.add_argument("what", choices=["cells", "run"])
+    b.add_argument("scenario", nargs="?", default="scenarios/scene_b.json")
+    b.add_argument("--repeat", type=int, default=20, metavar="N", help="timing repetitions")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--agents", default="4,8,16,32", help="bench run: agent counts")
+    b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
+    b.set_defaults(func=cmd_bench)
+
+    try:
+        from tools import run_cli
+
+        run_cli.add_commands(sub)
+    except ImportError:  # the runtime is optional for the geometry-only commands
+        pass
+    return p
+
+
+def main(argv=None) -> int:
+    from tools.fileio import CliError
+    from tools.scenario_io import ScenarioError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (ScenarioError, CliError) as exc:
+        print(f"viscover: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("viscover: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Reading scenario files: JSON -> pydantic model -> geometric checks -> Environment.
+
+All failures become :class:`ScenarioError`, whose message is one line naming the file,
+the field and the reason; the CLI prints it and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from geometry import Density, Environment, build_environment
+from geometry.checks import InputError, check_agents, check_region
+from protocol.scenario import Scenario
+
+__all__ = ["ScenarioError", "Problem", "load_scenario", "parse_scenario", "prepare"]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; ``str()`` is a single line."""
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A validated scenario with its prepared environment and density."""
+
+    scenario: Scenario
+    env: Environment
+    density: Density
+
+    @property
+    def penalty(self) -> float:
+        return self.scenario.penalty(self.env.scale)
+
+
+def _loc(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("uniform", "gaussian_mixture", "function-after[_not_zero()]"):
+            continue  # discriminator tags and validator names are not fields
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "scenario"
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    field = _loc(err["loc"])
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown field (typo?)"
+    elif err["type"] == "finite_number":
+        msg = f"must be a finite number, got {err.get('input')!r}"
+    msg = msg.removeprefix("Value error, ")
+    return f"{field}: {msg}"
+
+
+def parse_scenario(data, *, source: str = "scenario") -> Problem:
+    """Validate a decoded JSON object and prepare it."""
+    try:
+        scn = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(f"{source}: {_first_error(exc)}") from None
+    return prepare(scn, source=source)
+
+
+def prepare(scn: Scenario, *, source: str = "scenario") -> Problem:
+    try:
+        region = check_region(scn.boundary, scn.obstacles)
+        env = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
+                                delta=scn.delta, arc_segments=scn.arc_segments)
+        check_agents(env, scn.agents)
+    except InputError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    base, comps = scn.density_components()
+    density = Density.uniform() if not comps and base == 1.0 and \
+        scn.density.kind == "uniform" else Density.gaussian_mixture(base, comps)
+    return Problem(scenario=scn, env=env, density=density)
+
+
+def load_scenario(path) -> Problem:
+    """Read, validate and prepare a scenario file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise ScenarioError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: scenario must be a JSON object")
+    return parse_scenario(data, source=str(path))

@@ -1,0 +1,100 @@
+"""In-process simulation: every agent's controller and the integrator in one loop.
+
+This is the reference the distributed runtime must reproduce to 1e-9. Each agent's cell
+is computed with the same function agentd calls; here it is simply given all the other
+positions (the cell function prunes those that cannot matter, farther than 2*rho).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agentd.controller import Command, control
+from geometry.objective import coverage_cost, free_space_mass
+from tools.scenario_io import Problem
+
+from .dynamics import integrate
+
+__all__ = ["SimResult", "step_all", "simulate"]
+
+
+@dataclass
+class SimResult:
+    """Per-step records; index 0 is the start."""
+
+    positions: list[np.ndarray] = field(default_factory=list)   # (N, 2) per step
+    centroids: list[np.ndarray] = field(default_factory=list)   # (N, 2) per step
+    masses: list[np.ndarray] = field(default_factory=list)      # (N,) per step
+    H_vis: list[float] = field(default_factory=list)
+    errors: list[float] = field(default_factory=list)           # max |c - p| per step
+    violations: int = 0
+    violation_log: list[tuple[int, int, float]] = field(default_factory=list)
+    converged: bool = False
+    steps: int = 0
+    final_commands: list[Command] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {
+            "positions": [p.tolist() for p in self.positions],
+            "centroids": [c.tolist() for c in self.centroids],
+            "masses": [m.tolist() for m in self.masses],
+            "H_vis": self.H_vis,
+            "max_error": self.errors,
+            "converged": self.converged,
+            "steps": self.steps,
+            "violations": self.violations,
+            "violation_log": [list(v) for v in self.violation_log],
+        }
+
+
+def step_all(problem: Problem, positions: np.ndarray) -> list[Command]:
+    """Every agent's command at the given configuration (central computation)."""
+    scn = problem.scenario
+    cmds = []
+    for i in range(len(positions)):
+        others = np.delete(positions, i, axis=0)
+        cmds.append(control(problem.env, positions[i], others, density=problem.density,
+                            gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range))
+    return cmds
+
+
+def simulate(problem: Problem, *, steps: int | None = None, positions=None,
+             progress: Callable[[int, float], None] | None = None) -> SimResult:
+    """Run the control law until max |c - p| < tolerance or ``steps`` steps.
+
+    Every configuration is checked against Theorem 1 with the *true* delta (clearance to
+    dQ >= delta - 1e-9); violations are counted, never clamped.
+    """
+    scn = problem.scenario
+    env = problem.env
+    limit = scn.max_steps if steps is None else steps
+    pos = np.array(scn.agents if positions is None else positions, dtype=float)
+    total = free_space_mass(env, problem.density)
+    res = SimResult()
+    for t in range(limit + 1):
+        ok = env.in_true_free_space(pos)
+        for i in np.flatnonzero(~ok):
+            res.violations += 1
+            res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
+        cmds = step_all(problem, pos)
+        cells = [c.cell for c in cmds]
+        err = max(c.error for c in cmds)
+        res.positions.append(pos.copy())
+        res.centroids.append(np.array([c.centroid for c in cmds]))
+        res.masses.append(np.array([c.mass for c in cells]))
+        res.H_vis.append(coverage_cost(cells, penalty=problem.penalty, total_mass=total))
+        res.errors.append(err)
+        res.steps = t
+        res.final_commands = cmds
+        if progress:
+            progress(t, err)
+        if err < scn.tolerance:
+            res.converged = True
+            break
+        if t == limit:
+            break
+        pos = integrate(pos, np.array([c.velocity for c in cmds]), scn.dt)
+    return res
