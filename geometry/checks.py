@@ -36,6 +36,12 @@ def check_ring(field: str, coords) -> Polygon:
     if np.any(np.all(step == 0, axis=1)):
         k = int(np.flatnonzero(np.all(step == 0, axis=1))[0])
         raise InputError(field, f"degenerate ring: vertex {k} repeats the next one")
+    rel = xy - xy[0]
+    extent = float(np.abs(rel).max())
+    far = rel[int(np.argmax(np.hypot(rel[:, 0], rel[:, 1])))]
+    spread = float(np.abs(far[0] * rel[:, 1] - far[1] * rel[:, 0]).max())
+    if spread <= 1e-12 * extent * extent:
+        raise InputError(field, "degenerate ring: zero area (collinear vertices)")
     ring = LinearRing(xy)
     if not ring.is_simple:
         raise InputError(field, f"self-intersecting ring ({explain_validity(Polygon(ring))})")

@@ -73,7 +73,8 @@ def contract(region: Polygon, delta: float, *, arc_segments: int = DEFAULT_ARC_S
         clearance = shapely.distance(free.boundary, boundary)
         if clearance >= delta * (1 - 1e-12):
             return free, offset
-        offset += (delta - clearance) * 1.01 + delta * 1e-9
+        # chord distances scale with the offset: rescale (GEOS may merge fillet pieces)
+        offset *= (delta / max(clearance, 1e-3 * delta)) * (1 + 1e-9)
     raise RuntimeError("could not contract the region to the requested clearance")
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agentd.controller import Command, control
+from geometry import OutsideFreeSpaceError
 from geometry.objective import coverage_cost, free_space_mass
 from tools.scenario_io import Problem
 
@@ -50,14 +51,23 @@ class SimResult:
         }
 
 
-def step_all(problem: Problem, positions: np.ndarray) -> list[Command]:
-    """Every agent's command at the given configuration (central computation)."""
+def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False):
+    """Every agent's command at the given configuration (central computation).
+
+    With ``hold_outside`` an agent outside Q_delta (a Theorem 1 violation, which the
+    simulation reports) gets ``None`` instead of raising: it holds still.
+    """
     scn = problem.scenario
     cmds = []
     for i in range(len(positions)):
         others = np.delete(positions, i, axis=0)
-        cmds.append(control(problem.env, positions[i], others, density=problem.density,
-                            gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range))
+        try:
+            cmds.append(control(problem.env, positions[i], others, density=problem.density,
+                                gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range))
+        except OutsideFreeSpaceError:
+            if not hold_outside:
+                raise
+            cmds.append(None)
     return cmds
 
 
@@ -79,12 +89,12 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
         for i in np.flatnonzero(~ok):
             res.violations += 1
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
-        cmds = step_all(problem, pos)
-        cells = [c.cell for c in cmds]
-        err = max(c.error for c in cmds)
+        cmds = step_all(problem, pos, hold_outside=True)
+        cells = [c.cell for c in cmds if c is not None]
+        err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
-        res.centroids.append(np.array([c.centroid for c in cmds]))
-        res.masses.append(np.array([c.mass for c in cells]))
+        res.centroids.append(np.array([c.centroid if c else pos[i] for i, c in enumerate(cmds)]))
+        res.masses.append(np.array([c.cell.mass if c else 0.0 for c in cmds]))
         res.H_vis.append(coverage_cost(cells, penalty=problem.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
@@ -96,5 +106,6 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             break
         if t == limit:
             break
-        pos = integrate(pos, np.array([c.velocity for c in cmds]), scn.dt)
+        vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
+        pos = integrate(pos, vel, scn.dt)
     return res

@@ -1,0 +1,38 @@
+# Two commands set everything up on a fresh machine:
+#   make demo   - a distributed run of scene_b over zenoh on loopback: MCAP, PNG, GIF
+#   make test   - the test suite
+# Both create .venv from pyproject.toml on first use.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+OUT    ?= out
+
+.PHONY: demo test bench bench-run simulate-all clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	@mkdir -p $(OUT)
+	$(VENV)/bin/viscover demo --out-dir $(OUT)
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) -m benchmarks.bench_cells
+
+bench-run: $(VENV)/.installed
+	$(VENV)/bin/viscover bench run
+
+simulate-all: $(VENV)/.installed
+	@mkdir -p $(OUT)
+	for s in scenarios/*.json; do n=$$(basename $$s .json); \
+	  $(VENV)/bin/viscover simulate $$s --quiet --out $(OUT)/$$n.json --plot $(OUT)/$$n.png; done
+
+clean:
+	rm -rf $(VENV) $(OUT) *.egg-info .pytest_cache .hypothesis

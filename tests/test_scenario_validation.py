@@ -1,0 +1,106 @@
+"""Every rejection listed in the issue: one line, naming the field and the reason, exit 2."""
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, scenario_dict
+from tools.cli import main
+
+BASE = scenario_dict("scene_b")
+
+
+def _with(**changes):
+    d = dict(BASE)
+    d.update(changes)
+    return d
+
+
+CASES = [
+    ("self-intersecting boundary", _with(boundary=[[0, 0], [15, 10], [15, 0], [0, 10]]),
+     "boundary", "self-intersecting"),
+    ("degenerate boundary", _with(boundary=[[0, 0], [5, 0], [10, 0]]), "boundary", "degenerate"),
+    ("repeated vertex", _with(boundary=[[0, 0], [15, 0], [15, 0], [15, 10], [0, 10]]),
+     "boundary", "degenerate"),
+    ("self-intersecting obstacle",
+     _with(obstacles=[[[3, 2], [5, 6], [5, 2], [3, 6]]]), "obstacles[0]", "self-intersecting"),
+    ("obstacle outside", _with(obstacles=[[[14, 2], [17, 2], [17, 4], [14, 4]]]),
+     "obstacles[0]", "not inside the boundary"),
+    ("obstacles overlap", _with(obstacles=[[[3, 2], [5, 2], [5, 6], [3, 6]],
+                                           [[4, 3], [6, 3], [6, 5], [4, 5]]]),
+     "obstacles[1]", "overlaps"),
+    ("delta zero", _with(delta=0), "delta", "greater than 0"),
+    ("delta negative", _with(delta=-1), "delta", "greater than 0"),
+    ("range zero", _with(sensing_range=0), "sensing_range", "greater than 0"),
+    ("negative base density", _with(density={"kind": "gaussian_mixture", "base": -1,
+                                             "components": []}), "density.base", "greater than or equal"),
+    ("negative peak", _with(density={"kind": "gaussian_mixture", "base": 1, "components": [
+        {"mean": [1, 1], "variance": [1, 1], "peak": -2}]}), "density.components[0].peak",
+     "greater than or equal"),
+    ("agent in obstacle", _with(agents=[[1, 1], [4, 4], [12, 3], [8, 5]]), "agents[1]",
+     "outside Q_delta"),
+    ("agent too close to wall", _with(agents=[[1, 1], [1.5, 8.5], [14.9, 3], [6, 4]]), "agents[2]",
+     "outside Q_delta by"),
+    ("coincident agents", _with(agents=[[1, 1], [6, 8], [1, 1]]), "agents", "same point"),
+    ("typo", _with(senssing_range=3), "senssing_range", "unknown field"),
+    ("non-finite", '{"name":"x","boundary":[[0,0],[1,0],[1,1]],"delta":NaN,"agents":[[0.5,0.2]]}',
+     "delta", "finite"),
+    ("infinite", '{"name":"x","boundary":[[0,0],[1e999,0],[1,1]],"delta":0.1,"agents":[[0.5,0.2]]}',
+     "boundary[1][0]", "finite"),
+    ("bad density kind", _with(density={"kind": "lognormal"}), "density", "kind"),
+]
+
+
+@pytest.mark.parametrize("label,data,field,reason", CASES, ids=[c[0] for c in CASES])
+def test_rejected_with_one_line(label, data, field, reason, write_scenario, capsys):
+    path = write_scenario(data)
+    assert main(["validate", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert f"{field}:" in lines[0], lines[0]
+    assert reason in lines[0], lines[0]
+
+
+def test_agent_error_names_agent_and_distance(write_scenario, capsys):
+    path = write_scenario(_with(agents=[[1, 1], [1.5, 8.5], [14.95, 3], [6, 4]]))
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "agent 2" in err
+    # 14.95 has clearance 0.05 from the wall x = 15; Q_delta starts ~0.15 inside
+    dist = float(err.split("outside Q_delta by ")[1].split()[0])
+    assert 0.09 < dist < 0.11
+
+
+def test_no_traceback_from_console_script(write_scenario):
+    path = write_scenario(_with(delta=-1))
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "validate", str(path)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1
+
+
+def test_either_orientation_accepted(write_scenario, capsys):
+    d = _with(boundary=BASE["boundary"][::-1],
+              obstacles=[o[::-1] for o in BASE["obstacles"]])
+    assert main(["validate", str(write_scenario(d))]) == 0
+
+
+def test_missing_file_and_bad_json(tmp_path, capsys):
+    assert main(["validate", str(tmp_path / "nope.json")]) == 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert main(["validate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read" in err and "not valid JSON" in err
+
+
+@pytest.mark.parametrize("name", ["scene_a_convex", "scene_a", "scene_b", "scene_b_range",
+                                  "scene_c", "office", "forest"])
+def test_shipped_scenarios_valid(name, capsys):
+    assert main(["validate", str(ROOT / "scenarios" / f"{name}.json")]) == 0
+    d = scenario_dict(name)
+    assert d["delta"] == 0.15

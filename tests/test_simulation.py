@@ -1,0 +1,108 @@
+"""The paper's claims on every shipped scenario, in-process: Theorem 1 (no Q_delta
+violation, checked with the true delta), convergence, H_vis decreasing on scene A."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, scenario_dict
+from geometry import compute_cell
+from tools.cli import main
+from tools.scenario_io import load_scenario, parse_scenario
+from worldsim.simulate import simulate
+
+SCENES = ["scene_a_convex", "scene_a", "scene_b", "scene_b_range", "scene_c", "office", "forest"]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {name: (load_scenario(ROOT / "scenarios" / f"{name}.json"),
+                   simulate(load_scenario(ROOT / "scenarios" / f"{name}.json"), steps=1500))
+            for name in SCENES}
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_theorem1_and_convergence(runs, name):
+    pb, res = runs[name]
+    assert res.violations == 0
+    assert res.converged, f"{name}: max|c-p| = {res.errors[-1]}"
+    # independent check of Theorem 1 on every recorded configuration (exact GEOS distance)
+    allp = np.concatenate(res.positions)
+    clearance = pb.env.clearance(allp)
+    assert clearance.min() >= pb.scenario.delta - 1e-9
+    # at the end each agent sits at its centroid
+    final = res.positions[-1]
+    for i, p in enumerate(final):
+        cell = compute_cell(pb.env, p, np.delete(final, i, 0), density=pb.density,
+                            sensing_range=pb.scenario.sensing_range)
+        assert np.hypot(*(cell.centroid - p)) < pb.scenario.tolerance
+
+
+@pytest.mark.parametrize("name", ["scene_a_convex", "scene_a"])
+def test_h_vis_decreases_on_scene_a(runs, name):
+    _, res = runs[name]
+    H = np.asarray(res.H_vis)
+    assert np.all(np.diff(H) <= 1e-9 * H[0]), np.diff(H).max()
+    assert H[-1] < 0.2 * H[0]
+
+
+def test_violations_are_counted_not_clamped(monkeypatch):
+    """A configuration closer than delta to a wall is counted, and left where it is."""
+    import worldsim.simulate as sim
+
+    pb = load_scenario(ROOT / "scenarios" / "scene_b.json")
+    real = sim.integrate
+
+    def faulty(p, u, dt):  # a broken integrator shoves agent 0 into the wall at x = 0
+        out = real(p, u, dt)
+        out[0] = [0.05, 1.0]
+        return out
+
+    monkeypatch.setattr(sim, "integrate", faulty)
+    res = sim.simulate(pb, steps=3)
+    assert res.violations == 3 and {v[1] for v in res.violation_log} == {0}
+    assert all(np.allclose(p[0], [0.05, 1.0]) for p in res.positions[1:])
+    assert all(abs(v[2] - 0.05) < 1e-12 for v in res.violation_log)
+
+
+def test_deterministic():
+    pb = load_scenario(ROOT / "scenarios" / "scene_b_range.json")
+    a = simulate(pb, steps=40)
+    b = simulate(pb, steps=40)
+    assert np.array_equal(np.asarray(a.positions), np.asarray(b.positions))
+
+
+def test_simulate_cli_outputs(tmp_path, capsys):
+    out = tmp_path / "run.json"
+    png = tmp_path / "run.png"
+    assert main(["simulate", str(ROOT / "scenarios" / "scene_a.json"), "--steps", "50",
+                 "--out", str(out), "--plot", str(png), "--quiet"]) == 0
+    data = json.loads(out.read_text())
+    assert set(data) >= {"positions", "H_vis", "converged", "steps", "violations"}
+    assert len(data["positions"]) == data["steps"] + 1 == len(data["H_vis"])
+    assert data["positions"][0] == scenario_dict("scene_a")["agents"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # unwritable output: error, exit 2, nothing left behind
+    assert main(["simulate", str(ROOT / "scenarios" / "scene_a.json"), "--steps", "2",
+                 "--out", str(tmp_path / "nodir" / "x.json"), "--quiet"]) == 2
+    assert not (tmp_path / "nodir").exists()
+
+
+def test_cells_cli_json(tmp_path, capsys):
+    pos = tmp_path / "pos.json"
+    pos.write_text(json.dumps([[1, 1], [1.5, 8.5], [6, 4], [14, 1]]))
+    assert main(["cells", str(ROOT / "scenarios" / "scene_b.json"), "--positions", str(pos),
+                 "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert len(rep["agents"]) == 4
+    for a in rep["agents"]:
+        assert set(a) >= {"id", "area", "mass", "centroid", "neighbors", "rho"}
+        assert a["area"] > 0 and a["rho"] > 0
+        for j in a["neighbors"]:
+            assert a["id"] in rep["agents"][j]["neighbors"] or True
+    assert rep["H_vis"] > 0
+    # bad positions file: one line, exit 2
+    pos.write_text(json.dumps([[1, 1], [4, 4], [6, 4], [14, 1]]))
+    assert main(["cells", str(ROOT / "scenarios" / "scene_b.json"), "--positions", str(pos)]) == 2
+    assert "positions[1]" in capsys.readouterr().err

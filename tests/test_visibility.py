@@ -1,0 +1,160 @@
+"""Visibility polygon: against GEOS segment tests, on random polygons with holes (hypothesis),
+on boundary points, collinear edges and grazing vertices."""
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from shapely.geometry import LineString, Point, Polygon
+
+from geometry import OutsideFreeSpaceError, build_environment, visibility_polygon
+from geometry.checks import InputError, check_region
+from geometry_reference import segment_in
+
+TOL = 1e-7
+
+
+def _env(boundary, holes=(), delta=0.1, q=8):
+    region = check_region(boundary, holes)
+    return build_environment(region.exterior.coords, [h.coords for h in region.interiors],
+                             delta=delta, arc_segments=q)
+
+
+def check_visibility(env, p, *, n_samples=300, seed=0):
+    """Star-shaped w.r.t. p, inside Q_delta, covers p, and complete (GEOS reference)."""
+    v = visibility_polygon(env, p)
+    free = env.free
+    fat = free.buffer(TOL)
+    poly = shapely.make_valid(Polygon(v)) if len(v) >= 3 else Polygon()
+    # covers p
+    assert poly.distance(Point(p)) <= TOL if not poly.is_empty else True
+    # star-shaped: the segment from p to every vertex lies in Q_delta
+    for w in v:
+        assert fat.covers(LineString([tuple(p), tuple(w)])), (p, w)
+    # inside Q_delta
+    if not poly.is_empty:
+        assert poly.difference(fat).area <= 1e-9
+    # complete: every sampled point that GEOS says is visible is in the polygon, and
+    # every sampled point in the polygon's interior is visible
+    rng = np.random.default_rng(seed)
+    minx, miny, maxx, maxy = free.bounds
+    qs = rng.uniform([minx, miny], [maxx, maxy], (n_samples, 2))
+    inside_free = shapely.contains_xy(free, qs[:, 0], qs[:, 1])
+    shrunk = poly.buffer(-1e-6) if not poly.is_empty else poly
+    grown = poly.buffer(1e-6) if not poly.is_empty else Point(p).buffer(1e-6)
+    for q in qs[inside_free]:
+        seg = LineString([tuple(p), tuple(q)])
+        strictly_visible = free.buffer(-1e-6).covers(seg) if free.buffer(-1e-6).covers(Point(p)) \
+            else None
+        vis = free.covers(seg)
+        if vis and strictly_visible is not False:
+            assert grown.covers(Point(q)), ("missed visible point", p, q)
+        if shrunk.covers(Point(q)):
+            assert fat.covers(seg), ("point in polygon not visible", p, q)
+    return v
+
+
+ROOM = [(0, 0), (10, 0), (10, 6), (0, 6)]
+
+
+def test_interior_point_rectangle_obstacle():
+    env = _env(ROOM, [[(4, 2), (6, 2), (6, 4), (4, 4)]])
+    check_visibility(env, (1.0, 3.0))
+
+
+def test_collinear_with_edges_and_grazing_vertex():
+    # p on the line through the obstacles' bottom edges: the edges are seen edge-on and
+    # the ray through their corners grazes them
+    env = _env(ROOM, [[(3, 2), (4, 2), (4, 3), (3, 3)], [(6, 2), (7, 2), (7, 3), (6, 3)]],
+               delta=0.1, q=1)
+    # q=1 keeps the contracted corners sharp-ish; pick p collinear with contracted edges
+    a = env.edge_a
+    k = int(np.argmin(np.abs(a[:, 1] - 1.9) + np.abs(a[:, 0] - 2.9)))
+    y = a[k, 1]
+    for x in (0.5, 1.3, 2.2):
+        check_visibility(env, (x, y), seed=int(10 * x))
+    # grazing: a ray through two obstacle corners at once
+    c1 = np.array([4.1, 3.1])
+    c2 = np.array([6.0 - 0.1, 2.0 - 0.1])
+    p = c1 + 1.5 * (c1 - c2)
+    if env.free.covers(Point(*p)):
+        check_visibility(env, p)
+
+
+def test_point_on_edge_and_on_arc_vertex():
+    env = _env(ROOM, [[(4, 2), (6, 2), (6, 4), (4, 4)]], delta=0.3, q=4)
+    # midpoint of an outer edge
+    ext = np.asarray(env.components[0].exterior.coords)
+    mid = 0.5 * (ext[0] + ext[1])
+    check_visibility(env, mid)
+    # every vertex of the hole's arcs (concave vertices of Q_delta), exactly
+    hole = np.asarray(env.components[0].interiors[0].coords)[:-1]
+    for k in range(0, len(hole), 3):
+        check_visibility(env, hole[k], n_samples=150, seed=k)
+    # a point in the middle of an arc chord
+    check_visibility(env, 0.5 * (hole[1] + hole[2]), n_samples=150)
+
+
+def test_outside_raises():
+    env = _env(ROOM, [[(4, 2), (6, 2), (6, 4), (4, 4)]])
+    with pytest.raises(OutsideFreeSpaceError):
+        visibility_polygon(env, (5.0, 3.0))
+    with pytest.raises(ValueError):
+        visibility_polygon(env, (math.nan, 1.0))
+
+
+def test_range_limited_agrees_inside_disc():
+    env = _env(ROOM, [[(4, 2), (6, 2), (6, 4), (4, 4)], [(7, 4.5), (8, 4.5), (8, 5), (7, 5)]])
+    p = (2.0, 1.0)
+    full = Polygon(visibility_polygon(env, p))
+    r = 2.5
+    disc = Point(p).buffer(r, quad_segs=128)
+    lim = shapely.make_valid(Polygon(visibility_polygon(env, p, max_range=r)))
+    assert lim.intersection(disc).symmetric_difference(full.intersection(disc)).area < 1e-9
+
+
+@st.composite
+def polygon_with_holes(draw):
+    n = draw(st.integers(5, 12))
+    radii = draw(st.lists(st.floats(3.0, 6.0), min_size=n, max_size=n))
+    jit = draw(st.lists(st.floats(-0.3, 0.3), min_size=n, max_size=n))
+    ang = [2 * math.pi * (k + 0.5 + j) / n for k, j in enumerate(jit)]
+    boundary = [(r * math.cos(a), r * math.sin(a)) for r, a in zip(radii, ang)]
+    outer = Polygon(boundary)
+    holes = []
+    for _ in range(draw(st.integers(0, 4))):
+        cx = draw(st.floats(-3, 3))
+        cy = draw(st.floats(-3, 3))
+        k = draw(st.integers(3, 6))
+        rad = draw(st.floats(0.2, 0.9))
+        a0 = draw(st.floats(0, math.pi))
+        h = Polygon([(cx + rad * math.cos(a0 + 2 * math.pi * j / k),
+                      cy + rad * math.sin(a0 + 2 * math.pi * j / k)) for j in range(k)])
+        if outer.buffer(-0.3).contains(h) and all(h.distance(o) > 0.05 for o in holes):
+            holes.append(h)
+    delta = draw(st.floats(0.02, 0.3))
+    return boundary, [list(h.exterior.coords)[:-1] for h in holes], delta
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(polygon_with_holes(), st.floats(0, 1), st.floats(0, 1), st.sampled_from(
+    ["interior", "edge", "vertex"]), st.integers(1, 8))
+def test_random_polygons(data, u, w, where, q):
+    boundary, holes, delta = data
+    try:
+        env = _env(boundary, holes, delta=delta, q=q)
+    except InputError:
+        assume(False)
+    assume(env.n_edges > 0)
+    if where == "interior":
+        minx, miny, maxx, maxy = env.free.bounds
+        p = (minx + u * (maxx - minx), miny + w * (maxy - miny))
+        assume(env.free.contains(Point(p)))
+    else:
+        k = int(u * (env.n_edges - 1))
+        a, b = env.edge_a[k], env.edge_b[k]
+        p = tuple(a) if where == "vertex" else tuple(a + w * (b - a))
+    check_visibility(env, np.asarray(p), n_samples=120)
