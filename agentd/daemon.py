@@ -1,0 +1,684 @@
+"""agentd: one agent as its own process on the zenoh bus.
+
+The agent knows its map (the scenario's environment), its own position (from worldsim's
+``state/<I>``), and the positions that other agents send to its inbox
+``pos/<I>/*``. From these alone it computes its VLVC centroid and sends its velocity
+command to worldsim. Whom it tells and whom it waits for follows
+:mod:`agentd.knowledge`; when its knowledge does not certify its cell it discovers the
+missing agents with zenoh queries on the spatial tiles that meet the certificate disc.
+
+Threads: zenoh callbacks only enqueue (and answer discovery queries from a locked
+snapshot, so that two agents querying each other at once cannot deadlock); all decisions
+happen in the main loop.
+
+If worldsim disappears (its liveliness token goes), the agent stops sending and waits up
+to ``--world-timeout`` seconds for it to come back, then exits with status 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import zenoh
+
+from agentd.controller import control
+from agentd.knowledge import Knowledge
+from bus import client_config
+from geometry import OutsideFreeSpaceError
+from protocol import messages as m
+from protocol.keys import RunKeys
+from tools.scenario_io import Problem, ScenarioError, load_scenario
+
+__all__ = ["AgentDaemon", "main", "TileGrid"]
+
+log = logging.getLogger("agentd")
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_WORLD_GONE = 3
+
+
+class TileGrid:
+    """Square tiles over the environment's bounding box, for spatially scoped queries."""
+
+    def __init__(self, bounds, size: float):
+        self.minx, self.miny = bounds[0], bounds[1]
+        self.size = float(size)
+        # tiles outside the environment's bounding box hold nobody: never query them
+        self.nx = max(1, int(math.ceil((bounds[2] - bounds[0]) / self.size)))
+        self.ny = max(1, int(math.ceil((bounds[3] - bounds[1]) / self.size)))
+
+    def index(self, p) -> tuple[int, int]:
+        return (int(math.floor((p[0] - self.minx) / self.size)),
+                int(math.floor((p[1] - self.miny) / self.size)))
+
+    def meeting_disc(self, p, radius: float) -> list[tuple[int, int]]:
+        """Tiles whose square meets the closed disc (p, radius)."""
+        x0, y0 = self.index((p[0] - radius, p[1] - radius))
+        x1, y1 = self.index((p[0] + radius, p[1] + radius))
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, self.nx - 1), min(y1, self.ny - 1)
+        out = []
+        for ix in range(x0, x1 + 1):
+            for iy in range(y0, y1 + 1):
+                lx = self.minx + ix * self.size
+                ly = self.miny + iy * self.size
+                dx = max(lx - p[0], 0.0, p[0] - (lx + self.size))
+                dy = max(ly - p[1], 0.0, p[1] - (ly + self.size))
+                if dx * dx + dy * dy <= radius * radius:
+                    out.append((ix, iy))
+        return out
+
+
+def tile_size_for(problem: Problem) -> float:
+    r = problem.scenario.sensing_range
+    scale = problem.env.scale
+    return 2.0 * r if r is not None else max(scale / 4.0, 1e-6)
+
+
+class Counters:
+    def __init__(self):
+        self.per_peer = defaultdict(lambda: [0, 0, 0, 0])  # sent msgs, bytes, recv msgs, bytes
+        self.sent_msgs = self.sent_bytes = self.recv_msgs = self.recv_bytes = 0
+        self.queries = self.query_replies = self.dropped = 0
+        self.lock = threading.Lock()
+
+    def sent(self, peer, nbytes):
+        with self.lock:
+            self.sent_msgs += 1
+            self.sent_bytes += nbytes
+            if peer is not None:
+                c = self.per_peer[peer]
+                c[0] += 1
+                c[1] += nbytes
+
+    def received(self, peer, nbytes):
+        with self.lock:
+            self.recv_msgs += 1
+            self.recv_bytes += nbytes
+            if peer is not None:
+                c = self.per_peer[peer]
+                c[2] += 1
+                c[3] += nbytes
+
+    def drop(self):
+        with self.lock:
+            self.dropped += 1
+
+    def snapshot(self, sender: int, tick: int) -> m.Stats:
+        with self.lock:
+            return m.Stats(
+                sender=sender, tick=tick, stamp_ns=time.time_ns(), sent_msgs=self.sent_msgs,
+                sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
+                queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,
+                per_peer={str(k): m.PeerCount(sent_msgs=v[0], sent_bytes=v[1], recv_msgs=v[2],
+                                              recv_bytes=v[3]) for k, v in self.per_peer.items()})
+
+
+class AgentDaemon:
+    """The agent's main loop over an open zenoh session."""
+
+    def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, agent_id: int,
+                 *, comm: str = "neighbors", mode: str = "lockstep", hz: float = 20.0,
+                 tick_timeout: float = 30.0, world_timeout: float = 10.0,
+                 query_timeout: float = 5.0):
+        if comm not in ("neighbors", "broadcast"):
+            raise ValueError(f"comm must be 'neighbors' or 'broadcast', got {comm!r}")
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+        self.s = session
+        self.keys = keys
+        self.pb = problem
+        self.id = int(agent_id)
+        self.comm = comm
+        self.mode = mode
+        self.hz = hz
+        self.tick_timeout = tick_timeout
+        self.world_timeout = world_timeout
+        self.query_timeout = query_timeout
+        scn = problem.scenario
+        self.r = scn.sensing_range
+        self.know = Knowledge(sensing_range=self.r)
+        self.tiles = TileGrid(problem.env.region.bounds, tile_size_for(problem))
+        self.events: queue.Queue = queue.Queue()
+        self.counters = Counters()
+        self.lock = threading.Lock()
+        self.snap: dict[int, tuple[np.ndarray, float]] = {}
+        self.pending: list[tuple[zenoh.Query, m.Discover]] = []
+        self.latest_tick = -1
+        self.inbox: dict[int, dict[int, m.Position]] = defaultdict(dict)
+        self.alive: set[int] = set()
+        self.world_alive = False
+        self.world_gone_since: float | None = None
+        self.stop = threading.Event()
+        self.done = False
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._queryables: dict[tuple[int, int], zenoh.Queryable] = {}
+        self.closed_tick = -1
+        self.density = problem.density
+
+    # -- zenoh plumbing -------------------------------------------------------------
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                           reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[key] = pub
+        return pub
+
+    def _send(self, key: str, msg, peer: int | None = None) -> None:
+        data = m.encode(msg)
+        self._publisher(key).put(data)
+        self.counters.sent(peer, len(data))
+
+    def _on_sample(self, kind: str):
+        def cb(sample: zenoh.Sample):
+            self.events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample):
+        self.events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def _on_world_alive(self, sample: zenoh.Sample):
+        self.events.put(("world_alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def _update_queryables(self, p) -> None:
+        """Queryables on the tile of p and every tile within half a tile of it, so that a
+        move into the next tile is already announced when it happens."""
+        want = set(self.tiles.meeting_disc(p, 0.5 * self.tiles.size))
+        for t in list(self._queryables):
+            if t not in want:
+                self._queryables.pop(t).undeclare()
+        for t in want - set(self._queryables):
+            self._queryables[t] = self.s.declare_queryable(
+                self.keys.tile(t[0], t[1], self.id), self._on_query, complete=False)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            msg = m.decode(payload, m.Discover)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if msg.sender == self.id:
+            return
+        with self.lock:
+            snap = self.snap.get(msg.tick)
+            if snap is None:
+                if msg.tick > self.latest_tick:
+                    self.pending.append((query, msg))  # answered when we reach that tick
+                return
+            self._answer(query, msg, snap)
+
+    def _answer(self, query: zenoh.Query, msg: m.Discover, snap) -> None:
+        """Reply to a discovery query (caller holds self.lock)."""
+        p, ann = snap
+        d = math.hypot(p[0] - msg.position[0], p[1] - msg.position[1])
+        if d <= msg.radius:
+            found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
+                            listen_radius=ann, stamp_ns=time.time_ns())
+            data = m.encode(found)
+            # reply on the tile that was asked (the query's key), under our own id
+            key = str(query.key_expr).rsplit("/", 1)[0] + f"/{self.id}"
+            # enqueue before replying: the querier's next tick causally follows the reply
+            self.events.put(("learned", msg, ann))
+            try:
+                query.reply(key, data)
+                self.counters.sent(msg.sender, len(data))
+                with self.counters.lock:
+                    self.counters.query_replies += 1
+            except zenoh.ZError as exc:
+                log.warning("could not answer a discovery query: %s", exc)
+        query.drop()
+
+    # -- message handling -----------------------------------------------------------
+    def _handle(self, ev) -> None:
+        kind = ev[0]
+        if kind == "pos":
+            _, key, data = ev
+            sender = self.keys.last_int(key)
+            try:
+                msg = m.decode(data, m.Position)
+            except m.DecodeError:
+                self.counters.drop()
+                return
+            if sender is None or msg.sender != sender or sender == self.id:
+                self.counters.drop()  # spoofed or misaddressed
+                return
+            if self.latest_tick >= 0 and not (self.latest_tick - 2 <= msg.tick <= self.latest_tick + 2):
+                if self.mode == "lockstep":
+                    self.counters.drop()
+                    return
+            self.counters.received(sender, len(data))
+            if self.mode == "lockstep":
+                self.inbox[msg.tick][sender] = msg
+            else:
+                self._rt_peer(msg)
+        elif kind == "learned":
+            _, msg, ann = ev
+            if msg.tick == self.closed_tick:
+                prt = self.know.previous.get(msg.sender)
+                if prt is None:
+                    from agentd.knowledge import Partner
+
+                    self.know.previous[msg.sender] = Partner(np.asarray(msg.position, float),
+                                                             msg.radius, ann)
+                else:
+                    prt.position = np.asarray(msg.position, float)
+                    prt.ann_theirs = max(prt.ann_theirs, msg.radius)
+                    prt.ann_mine = max(prt.ann_mine, ann)
+            elif msg.tick == self.know.tick:
+                self.know.record(msg.sender, msg.position, msg.radius, ann)
+            if self.mode == "realtime":
+                self._rt_seen[msg.sender] = (np.asarray(msg.position, float), msg.radius,
+                                             time.monotonic())
+        elif kind == "alive":
+            _, key, up = ev
+            k = self.keys.last_int(key)
+            if k is None or k == self.id:
+                return
+            if up:
+                self.alive.add(k)
+            else:
+                self.alive.discard(k)
+                self.know.forget(k)
+        elif kind == "world_alive":
+            self.world_alive = ev[2]
+            self.world_gone_since = None if ev[2] else time.monotonic()
+        elif kind == "world":
+            try:
+                msg = m.decode(ev[2], m.World)
+            except m.DecodeError:
+                self.counters.drop()
+                return
+            if msg.status == "done":
+                self.done = True
+        elif kind == "density":
+            try:
+                msg = m.decode(ev[2], m.DensityUpdate)
+                self.density = _density_from_spec(msg.density)
+            except (m.DecodeError, ValueError):
+                self.counters.drop()
+        elif kind == "state":
+            pass  # handled by the loops
+
+    def _state(self, data) -> m.State | None:
+        try:
+            msg = m.decode(data, m.State)
+        except m.DecodeError:
+            self.counters.drop()
+            return None
+        if msg.agent != self.id:
+            self.counters.drop()
+            return None
+        return msg
+
+    def _pump(self, timeout: float):
+        """Handle events until a state message arrives; returns it (or None on timeout)."""
+        deadline = time.monotonic() + timeout
+        while not self.stop.is_set() and not self.done:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            try:
+                ev = self.events.get(timeout=min(remaining, 0.2))
+            except queue.Empty:
+                if self._world_gone_too_long():
+                    return None
+                continue
+            if ev[0] == "state":
+                st = self._state(ev[2])
+                if st is not None:
+                    return st
+                continue
+            self._handle(ev)
+        return None
+
+    def _world_gone_too_long(self) -> bool:
+        return (self.world_gone_since is not None
+                and time.monotonic() - self.world_gone_since > self.world_timeout)
+
+    # -- discovery ------------------------------------------------------------------
+    def _discover(self, tick: int, p, radius: float) -> dict[int, m.Found]:
+        tiles = self.tiles.meeting_disc(p, radius)
+        q = m.Discover(sender=self.id, tick=tick, position=(float(p[0]), float(p[1])),
+                       radius=radius, stamp_ns=time.time_ns())
+        data = m.encode(q)
+        handlers = []
+        for ix, iy in tiles:
+            handlers.append(self.s.get(self.keys.tile_query(ix, iy), payload=data,
+                                       target=zenoh.QueryTarget.ALL,
+                                       consolidation=zenoh.ConsolidationMode.NONE,
+                                       timeout=self.query_timeout))
+            self.counters.sent(None, len(data))
+        with self.counters.lock:
+            self.counters.queries += len(tiles)
+        found: dict[int, m.Found] = {}
+        for h in handlers:
+            for reply in h:
+                if reply.ok is None:
+                    continue
+                raw = reply.ok.payload.to_bytes()
+                try:
+                    f = m.decode(raw, m.Found)
+                except m.DecodeError:
+                    self.counters.drop()
+                    continue
+                key_sender = self.keys.last_int(str(reply.ok.key_expr))
+                d = math.hypot(f.position[0] - p[0], f.position[1] - p[1])
+                if f.sender == self.id or key_sender != f.sender or f.tick != tick or d > radius:
+                    self.counters.drop()
+                    continue
+                self.counters.received(f.sender, len(raw))
+                found[f.sender] = f
+        rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles,
+                                found=sorted(found), stamp_ns=time.time_ns())
+        self._send(self.keys.disc(self.id), rec)
+        return found
+
+    # -- lockstep -------------------------------------------------------------------
+    def _open_tick(self, st: m.State) -> None:
+        p = np.asarray(st.position, dtype=float)
+        with self.lock:
+            self.latest_tick = st.tick
+            self.snap[st.tick] = (p, self.know.announce)
+            for old in [t for t in self.snap if t < st.tick - 2]:
+                del self.snap[old]
+            keep = []
+            for query, msg in self.pending:
+                if msg.tick == st.tick:
+                    self._answer(query, msg, self.snap[st.tick])
+                elif msg.tick > st.tick:
+                    keep.append((query, msg))
+                else:
+                    query.drop()
+            self.pending = keep
+        self._update_queryables(p)
+
+    def _lockstep_tick(self, st: m.State) -> None:
+        t = st.tick
+        p = np.asarray(st.position, dtype=float)
+        if self.comm == "broadcast":
+            self.know.begin_tick(t, p, st.max_step)
+            contacts = sorted(self.alive - {self.id})
+        else:
+            contacts = self.know.begin_tick(t, p, st.max_step)
+        self._open_tick(st)
+        ann = self.know.announce
+        msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
+                         listen_radius=ann, stamp_ns=time.time_ns())
+        for k in contacts:
+            self._send(self.keys.pos(k, self.id), msg, peer=k)
+        # wait for every contact's position of this tick (or its death)
+        deadline = time.monotonic() + self.tick_timeout
+        while not self.stop.is_set():
+            box = self.inbox.get(t, {})
+            missing = [k for k in contacts if k not in box and k in self.alive]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                log.warning("tick %d: no position from %s after %.0fs; going on without",
+                            t, missing, self.tick_timeout)
+                break
+            try:
+                ev = self.events.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if ev[0] == "state":
+                log.warning("state message during tick %d ignored", t)
+                continue
+            self._handle(ev)
+        box = self.inbox.pop(t, {})
+        for old in [k for k in self.inbox if k < t]:
+            del self.inbox[old]
+        known: dict[int, np.ndarray] = {}
+        for k, pm in box.items():
+            # a position from a non-contact is still that agent's true position now
+            known[k] = np.asarray(pm.position, float)
+            self.know.record(k, pm.position, pm.listen_radius, ann)
+        cmd = self._control(p, known)
+        certified = True
+        if self.comm == "neighbors" and cmd is not None:
+            certified = self.know.certified(cmd.cell.rho)
+            if not certified:
+                radius = self.know.query_radius(cmd.cell.rho, st.max_step)
+                found = self._discover(t, p, radius)
+                for k, f in found.items():
+                    known[k] = np.asarray(f.position, float)
+                    self.know.record(k, f.position, f.listen_radius, radius)
+                self.know.after_query(radius)
+                cmd = self._control(p, known)
+                certified = self.know.certified(cmd.cell.rho) if cmd is not None else False
+        self._publish_command(t, p, cmd, known, certified)
+        step = float(np.hypot(*cmd.velocity)) * self.pb.scenario.dt if cmd is not None else 0.0
+        self.know.end_tick(cmd.cell.rho if cmd is not None else 0.0, step)
+        self.closed_tick = t
+        self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, t))
+
+    def _control(self, p, known: dict[int, np.ndarray]):
+        ids = sorted(known)
+        nb = np.array([known[k] for k in ids]).reshape(-1, 2)
+        scn = self.pb.scenario
+        try:
+            cmd = control(self.pb.env, p, nb, density=self.density, gain=scn.gain, dt=scn.dt,
+                          sensing_range=scn.sensing_range)
+        except OutsideFreeSpaceError as exc:
+            log.error("own position outside Q_delta (%s); holding still", exc)
+            return None
+        return cmd
+
+    def _publish_command(self, t, p, cmd, known, certified) -> None:
+        if cmd is None:
+            out = m.Command(sender=self.id, tick=t, velocity=(0.0, 0.0),
+                            centroid=(float(p[0]), float(p[1])), position=(float(p[0]), float(p[1])),
+                            mass=0.0, rho=0.0, certified=False, known=sorted(known),
+                            stamp_ns=time.time_ns())
+        else:
+            ids = sorted(known)
+            out = m.Command(sender=self.id, tick=t,
+                            velocity=(float(cmd.velocity[0]), float(cmd.velocity[1])),
+                            centroid=(float(cmd.centroid[0]), float(cmd.centroid[1])),
+                            position=(float(p[0]), float(p[1])), mass=cmd.cell.mass,
+                            rho=cmd.cell.rho, certified=bool(certified), known=ids,
+                            neighbors=[ids[j] for j in cmd.cell.neighbor_index],
+                            stamp_ns=time.time_ns())
+        self._send(self.keys.cmd(self.id), out)
+
+    def _run_lockstep(self) -> int:
+        while not self.stop.is_set() and not self.done:
+            st = self._pump(timeout=3600.0)
+            if st is None:
+                if self._world_gone_too_long():
+                    log.error("worldsim gone for %.0fs; exiting", self.world_timeout)
+                    return EXIT_WORLD_GONE
+                continue
+            if not self.world_alive and self.world_gone_since is not None:
+                continue  # a stale state from a dead world
+            self._lockstep_tick(st)
+        return EXIT_OK
+
+    # -- realtime -------------------------------------------------------------------
+    def _rt_peer(self, msg: m.Position) -> None:
+        self._rt_seen[msg.sender] = (np.asarray(msg.position, float), msg.listen_radius,
+                                     time.monotonic())
+
+    def _run_realtime(self) -> int:
+        """Own control loop at ``hz``: latest own position, latest neighbour positions."""
+        self._rt_seen: dict[int, tuple[np.ndarray, float, float]] = {}
+        period = 1.0 / self.hz
+        last_query = -math.inf
+        query_radius = 0.0
+        p = None
+        max_step = 0.0
+        n = 0
+        next_t = time.monotonic()
+        stale = max(1.0, 5 * period)
+        while not self.stop.is_set() and not self.done:
+            # drain events; keep the newest own state
+            try:
+                while True:
+                    ev = self.events.get_nowait()
+                    if ev[0] == "state":
+                        st = self._state(ev[2])
+                        if st is not None:
+                            p = np.asarray(st.position, float)
+                            max_step = st.max_step
+                            self._open_tick(st)
+                    else:
+                        self._handle(ev)
+            except queue.Empty:
+                pass
+            if self._world_gone_too_long():
+                return EXIT_WORLD_GONE
+            now = time.monotonic()
+            if p is not None and self.world_alive:
+                fresh = {k: v for k, v in self._rt_seen.items()
+                         if now - v[2] < stale and k in self.alive}
+                ann = self.know.announce
+                msg = m.Position(sender=self.id, tick=n, position=(float(p[0]), float(p[1])),
+                                 listen_radius=ann, stamp_ns=time.time_ns())
+                targets = sorted(self.alive - {self.id}) if self.comm == "broadcast" else sorted(
+                    k for k, (q, a, _) in fresh.items()
+                    if np.hypot(*(q - p)) <= min(max(a, ann) + 4 * max_step,
+                                                 2 * self.r if self.r else math.inf))
+                for k in targets:
+                    self._send(self.keys.pos(k, self.id), msg, peer=k)
+                known = {k: v[0] for k, v in fresh.items()}
+                cmd = self._control(p, known)
+                if cmd is not None and self.comm == "neighbors":
+                    drift = 4 * max_step * (now - last_query) * self.hz
+                    if 2 * cmd.cell.rho > query_radius - drift or now - last_query > 2.0:
+                        query_radius = self.know.query_radius(cmd.cell.rho, max_step)
+                        for k, f in self._discover(n, p, query_radius).items():
+                            self._rt_seen[k] = (np.asarray(f.position, float), f.listen_radius, now)
+                            known[k] = np.asarray(f.position, float)
+                        last_query = now
+                        cmd = self._control(p, known)
+                self._publish_command(n, p, cmd, known, True)
+                if cmd is not None:
+                    self.know.announce = min(2 * cmd.cell.rho * 1.15 + 4 * max_step,
+                                             2 * self.r if self.r else math.inf)
+                if n % 10 == 0:
+                    self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, n))
+                n += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self.stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+        return EXIT_OK
+
+    # -- lifecycle ------------------------------------------------------------------
+    def run(self) -> int:
+        k = self.keys
+        subs = [
+            self.s.declare_subscriber(k.state(self.id), self._on_sample("state")),
+            self.s.declare_subscriber(k.pos_inbox(self.id), self._on_sample("pos")),
+            self.s.declare_subscriber(k.world(), self._on_sample("world")),
+            self.s.declare_subscriber(k.density(), self._on_sample("density")),
+        ]
+        lv = self.s.liveliness()
+        lsubs = [lv.declare_subscriber(k.alive_agents(), self._on_alive, history=True),
+                 lv.declare_subscriber(k.alive_world(), self._on_world_alive, history=True)]
+        self._update_queryables(np.asarray(self.pb.scenario.agents[self.id], float)
+                                if self.id < len(self.pb.scenario.agents) else
+                                np.asarray(self.pb.env.free.representative_point().coords[0]))
+        token = lv.declare_token(k.alive_agent(self.id))
+        try:
+            if self.mode == "lockstep":
+                return self._run_lockstep()
+            return self._run_realtime()
+        finally:
+            try:
+                self._send(k.stats(self.id), self.counters.snapshot(self.id, max(self.latest_tick, 0)))
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                pass
+            token.undeclare()
+            for q in self._queryables.values():
+                q.undeclare()
+            for s in subs + lsubs:
+                s.undeclare()
+            with self.lock:
+                for query, _ in self.pending:
+                    query.drop()
+                self.pending = []
+
+
+def _density_from_spec(spec: dict):
+    from geometry import Density
+    from protocol.scenario import GaussianMixtureDensity, UniformDensity
+    from pydantic import TypeAdapter, ValidationError
+
+    from protocol.scenario import DensitySpec
+
+    try:
+        d = TypeAdapter(DensitySpec).validate_python(spec)
+    except ValidationError as exc:
+        raise ValueError(str(exc.errors()[0]["msg"])) from None
+    if isinstance(d, UniformDensity):
+        return Density.uniform()
+    assert isinstance(d, GaussianMixtureDensity)
+    return Density.gaussian_mixture(d.base, [(c.mean, c.variance, c.peak) for c in d.components])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="agentd",
+        description="One viscover agent: receives its position from worldsim, exchanges "
+                    "positions with the agents that need them, and commands its velocity "
+                    "toward the centroid of its visibility-limited Voronoi cell.")
+    ap.add_argument("--id", type=int, required=True, help="agent id (index in the scenario)")
+    ap.add_argument("--scenario", required=True, help="scenario JSON (the known map)")
+    ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh config file (JSON5)")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    ap.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
+                    help="neighbors: only those who need it; broadcast: everyone (baseline)")
+    ap.add_argument("--hz", type=float, default=20.0, help="realtime control rate")
+    ap.add_argument("--world-timeout", type=float, default=10.0,
+                    help="seconds to wait for a vanished worldsim before exiting (status 3)")
+    ap.add_argument("--log-level", default="WARNING",
+                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level,
+                        format=f"%(asctime)s agentd[{args.id}] %(levelname)s %(message)s")
+    try:
+        pb = load_scenario(args.scenario)
+        keys = RunKeys(args.run)
+    except (ScenarioError, ValueError) as exc:
+        print(f"agentd: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.id < 0:
+        print("agentd: error: --id must be >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    conf = client_config(args.connect, config_file=args.zenoh_config)
+    with zenoh.open(conf) as session:
+        daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
+                             hz=args.hz, world_timeout=args.world_timeout)
+
+        def _stop(signum, frame):
+            daemon.stop.set()
+
+        signal.signal(signal.SIGTERM, _stop)
+        signal.signal(signal.SIGINT, _stop)
+        return daemon.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

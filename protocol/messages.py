@@ -1,0 +1,204 @@
+"""Wire messages (JSON over zenoh), as pydantic v2 models.
+
+Every message has a ``kind`` tag and the protocol version ``v``. Incoming messages are
+validated strictly (``extra="forbid"``, finite numbers only, bounded sizes) by
+:func:`decode`; anything else is dropped and counted by the receiver, never trusted.
+Timestamps ``stamp_ns`` are the sender's wall clock, nanoseconds since the Unix epoch
+(they become the MCAP ``publish_time``).
+
+This module imports only pydantic.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+__all__ = [
+    "PROTOCOL_VERSION", "MAX_PAYLOAD", "State", "Position", "Command", "Stats", "Discover",
+    "Found", "DiscoveryRecord", "World", "TickSummary", "DensityUpdate", "Message", "decode",
+    "encode", "DecodeError", "MODELS",
+]
+
+PROTOCOL_VERSION = 1
+#: Payloads larger than this are dropped before parsing (bytes).
+MAX_PAYLOAD = 64 * 1024
+
+_WIRE = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+AgentId = Annotated[int, Field(ge=0, lt=1_000_000)]
+Tick = Annotated[int, Field(ge=0, lt=10**12)]
+Coord = Annotated[float, Field(ge=-1e9, le=1e9)]
+Vec2 = tuple[Coord, Coord]
+Radius = Annotated[float, Field(ge=0, le=1e9)]
+Stamp = Annotated[int, Field(ge=0)]
+
+
+class _Msg(BaseModel):
+    model_config = _WIRE
+    v: Literal[1] = PROTOCOL_VERSION
+    stamp_ns: Stamp = 0
+
+
+class State(_Msg):
+    """worldsim -> agent: the agent's position at ``tick`` (lockstep: start of the tick).
+
+    ``max_step`` is the largest displacement of any agent from tick-1 to tick: a bound on
+    how far an unknown agent can have come closer, which lets agents certify their cells
+    without asking anybody (a physical robot would use its fleet's speed limit * dt).
+    """
+
+    kind: Literal["state"] = "state"
+    agent: AgentId
+    tick: Tick
+    position: Vec2
+    max_step: Radius = 0.0
+
+
+class Position(_Msg):
+    """agent -> agent: the sender's position at ``tick``.
+
+    ``listen_radius`` is the sender's announced radius A: the pair (I, J) exchanges
+    positions at tick t+1 iff |p_I(t) - p_J(t)| <= max(A_I, A_J) (capped by the range).
+    """
+
+    kind: Literal["pos"] = "pos"
+    sender: AgentId
+    tick: Tick
+    position: Vec2
+    listen_radius: Radius
+
+
+class Command(_Msg):
+    """agent -> worldsim: velocity u = k (c - p) (step-limited to the cell) for ``tick``."""
+
+    kind: Literal["cmd"] = "cmd"
+    sender: AgentId
+    tick: Tick
+    velocity: Vec2
+    centroid: Vec2
+    position: Vec2
+    mass: Annotated[float, Field(ge=0)]
+    rho: Radius
+    certified: bool
+    known: Annotated[list[AgentId], Field(max_length=4096)] = Field(default_factory=list)
+    neighbors: Annotated[list[AgentId], Field(max_length=4096)] = Field(default_factory=list)
+
+
+class PeerCount(BaseModel):
+    model_config = _WIRE
+    sent_msgs: int = 0
+    sent_bytes: int = 0
+    recv_msgs: int = 0
+    recv_bytes: int = 0
+
+
+class Stats(_Msg):
+    """agent -> bus: cumulative traffic counters, so they land in the MCAP."""
+
+    kind: Literal["stats"] = "stats"
+    sender: AgentId
+    tick: Tick
+    sent_msgs: int
+    sent_bytes: int
+    recv_msgs: int
+    recv_bytes: int
+    queries: int
+    query_replies: int
+    dropped: int
+    per_peer: Annotated[dict[str, PeerCount], Field(max_length=4096)] = Field(default_factory=dict)
+
+
+class Discover(_Msg):
+    """Payload of a discovery query on ``tile/<ix>/<iy>/*``: who is within ``radius``."""
+
+    kind: Literal["discover"] = "discover"
+    sender: AgentId
+    tick: Tick
+    position: Vec2
+    radius: Radius
+
+
+class Found(_Msg):
+    """Reply to a discovery query: the replier's position at the query's tick."""
+
+    kind: Literal["found"] = "found"
+    sender: AgentId
+    tick: Tick
+    position: Vec2
+    listen_radius: Radius
+
+
+class DiscoveryRecord(_Msg):
+    """agent -> bus: what a discovery asked and found (queries are not pub/sub traffic)."""
+
+    kind: Literal["disc"] = "disc"
+    sender: AgentId
+    tick: Tick
+    radius: Radius
+    tiles: Annotated[list[tuple[int, int]], Field(max_length=100_000)]
+    found: Annotated[list[AgentId], Field(max_length=100_000)]
+
+
+class World(_Msg):
+    """worldsim -> all: run status."""
+
+    kind: Literal["world"] = "world"
+    status: Literal["waiting", "running", "done"]
+    tick: Tick = 0
+    live: Annotated[list[AgentId], Field(max_length=100_000)] = Field(default_factory=list)
+
+
+class TickSummary(_Msg):
+    """worldsim -> bus: one line per tick, for progress bars and replay."""
+
+    kind: Literal["tick"] = "tick"
+    tick: Tick
+    max_error: Radius
+    live: int
+    violations: int
+    H_vis: float | None = None
+
+
+class DensityUpdate(_Msg):
+    """worldsim -> all: a new density (same format as the scenario's ``density``)."""
+
+    kind: Literal["density"] = "density"
+    tick: Tick
+    density: dict
+
+
+Message = Annotated[Union[State, Position, Command, Stats, Discover, Found, DiscoveryRecord,
+                          World, TickSummary, DensityUpdate], Field(discriminator="kind")]
+_ADAPTER: TypeAdapter = TypeAdapter(Message)
+MODELS = {m.model_fields["kind"].default: m for m in
+          (State, Position, Command, Stats, Discover, Found, DiscoveryRecord, World,
+           TickSummary, DensityUpdate)}
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+def decode(payload: bytes, expected: type[_Msg] | None = None):
+    """Parse and validate a payload; raise :class:`DecodeError` on anything wrong.
+
+    Oversized payloads are refused before parsing; a wrong protocol version or a kind
+    other than ``expected`` is refused too.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        msg = _ADAPTER.validate_json(payload)
+    except ValidationError as exc:
+        raise DecodeError(exc.errors()[0]["msg"]) from None
+    except (ValueError, TypeError) as exc:  # pragma: no cover - defensive
+        raise DecodeError(str(exc)) from None
+    if expected is not None and not isinstance(msg, expected):
+        raise DecodeError(f"expected {expected.__name__}, got {type(msg).__name__}")
+    return msg
+
+
+def encode(msg: _Msg) -> bytes:
+    return msg.model_dump_json().encode()

@@ -1,0 +1,230 @@
+"""Launching a distributed run: a zenoh router, worldsim and one process per agent.
+
+The router is embedded (eclipse-zenoh in router mode, loopback, a free port, multicast
+scouting off) unless ``connect`` names an existing one. Children are plain OS processes
+(``python -m agentd.daemon`` ...) connected as zenoh clients. On any exit path, Ctrl-C
+included, worldsim gets SIGTERM first (it finishes the MCAP), then the agents; whatever is
+still alive after a grace period is killed. No process is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from bus import client_config, open_router
+from protocol import messages as m
+from protocol.keys import RunKeys
+
+__all__ = ["RunOptions", "Launch", "run_distributed"]
+
+log = logging.getLogger("viscover.run")
+
+
+@dataclass
+class RunOptions:
+    scenario: str
+    steps: int | None = None
+    record: str | None = None
+    mode: str = "lockstep"
+    comm: str = "neighbors"
+    connect: list[str] = field(default_factory=list)
+    hz: float = 20.0
+    world_hz: float = 50.0
+    time_scale: float = 1.0
+    zenoh_config: str | None = None
+    run_id: str | None = None
+    log_level: str = "WARNING"
+    start_timeout: float = 120.0
+    agent_ids: list[int] | None = None
+    foxglove: bool = True
+    agent_args: dict[int, list[str]] = field(default_factory=dict)
+
+
+class Launch:
+    """A running distributed run (context manager): router, worldsim, agents."""
+
+    def __init__(self, opts: RunOptions, n_agents: int):
+        self.opts = opts
+        self.n = n_agents
+        self.run_id = opts.run_id or f"r{uuid.uuid4().hex[:10]}"
+        self.keys = RunKeys(self.run_id)
+        self._router_cm = None
+        self.router_session = None
+        self.endpoint: str | None = None
+        self.world: subprocess.Popen | None = None
+        self.agents: dict[int, subprocess.Popen] = {}
+        self._tmp = tempfile.TemporaryDirectory(prefix="viscover-")
+        self.summary_path = Path(self._tmp.name) / "summary.json"
+
+    # -- processes ------------------------------------------------------------------
+    def _zenoh_args(self) -> list[str]:
+        out = []
+        for ep in ([self.endpoint] if self.endpoint else []):
+            out += ["--connect", ep]
+        if self.opts.zenoh_config:
+            out += ["--zenoh-config", self.opts.zenoh_config]
+        return out
+
+    def agent_command(self, i: int) -> list[str]:
+        o = self.opts
+        return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
+                "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
+                "--log-level", o.log_level, *self._zenoh_args(), *o.agent_args.get(i, [])]
+
+    def world_command(self) -> list[str]:
+        o = self.opts
+        cmd = [sys.executable, "-m", "worldsim.daemon", "--scenario", o.scenario,
+               "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
+               "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
+               "--time-scale", str(o.time_scale), "--log-level", o.log_level, *self._zenoh_args()]
+        if o.steps is not None:
+            cmd += ["--steps", str(o.steps)]
+        if o.record:
+            cmd += ["--record", str(o.record)]
+        if not o.foxglove:
+            cmd.append("--no-foxglove")
+        return cmd
+
+    def start_agent(self, i: int) -> subprocess.Popen:
+        proc = subprocess.Popen(self.agent_command(i), stdin=subprocess.DEVNULL)
+        self.agents[i] = proc
+        return proc
+
+    def __enter__(self):
+        if self.opts.connect:
+            self.endpoint = self.opts.connect[0]
+            self.router_session = None
+        else:
+            self._router_cm = open_router(config_file=self.opts.zenoh_config
+                                          if self.opts.zenoh_config else None)
+            self.endpoint, self.router_session = self._router_cm.__enter__()
+        self.world = subprocess.Popen(self.world_command(), stdin=subprocess.DEVNULL)
+        for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
+            self.start_agent(i)
+        return self
+
+    def observer(self) -> zenoh.Session:
+        """A session to watch the run: the embedded router's, or a new client."""
+        if self.router_session is not None:
+            return self.router_session
+        if not hasattr(self, "_observer"):
+            self._observer = zenoh.open(client_config([self.endpoint],
+                                                      config_file=self.opts.zenoh_config))
+        return self._observer
+
+    def stop(self, grace: float = 10.0) -> None:
+        """SIGTERM worldsim (finishes the MCAP), then the agents; kill what lingers."""
+        procs = ([self.world] if self.world else []) + list(self.agents.values())
+        if self.world and self.world.poll() is None:
+            self.world.send_signal(signal.SIGTERM)
+            try:
+                self.world.wait(timeout=grace)
+            except subprocess.TimeoutExpired:
+                self.world.kill()
+        for p in self.agents.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+
+    def __exit__(self, *exc):
+        try:
+            self.stop()
+        finally:
+            if hasattr(self, "_observer"):
+                self._observer.close()
+            if self._router_cm is not None:
+                self._router_cm.__exit__(None, None, None)
+        return False
+
+    def wait_world(self, timeout: float | None = None) -> int:
+        return self.world.wait(timeout=timeout)
+
+    def wait_agents(self, timeout: float = 15.0) -> None:
+        deadline = time.monotonic() + timeout
+        for p in self.agents.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+    def summary(self) -> dict | None:
+        try:
+            return json.loads(self.summary_path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def cleanup(self):
+        self._tmp.cleanup()
+
+
+def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int | None = None,
+                    on_tick=None, timeout: float | None = None) -> dict:
+    """Run a scenario over zenoh to completion; returns worldsim's summary (plus exit codes).
+
+    Raises KeyboardInterrupt after a clean shutdown if interrupted.
+    """
+    from tools.scenario_io import load_scenario
+
+    pb = load_scenario(opts.scenario)
+    n = n_agents or len(pb.scenario.agents)
+    steps = opts.steps if opts.steps is not None else pb.scenario.max_steps
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=f"{pb.scenario.name} [{opts.mode}, {opts.comm}]",
+                   unit="tick", file=sys.stderr, leave=False)
+    lock = threading.Lock()
+
+    def _tick(sample: zenoh.Sample):
+        try:
+            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+        except m.DecodeError:
+            return
+        with lock:
+            if bar is not None:
+                bar.n = msg.tick
+                bar.set_postfix_str(f"max|c-p|={msg.max_error:.2e} live={msg.live}", refresh=False)
+                bar.refresh()
+        if on_tick is not None:
+            on_tick(msg)
+
+    launch = Launch(opts, n)
+    try:
+        with launch:
+            sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick)
+            try:
+                code = launch.wait_world(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                code = None
+            finally:
+                sub.undeclare()
+            launch.wait_agents(timeout=10.0)
+        summary = launch.summary() or {}
+        summary["worldsim_exit"] = code
+        summary["agent_exits"] = {str(i): p.returncode for i, p in launch.agents.items()}
+        summary["run_id"] = launch.run_id
+        return summary
+    finally:
+        if bar is not None:
+            bar.close()
+        launch.cleanup()

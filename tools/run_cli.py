@@ -1,0 +1,162 @@
+"""``viscover run`` and ``viscover demo``: distributed runs over zenoh."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_commands"]
+
+
+def _final_cells(pb, positions):
+    from worldsim.simulate import step_all
+
+    pos = np.asarray(positions, float)
+    return [c.cell for c in step_all(pb, pos, hold_outside=True) if c is not None]
+
+
+def _plot(pb, summary, path):
+    from geometry.objective import coverage_cost, free_space_mass
+    from tools.fileio import atomic_output
+    from tools.plot import plot_run
+    from worldsim.simulate import step_all
+
+    traj = summary["trajectory"]
+    total = free_space_mass(pb.env, pb.density)
+    H = []
+    stride = max(1, len(traj) // 200)
+    idx = list(range(0, len(traj), stride))
+    if idx[-1] != len(traj) - 1:
+        idx.append(len(traj) - 1)
+    for t in idx:
+        cells = [c.cell for c in step_all(pb, np.asarray(traj[t]), hold_outside=True) if c]
+        H.append(coverage_cost(cells, penalty=pb.penalty, total_mass=total))
+    cells = _final_cells(pb, summary["final_positions"])
+    atomic_output(path, lambda tmp: plot_run(
+        pb.env, traj, cells, H, tmp,
+        title=f"{pb.scenario.name} over zenoh: {summary['ticks']} ticks, "
+              f"{'converged' if summary['converged'] else 'not converged'}",
+        sensing_range=pb.scenario.sensing_range))
+
+
+def cmd_run(args) -> int:
+    from tools.fileio import CliError, atomic_write_json
+    from tools.launcher import RunOptions, run_distributed
+    from tools.scenario_io import load_scenario
+
+    pb = load_scenario(args.scenario)  # validate before starting anything
+    if args.record and not Path(args.record).resolve().parent.exists():
+        raise CliError(f"{args.record}: directory does not exist")
+    opts = RunOptions(scenario=str(Path(args.scenario).resolve()), steps=args.steps,
+                      record=str(Path(args.record).resolve()) if args.record else None,
+                      mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
+                      time_scale=args.time_scale, zenoh_config=args.zenoh_config,
+                      log_level=args.agent_log_level)
+    show = sys.stderr.isatty() and not args.quiet
+    try:
+        summary = run_distributed(opts, progress=show)
+    except KeyboardInterrupt:
+        print("viscover: interrupted; all processes stopped"
+              + (f", MCAP finished at {args.record}" if args.record else ""), file=sys.stderr)
+        return 130
+    if not summary.get("final_positions"):
+        raise CliError(f"run failed: worldsim exited with status {summary.get('worldsim_exit')}")
+    out = {k: v for k, v in summary.items() if k != "trajectory" or args.trajectory}
+    if args.json_out:
+        atomic_write_json(args.json_out, out)
+    if args.plot:
+        _plot(pb, summary, args.plot)
+    per = summary.get("agents", {})
+    msgs = [a["sent_msgs"] for a in per.values() if a]
+    status = "converged" if summary["converged"] else "did not converge"
+    print(f"{pb.scenario.name} over zenoh ({args.mode}, {args.comm}): {status} after "
+          f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
+          f"{summary['violations']}; messages sent per agent "
+          f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
+    if args.record:
+        print(f"recorded {args.record}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from tools.fileio import CliError
+    from tools.launcher import RunOptions, run_distributed
+    from tools.scenario_io import load_scenario
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = Path(args.scenario)
+    if not scenario.exists():
+        raise CliError(f"{scenario}: no such scenario")
+    pb = load_scenario(scenario)
+    mcap = out / "RUN.mcap"
+    png = out / "RUN.png"
+    gif = out / "RUN.gif"
+    print(f"viscover demo: {pb.scenario.name}, {len(pb.scenario.agents)} agents as processes, "
+          "zenoh router on loopback", file=sys.stderr)
+    summary = run_distributed(RunOptions(scenario=str(scenario.resolve()), record=str(mcap.resolve()),
+                                         steps=args.steps),
+                              progress=sys.stderr.isatty())
+    if not summary.get("final_positions"):
+        raise CliError(f"demo run failed (worldsim exit {summary.get('worldsim_exit')})")
+    (out / "SUMMARY.json").write_text(json.dumps(
+        {k: v for k, v in summary.items() if k != "trajectory"}, indent=1) + "\n")
+    _plot(pb, summary, png)
+    made = [mcap, png, out / "SUMMARY.json"]
+    try:
+        from tools.animate import animate_mcap
+
+        animate_mcap(mcap, gif)
+        made.append(gif)
+    except ImportError:
+        pass
+    status = "converged" if summary["converged"] else "did not converge"
+    print(f"{pb.scenario.name}: {status} after {summary['ticks']} ticks "
+          f"({summary['wall_time_s']:.1f}s), Q_delta violations {summary['violations']}")
+    for f in made:
+        print(f"  wrote {f}")
+    print("look at it with:")
+    print(f"  viscover replay {mcap}")
+    print(f"  viscover commload {mcap}")
+    print(f"  viscover replay {mcap} --verify")
+    return 0
+
+
+def add_commands(sub) -> None:
+    r = sub.add_parser(
+        "run", help="distributed run: router, worldsim and one process per agent over zenoh",
+        description="Start a zenoh router (or use --connect), worldsim and one agentd process "
+                    "per agent; record all traffic to MCAP. Ctrl-C stops everything and leaves a "
+                    "finished MCAP.")
+    r.add_argument("scenario")
+    r.add_argument("--steps", type=int, metavar="N", help="tick limit (default: max_steps)")
+    r.add_argument("--record", metavar="RUN.mcap", help="record every message on the bus")
+    r.add_argument("--json-out", metavar="SUMMARY.json",
+                   help="final_positions, ticks, converged, violations, per-agent counts")
+    r.add_argument("--plot", metavar="RUN.png", help="trajectories, final cells, H_vis")
+    r.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: tick barrier, deterministic; realtime: free-running loops")
+    r.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
+                   help="neighbors: positions only to who needs them; broadcast: baseline")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="use an existing zenoh router (e.g. tcp/10.0.0.5:7447)")
+    r.add_argument("--zenoh-config", metavar="FILE", help="zenoh config (JSON5) for all processes")
+    r.add_argument("--hz", type=float, default=20.0, help="realtime: agents' control rate")
+    r.add_argument("--time-scale", type=float, default=1.0,
+                   help="realtime: simulated seconds per wall-clock second")
+    r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
+    r.add_argument("--agent-log-level", default="WARNING",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="the README demo: scene_b over zenoh -> MCAP, PNG, GIF",
+                       description="Run scene_b distributed over zenoh on loopback and write "
+                                   "RUN.mcap, RUN.png and RUN.gif to --out-dir.")
+    d.add_argument("--scenario", default="scenarios/scene_b.json")
+    d.add_argument("--out-dir", default="out")
+    d.add_argument("--steps", type=int, default=None)
+    d.set_defaults(func=cmd_demo)

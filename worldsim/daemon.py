@@ -1,0 +1,400 @@
+"""worldsim: the physics and the sensors of a run, and its flight recorder.
+
+It integrates dp_i/dt = u_i with the commands the agents send, tells each agent its own
+position (localisation in a common frame), records every message under
+``viscover/<run>/**`` to MCAP, and never computes an agent's control.
+
+Lockstep (default): tick t+1 starts only when every live agent has answered tick t.
+An agent whose liveliness token disappears is dropped from the barrier at once, so a dead
+agent never stalls the run; the others re-cover its area.
+
+Realtime: a fixed-rate integrator in wall-clock time with the latest command of each
+agent; nobody waits for anybody. A command carries the step the agent allowed itself
+(its cell's radial extent), and worldsim never moves an agent farther than that on one
+command, so a late agent cannot be carried out of its cell.
+
+Safety: a command that would put an agent closer than delta to a wall (Theorem 1 says
+the control law never does) is refused and counted (``unsafe_commands``); violations of
+Q_delta in the recorded trajectory are counted too, never clamped silently.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from bus import client_config
+from protocol import messages as m
+from protocol.keys import RunKeys
+from tools.scenario_io import Problem, ScenarioError, load_scenario
+
+from .dynamics import integrate
+from .recorder import Recorder
+
+__all__ = ["WorldSim", "main"]
+
+log = logging.getLogger("worldsim")
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_NO_AGENTS = 4
+
+
+class WorldSim:
+    def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, *,
+                 mode: str = "lockstep", steps: int | None = None, record: str | None = None,
+                 start_timeout: float = 60.0, hz: float = 50.0, time_scale: float = 1.0,
+                 metadata: dict | None = None, scene_publisher=None):
+        self.s = session
+        self.keys = keys
+        self.pb = problem
+        self.mode = mode
+        scn = problem.scenario
+        self.steps = scn.max_steps if steps is None else steps
+        self.start_timeout = start_timeout
+        self.hz = hz
+        self.time_scale = time_scale
+        self.n = len(scn.agents)
+        self.pos = np.asarray(scn.agents, dtype=float).copy()
+        self.events: queue.Queue = queue.Queue()
+        self.alive: set[int] = set()
+        self.stop = threading.Event()
+        self.violations = 0
+        self.unsafe = 0
+        self.dropped = 0
+        self.stats: dict[int, m.Stats] = {}
+        self.trajectory: list[list[list[float]]] = []
+        self.ticks = 0
+        self.converged = False
+        self.max_error = math.inf
+        self.wall = 0.0
+        self.scene_publisher = scene_publisher
+        self.recorder = None
+        if record:
+            meta = {"scenario": {"json": scn.model_dump_json()},
+                    "run": {k: str(v) for k, v in (metadata or {}).items()}}
+            meta["run"].update({"run_id": keys.run, "mode": mode, "steps": str(self.steps)})
+            extra = scene_publisher.schemas() if scene_publisher else None
+            self.recorder = Recorder(record, keys, metadata=meta, extra_schemas=extra)
+        self._pubs: dict[str, zenoh.Publisher] = {}
+
+    # -- plumbing -------------------------------------------------------------------
+    def _pub(self, key: str) -> zenoh.Publisher:
+        p = self._pubs.get(key)
+        if p is None:
+            p = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                         reliability=zenoh.Reliability.RELIABLE)
+            self._pubs[key] = p
+        return p
+
+    def _send(self, key: str, msg) -> None:
+        self._pub(key).put(m.encode(msg))
+
+    def _on_all(self, sample: zenoh.Sample) -> None:
+        if self.recorder is not None:
+            self.recorder.put(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        self.events.put(("cmd", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_stats(self, sample: zenoh.Sample) -> None:
+        self.events.put(("stats", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def _handle(self, ev, cmds: dict[int, m.Command], tick: int | None) -> None:
+        kind, key, data = ev
+        if kind == "alive":
+            k = self.keys.last_int(key)
+            if k is None or k >= self.n:
+                return
+            if data:
+                self.alive.add(k)
+            else:
+                self.alive.discard(k)
+                log.info("agent %d gone", k)
+            return
+        sender = self.keys.last_int(key)
+        try:
+            msg = m.decode(data, m.Command if kind == "cmd" else m.Stats)
+        except m.DecodeError:
+            self.dropped += 1
+            return
+        if sender is None or msg.sender != sender or sender >= self.n:
+            self.dropped += 1
+            return
+        if kind == "stats":
+            self.stats[sender] = msg
+            return
+        if tick is not None and msg.tick != tick:
+            if self.mode == "lockstep":
+                self.dropped += 1  # stale or from the future
+                return
+        cmds[sender] = msg
+
+    def _pump(self, cmds, tick, timeout: float) -> bool:
+        try:
+            ev = self.events.get(timeout=timeout)
+        except queue.Empty:
+            return False
+        self._handle(ev, cmds, tick)
+        return True
+
+    # -- physics ----------------------------------------------------------------------
+    def _apply(self, cmds: dict[int, m.Command], dt: float, limit: dict[int, float] | None = None):
+        """Integrate one step; refuse commands that would leave Q_delta (true delta)."""
+        env = self.pb.env
+        vel = np.zeros_like(self.pos)
+        for i, c in cmds.items():
+            if i in self.alive:
+                vel[i] = c.velocity
+        new = integrate(self.pos, vel, dt)
+        if limit is not None:
+            for i, cap in limit.items():
+                d = new[i] - self.pos[i]
+                n = float(np.hypot(*d))
+                if n > cap:
+                    new[i] = self.pos[i] + d * (cap / n)
+        moved = np.flatnonzero(np.any(new != self.pos, axis=1))
+        if len(moved):
+            ok = env.in_true_free_space(new[moved])
+            for i in moved[~ok]:
+                self.unsafe += 1
+                log.warning("refused command of agent %d: would leave Q_delta", i)
+                new[i] = self.pos[i]
+        step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
+        self.pos = new
+        bad = ~env.in_true_free_space(self.pos)
+        self.violations += int(bad.sum())
+        return step
+
+    def _wait_for_agents(self) -> bool:
+        deadline = time.monotonic() + self.start_timeout
+        while len(self.alive) < self.n and not self.stop.is_set():
+            if time.monotonic() > deadline:
+                return False
+            self._pump({}, None, 0.1)
+        return not self.stop.is_set()
+
+    def _publish_states(self, tick: int, max_step: float) -> None:
+        now = time.time_ns()
+        for i in sorted(self.alive):
+            p = self.pos[i]
+            self._send(self.keys.state(i), m.State(agent=i, tick=tick, position=(float(p[0]), float(p[1])),
+                                                  max_step=max_step, stamp_ns=now))
+
+    # -- loops ------------------------------------------------------------------------
+    def _run_lockstep(self, progress=None) -> None:
+        dt = self.pb.scenario.dt
+        tol = self.pb.scenario.tolerance
+        max_step = 0.0
+        for t in range(self.steps + 1):
+            if self.stop.is_set():
+                break
+            self.trajectory.append(self.pos.tolist())
+            self._publish_states(t, max_step)
+            cmds: dict[int, m.Command] = {}
+            while not self.stop.is_set():
+                missing = [i for i in self.alive if i not in cmds]
+                if not missing:
+                    break
+                self._pump(cmds, t, 0.2)
+            self.ticks = t
+            errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
+                    for i, c in cmds.items() if i in self.alive]
+            self.max_error = max(errs, default=0.0)
+            if self.scene_publisher is not None:
+                self.scene_publisher.publish(t, self.pos, cmds, self.alive)
+            self._send(self.keys.tick(), m.TickSummary(tick=t, max_error=self.max_error,
+                                                      live=len(self.alive), violations=self.violations,
+                                                      stamp_ns=time.time_ns()))
+            if progress:
+                progress(t, self.max_error, len(self.alive))
+            if self.alive and self.max_error < tol:
+                self.converged = True
+                break
+            if t == self.steps or not self.alive:
+                break
+            max_step = self._apply(cmds, dt)
+
+    def _run_realtime(self, progress=None) -> None:
+        """Integrate at ``hz`` in wall-clock time (scaled) with the latest commands."""
+        dt_sim = self.pb.scenario.dt
+        tol = self.pb.scenario.tolerance
+        period = 1.0 / self.hz
+        cmds: dict[int, m.Command] = {}
+        travelled: dict[int, float] = {}
+        seen_tick: dict[int, int] = {}
+        max_step = 0.0
+        last = time.monotonic()
+        for t in range(self.steps + 1):
+            if self.stop.is_set():
+                break
+            self.trajectory.append(self.pos.tolist())
+            self._publish_states(t, max_step)
+            deadline = last + period
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._pump(cmds, None, remaining)
+            now = time.monotonic()
+            h = (now - last) * self.time_scale  # simulated seconds since the last step
+            last = now
+            # each command allows at most dt_sim * |u| of travel (the agent's clipped step)
+            limit = {}
+            for i, c in cmds.items():
+                if seen_tick.get(i) != c.tick:
+                    seen_tick[i] = c.tick
+                    travelled[i] = 0.0
+                allowed = math.hypot(*c.velocity) * dt_sim - travelled.get(i, 0.0)
+                limit[i] = max(allowed, 0.0)
+            before = self.pos.copy()
+            max_step = self._apply(cmds, h, limit)
+            for i in cmds:
+                travelled[i] = travelled.get(i, 0.0) + float(np.hypot(*(self.pos[i] - before[i])))
+            self.ticks = t
+            errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
+                    for i, c in cmds.items() if i in self.alive]
+            self.max_error = max(errs, default=math.inf)
+            if self.scene_publisher is not None and t % 5 == 0:
+                self.scene_publisher.publish(t, self.pos, cmds, self.alive)
+            self._send(self.keys.tick(), m.TickSummary(tick=t, max_error=min(self.max_error, 1e9),
+                                                      live=len(self.alive), violations=self.violations,
+                                                      stamp_ns=time.time_ns()))
+            if progress:
+                progress(t, self.max_error, len(self.alive))
+            if len(errs) == len(self.alive) and self.alive and self.max_error < tol:
+                self.converged = True
+                break
+
+    def run(self, progress=None) -> int:
+        k = self.keys
+        subs = [self.s.declare_subscriber(k.everything(), self._on_all),
+                self.s.declare_subscriber(k.cmd_all(), self._on_cmd),
+                self.s.declare_subscriber(f"{k.prefix}/stats/*", self._on_stats)]
+        lsub = self.s.liveliness().declare_subscriber(k.alive_agents(), self._on_alive, history=True)
+        token = self.s.liveliness().declare_token(k.alive_world())
+        t0 = time.monotonic()
+        try:
+            self._send(k.world(), m.World(status="waiting", stamp_ns=time.time_ns()))
+            if not self._wait_for_agents():
+                if not self.stop.is_set():
+                    log.error("only %d of %d agents came up within %.0fs", len(self.alive), self.n,
+                              self.start_timeout)
+                    return EXIT_NO_AGENTS
+                return EXIT_OK
+            if self.scene_publisher is not None:
+                self.scene_publisher.publish_static()
+            self._send(k.world(), m.World(status="running", live=sorted(self.alive),
+                                          stamp_ns=time.time_ns()))
+            t0 = time.monotonic()
+            if self.mode == "lockstep":
+                self._run_lockstep(progress)
+            else:
+                self._run_realtime(progress)
+            self._send(k.world(), m.World(status="done", tick=self.ticks, live=sorted(self.alive),
+                                          stamp_ns=time.time_ns()))
+            # collect the agents' last counters
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline and not self.stop.is_set():
+                self._pump({}, None, 0.05)
+            return EXIT_OK
+        finally:
+            self.wall = time.monotonic() - t0
+            token.undeclare()
+            lsub.undeclare()
+            for s in subs:
+                s.undeclare()
+            if self.recorder is not None:
+                self.recorder.close()
+
+    def summary(self) -> dict:
+        agents = {}
+        for i in range(self.n):
+            st = self.stats.get(i)
+            agents[str(i)] = ({"sent_msgs": st.sent_msgs, "sent_bytes": st.sent_bytes,
+                               "recv_msgs": st.recv_msgs, "recv_bytes": st.recv_bytes,
+                               "queries": st.queries, "query_replies": st.query_replies,
+                               "dropped": st.dropped} if st else None)
+        return {"scenario": self.pb.scenario.name, "run": self.keys.run, "mode": self.mode,
+                "final_positions": self.pos.tolist(), "ticks": self.ticks,
+                "converged": self.converged, "max_error": self.max_error,
+                "violations": self.violations, "unsafe_commands": self.unsafe,
+                "dropped_messages": self.dropped, "live_agents": sorted(self.alive),
+                "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="worldsim",
+        description="The viscover simulator process: integrates the robots' motion from "
+                    "the agents' commands, tells each agent its position, and records all "
+                    "traffic of the run to MCAP.")
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    ap.add_argument("--zenoh-config", metavar="FILE")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    ap.add_argument("--steps", type=int, help="tick limit (default: the scenario's max_steps)")
+    ap.add_argument("--record", metavar="RUN.mcap", help="record all traffic to this MCAP")
+    ap.add_argument("--summary", metavar="SUMMARY.json", help="write the run summary here")
+    ap.add_argument("--start-timeout", type=float, default=60.0,
+                    help="seconds to wait for all agents to come up")
+    ap.add_argument("--hz", type=float, default=50.0, help="realtime integration rate")
+    ap.add_argument("--time-scale", type=float, default=1.0,
+                    help="realtime: simulated seconds per wall-clock second")
+    ap.add_argument("--no-foxglove", action="store_true", help="do not publish SceneUpdates")
+    ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s worldsim %(levelname)s %(message)s")
+    try:
+        pb = load_scenario(args.scenario)
+        keys = RunKeys(args.run)
+    except (ScenarioError, ValueError) as exc:
+        print(f"worldsim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    conf = client_config(args.connect, config_file=args.zenoh_config)
+    with zenoh.open(conf) as session:
+        scene = None
+        if not args.no_foxglove:
+            try:
+                from worldsim.foxglove import ScenePublisher
+
+                scene = ScenePublisher(session, keys, pb)
+            except ImportError:
+                scene = None
+        sim = WorldSim(session, keys, pb, mode=args.mode, steps=args.steps, record=args.record,
+                       start_timeout=args.start_timeout, hz=args.hz, time_scale=args.time_scale,
+                       metadata={"scenario_file": args.scenario}, scene_publisher=scene)
+
+        def _stop(signum, frame):
+            sim.stop.set()
+
+        signal.signal(signal.SIGTERM, _stop)
+        signal.signal(signal.SIGINT, _stop)
+        code = sim.run()
+        if args.summary:
+            from tools.fileio import atomic_write_json
+
+            atomic_write_json(args.summary, sim.summary())
+        return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

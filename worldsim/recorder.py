@@ -1,0 +1,130 @@
+"""Recording every message on the bus to MCAP.
+
+One channel per zenoh key (topic = the key), JSON message encoding, the schema of the
+pydantic model for that kind of key (JSON Schema), zstd chunks. ``log_time`` is the
+receive time and ``publish_time`` the sender's ``stamp_ns`` (both ns since the epoch).
+The scenario and run parameters go in as MCAP metadata.
+
+Crash safety: :meth:`Recorder.close` finishes the file (summary, footer); worldsim calls
+it on normal exit and on SIGTERM/SIGINT. After a SIGKILL there is no summary, but small
+chunks are flushed to disk as they fill, so the plain ``mcap`` library's non-seeking
+reader (``mcap.reader.NonSeekingReader``) gets back every complete chunk: everything
+up to the last fraction of a second. ``tools.mcap_io.read_messages`` does that.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+
+from mcap.writer import CompressionType, Writer
+
+from protocol import messages as m
+from protocol.keys import RunKeys
+
+__all__ = ["Recorder", "SCHEMA_FOR_KIND"]
+
+log = logging.getLogger("worldsim.recorder")
+
+SCHEMA_FOR_KIND = {
+    "state": m.State, "cmd": m.Command, "pos": m.Position, "stats": m.Stats,
+    "disc": m.DiscoveryRecord, "world": m.World, "tick": m.TickSummary,
+    "density": m.DensityUpdate,
+}
+
+
+class Recorder:
+    """Thread-safe MCAP recorder: ``put`` from callbacks, a writer thread does the I/O."""
+
+    def __init__(self, path, keys: RunKeys, *, metadata: dict[str, dict[str, str]] | None = None,
+                 chunk_size: int = 32 * 1024, extra_schemas: dict[str, tuple[str, dict]] | None = None):
+        self.keys = keys
+        self._fh = open(path, "wb")
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="viscover")
+        for name, data in (metadata or {}).items():
+            self._w.add_metadata(name, data)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._extra = extra_schemas or {}
+        self._seq = 0
+        self._q: queue.Queue = queue.Queue()
+        self._closed = False
+        self.count = 0
+        self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, key: str, data: bytes, log_time: int | None = None) -> None:
+        if not self._closed:
+            self._q.put((key, data, log_time or time.time_ns()))
+
+    def _schema_id(self, kind: str | None) -> int:
+        if kind in self._extra:
+            name, schema = self._extra[kind]
+        elif kind in SCHEMA_FOR_KIND:
+            model = SCHEMA_FOR_KIND[kind]
+            name, schema = f"viscover.{model.__name__}", model.model_json_schema()
+        else:
+            return 0  # no schema: raw payloads on unknown keys are kept as they came
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._w.register_schema(name=name, encoding="jsonschema",
+                                          data=json.dumps(schema).encode())
+            self._schemas[name] = sid
+        return sid
+
+    def _channel(self, key: str) -> int:
+        cid = self._channels.get(key)
+        if cid is None:
+            kind = self.keys.kind(key)
+            if key.startswith(self.keys.prefix + "/foxglove/"):
+                kind = "foxglove"
+            cid = self._w.register_channel(topic=key, message_encoding="json",
+                                           schema_id=self._schema_id(kind))
+            self._channels[key] = cid
+        return cid
+
+    def _write(self, key: str, data: bytes, log_time: int) -> None:
+        publish = log_time
+        if data[:1] == b"{" and b'"stamp_ns"' in data[:64]:
+            try:
+                publish = int(json.loads(data).get("stamp_ns") or log_time)
+            except (ValueError, AttributeError, TypeError):
+                pass
+        self._seq += 1
+        self._w.add_message(self._channel(key), log_time=log_time, data=data,
+                            publish_time=max(publish, 0), sequence=self._seq)
+        self.count += 1
+
+    def _loop(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._q.get(timeout=0.1)
+            except queue.Empty:
+                item = None
+            if item is StopIteration:
+                break
+            if item is not None:
+                try:
+                    self._write(*item)
+                except Exception:  # noqa: BLE001 - a bad record must not kill recording
+                    log.exception("could not record a message on %s", item[0])
+            if time.monotonic() - last_flush > 0.2:
+                self._fh.flush()
+                last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Drain, finish the MCAP (summary and footer) and close the file. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._q.put(StopIteration)
+        self._thread.join(timeout=30)
+        try:
+            self._w.finish()
+        finally:
+            self._fh.close()
