@@ -33,7 +33,7 @@ import zenoh
 from agentd.controller import control
 from agentd.knowledge import Knowledge
 from bus import client_config
-from geometry import OutsideFreeSpaceError
+from geometry import OutsideFreeSpaceError, sector_support
 from protocol import messages as m
 from protocol.keys import RunKeys
 from tools.scenario_io import Problem, ScenarioError, load_scenario
@@ -173,6 +173,13 @@ class AgentDaemon:
             pub = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                            reliability=zenoh.Reliability.RELIABLE)
             self._publishers[key] = pub
+            if "/pos/" in key or "/cmd/" in key:
+                # a fresh publisher filters on the subscribers it has heard of; until the
+                # router's answer arrives a put can be dropped (measured: at tick 0 of a
+                # 32-agent broadcast run). Wait (bounded) for the recipient's subscriber.
+                deadline = time.monotonic() + 2.0
+                while not pub.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.0005)
         return pub
 
     def _send(self, key: str, msg, peer: int | None = None) -> None:
@@ -225,7 +232,7 @@ class AgentDaemon:
         d = math.hypot(p[0] - msg.position[0], p[1] - msg.position[1])
         if d <= msg.radius:
             found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
-                            listen_radius=ann, stamp_ns=time.time_ns())
+                            listen=[float(a) for a in ann], stamp_ns=time.time_ns())
             data = m.encode(found)
             # reply on the tile that was asked (the query's key), under our own id
             key = str(query.key_expr).rsplit("/", 1)[0] + f"/{self.id}"
@@ -265,22 +272,11 @@ class AgentDaemon:
                 self._rt_peer(msg)
         elif kind == "learned":
             _, msg, ann = ev
-            if msg.tick == self.closed_tick:
-                prt = self.know.previous.get(msg.sender)
-                if prt is None:
-                    from agentd.knowledge import Partner
-
-                    self.know.previous[msg.sender] = Partner(np.asarray(msg.position, float),
-                                                             msg.radius, ann)
-                else:
-                    prt.position = np.asarray(msg.position, float)
-                    prt.ann_theirs = max(prt.ann_theirs, msg.radius)
-                    prt.ann_mine = max(prt.ann_mine, ann)
-            elif msg.tick == self.know.tick:
-                self.know.record(msg.sender, msg.position, msg.radius, ann)
+            if msg.tick in (self.closed_tick, self.know.tick):
+                self.know.record(msg.sender, msg.position, _full(msg.listen), ann, tick=msg.tick)
             if self.mode == "realtime":
-                self._rt_seen[msg.sender] = (np.asarray(msg.position, float), msg.radius,
-                                             time.monotonic())
+                self._rt_seen[msg.sender] = (np.asarray(msg.position, float),
+                                             _full(msg.listen), time.monotonic())
         elif kind == "alive":
             _, key, up = ev
             k = self.keys.last_int(key)
@@ -302,6 +298,9 @@ class AgentDaemon:
                 return
             if msg.status == "done":
                 self.done = True
+            elif msg.status == "running":
+                # worldsim's view of who is up: makes broadcast mode agree from tick 0
+                self.alive |= set(msg.live) - {self.id}
         elif kind == "density":
             try:
                 msg = m.decode(ev[2], m.DensityUpdate)
@@ -351,7 +350,8 @@ class AgentDaemon:
     def _discover(self, tick: int, p, radius: float) -> dict[int, m.Found]:
         tiles = self.tiles.meeting_disc(p, radius)
         q = m.Discover(sender=self.id, tick=tick, position=(float(p[0]), float(p[1])),
-                       radius=radius, stamp_ns=time.time_ns())
+                       radius=radius, listen=[float(a) for a in self.know.announce],
+                       stamp_ns=time.time_ns())
         data = m.encode(q)
         handlers = []
         for ix, iy in tiles:
@@ -390,7 +390,7 @@ class AgentDaemon:
         p = np.asarray(st.position, dtype=float)
         with self.lock:
             self.latest_tick = st.tick
-            self.snap[st.tick] = (p, self.know.announce)
+            self.snap[st.tick] = (p, self.know.announce.copy())
             for old in [t for t in self.snap if t < st.tick - 2]:
                 del self.snap[old]
             keep = []
@@ -413,9 +413,9 @@ class AgentDaemon:
         else:
             contacts = self.know.begin_tick(t, p, st.max_step)
         self._open_tick(st)
-        ann = self.know.announce
+        ann = self.know.announce.copy()
         msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
-                         listen_radius=ann, stamp_ns=time.time_ns())
+                         listen=[float(a) for a in ann], stamp_ns=time.time_ns())
         for k in contacts:
             self._send(self.keys.pos(k, self.id), msg, peer=k)
         # wait for every contact's position of this tick (or its death)
@@ -444,23 +444,27 @@ class AgentDaemon:
         for k, pm in box.items():
             # a position from a non-contact is still that agent's true position now
             known[k] = np.asarray(pm.position, float)
-            self.know.record(k, pm.position, pm.listen_radius, ann)
+            self.know.record(k, pm.position, _full(pm.listen), ann)
         cmd = self._control(p, known)
         certified = True
+        support = sector_support(cmd.cell) if cmd is not None else np.zeros(8)
         if self.comm == "neighbors" and cmd is not None:
-            certified = self.know.certified(cmd.cell.rho)
+            certified = self.know.certified(support)
             if not certified:
-                radius = self.know.query_radius(cmd.cell.rho, st.max_step)
+                radius = self.know.query_radius(support, st.max_step)
                 found = self._discover(t, p, radius)
                 for k, f in found.items():
                     known[k] = np.asarray(f.position, float)
-                    self.know.record(k, f.position, f.listen_radius, radius)
+                    self.know.record(k, f.position, _full(f.listen), self.know.announce)
                 self.know.after_query(radius)
                 cmd = self._control(p, known)
-                certified = self.know.certified(cmd.cell.rho) if cmd is not None else False
+                support = sector_support(cmd.cell) if cmd is not None else np.zeros(8)
+                certified = self.know.certified(support) if cmd is not None else False
         self._publish_command(t, p, cmd, known, certified)
         step = float(np.hypot(*cmd.velocity)) * self.pb.scenario.dt if cmd is not None else 0.0
-        self.know.end_tick(cmd.cell.rho if cmd is not None else 0.0, step)
+        # the announcement's slack must cover the motion of others too: an unknown agent
+        # comes closer by up to 2 max_step per tick
+        self.know.end_tick(support, max(step, st.max_step))
         self.closed_tick = t
         self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, t))
 
@@ -508,7 +512,7 @@ class AgentDaemon:
 
     # -- realtime -------------------------------------------------------------------
     def _rt_peer(self, msg: m.Position) -> None:
-        self._rt_seen[msg.sender] = (np.asarray(msg.position, float), msg.listen_radius,
+        self._rt_seen[msg.sender] = (np.asarray(msg.position, float), _full(msg.listen),
                                      time.monotonic())
 
     def _run_realtime(self) -> int:
@@ -545,10 +549,10 @@ class AgentDaemon:
                          if now - v[2] < stale and k in self.alive}
                 ann = self.know.announce
                 msg = m.Position(sender=self.id, tick=n, position=(float(p[0]), float(p[1])),
-                                 listen_radius=ann, stamp_ns=time.time_ns())
+                                 listen=[float(a) for a in ann], stamp_ns=time.time_ns())
                 targets = sorted(self.alive - {self.id}) if self.comm == "broadcast" else sorted(
                     k for k, (q, a, _) in fresh.items()
-                    if np.hypot(*(q - p)) <= min(max(a, ann) + 4 * max_step,
+                    if np.hypot(*(q - p)) <= min(self.know.pair_radius(p, q, ann, a) + 4 * max_step,
                                                  2 * self.r if self.r else math.inf))
                 for k in targets:
                     self._send(self.keys.pos(k, self.id), msg, peer=k)
@@ -556,17 +560,18 @@ class AgentDaemon:
                 cmd = self._control(p, known)
                 if cmd is not None and self.comm == "neighbors":
                     drift = 4 * max_step * (now - last_query) * self.hz
-                    if 2 * cmd.cell.rho > query_radius - drift or now - last_query > 2.0:
-                        query_radius = self.know.query_radius(cmd.cell.rho, max_step)
+                    support = sector_support(cmd.cell)
+                    if 2 * support.max() > query_radius - drift or now - last_query > 2.0:
+                        query_radius = self.know.query_radius(support, max_step)
                         for k, f in self._discover(n, p, query_radius).items():
-                            self._rt_seen[k] = (np.asarray(f.position, float), f.listen_radius, now)
+                            self._rt_seen[k] = (np.asarray(f.position, float), _full(f.listen), now)
                             known[k] = np.asarray(f.position, float)
                         last_query = now
                         cmd = self._control(p, known)
                 self._publish_command(n, p, cmd, known, True)
                 if cmd is not None:
-                    self.know.announce = min(2 * cmd.cell.rho * 1.15 + 4 * max_step,
-                                             2 * self.r if self.r else math.inf)
+                    self.know.announce = np.minimum(2 * sector_support(cmd.cell) * 1.15 + 4 * max_step,
+                                                    2 * self.r if self.r else math.inf)
                 if n % 10 == 0:
                     self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, n))
                 n += 1
@@ -612,6 +617,11 @@ class AgentDaemon:
                 for query, _ in self.pending:
                     query.drop()
                 self.pending = []
+
+
+def _full(listen) -> np.ndarray:
+    v = np.asarray(listen, dtype=float)
+    return np.full(8, float(v.max())) if v.size != 8 else v
 
 
 def _density_from_spec(spec: dict):

@@ -14,6 +14,7 @@ agentd calls it with what it received, never with the whole swarm.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ from .density import Density, Moments, region_moments
 from .environment import Environment
 from .visibility import visibility_polygon
 
-__all__ = ["Cell", "compute_cell", "radial_extent", "OBSTACLE", "ARC"]
+__all__ = ["Cell", "compute_cell", "radial_extent", "sector_support", "OBSTACLE", "ARC"]
 
 #: Edge label of a visibility (environment or shadow) edge.
 OBSTACLE = -1
@@ -241,3 +242,47 @@ def radial_extent(cell: Cell, direction, tol: float) -> float:
     if cell.sensing_range is not None and len(cell.arc_theta1):
         best = min(best, float(cell.sensing_range))
     return 0.0 if not np.isfinite(best) else best
+
+
+def sector_support(cell: Cell, sectors: int = 8) -> np.ndarray:
+    """Upper bounds B_k of the cell's support function over each angular sector.
+
+    Sector k holds the directions ``[2 pi k / K, 2 pi (k+1) / K)`` from the cell's position.
+    ``B_k = max over directions u in sector k of max over cell points x of (x - p) . u``.
+    An agent at distance d in a direction of sector k can change the cell only if
+    ``d < 2 B_k`` (its bisector must come closer than the cell reaches that way), so
+    these K numbers are a directional version of the certificate radius rho = max_k B_k.
+    Computed exactly from the vertices (the inner max of a convex function over a
+    polygon is at a vertex) and, for range arcs, from their end points and their angular
+    overlap with each sector.
+    """
+    width = 2.0 * math.pi / sectors
+    lo = np.arange(sectors) * width
+    pts = np.concatenate([cell.seg_a, cell.seg_b]) if len(cell.seg_a) else np.zeros((0, 2))
+    out = np.zeros(sectors)
+    if len(cell.arc_theta1):
+        r = float(cell.sensing_range)
+        t1, t2 = cell.arc_theta1, cell.arc_theta2
+        ends = np.concatenate([np.stack([r * np.cos(t1), r * np.sin(t1)], 1),
+                               np.stack([r * np.cos(t2), r * np.sin(t2)], 1)])
+        pts = np.concatenate([pts, ends]) if len(pts) else ends
+        a = np.minimum(t1, t2)
+        b = np.maximum(t1, t2)
+        for k in range(sectors):
+            # does [a, b] (mod 2 pi) overlap [lo_k, lo_k + width]?
+            s = np.mod(a - lo[k], 2 * math.pi)
+            overlap = (s <= width) | (s + (b - a) >= 2 * math.pi)
+            if np.any(overlap & (b > a)):
+                out[k] = r
+    if len(pts) == 0:
+        return out
+    rad = np.hypot(pts[:, 0], pts[:, 1])
+    ang = np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * math.pi)
+    for k in range(sectors):
+        d = np.mod(ang - lo[k], 2 * math.pi)
+        inside = d <= width
+        # angular distance from each point's direction to the sector
+        gap = np.where(inside, 0.0, np.minimum(d - width, 2 * math.pi - d))
+        val = rad * np.cos(np.minimum(gap, math.pi / 2))
+        out[k] = max(out[k], float(val.max(initial=0.0)))
+    return out

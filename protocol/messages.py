@@ -33,6 +33,7 @@ Coord = Annotated[float, Field(ge=-1e9, le=1e9)]
 Vec2 = tuple[Coord, Coord]
 Radius = Annotated[float, Field(ge=0, le=1e9)]
 Stamp = Annotated[int, Field(ge=0)]
+Listen = Annotated[list[Radius], Field(min_length=1, max_length=64)]
 
 
 class _Msg(BaseModel):
@@ -59,15 +60,16 @@ class State(_Msg):
 class Position(_Msg):
     """agent -> agent: the sender's position at ``tick``.
 
-    ``listen_radius`` is the sender's announced radius A: the pair (I, J) exchanges
-    positions at tick t+1 iff |p_I(t) - p_J(t)| <= max(A_I, A_J) (capped by the range).
+    ``listen`` is the sender's announced radii A_k, one per angular sector (see
+    agentd.knowledge): the pair (I, J) exchanges positions at tick t+1 iff
+    |p_I(t) - p_J(t)| <= max(A_I[sector of J], A_J[sector of I]) (capped by the range).
     """
 
     kind: Literal["pos"] = "pos"
     sender: AgentId
     tick: Tick
     position: Vec2
-    listen_radius: Radius
+    listen: Listen
 
 
 class Command(_Msg):
@@ -118,6 +120,7 @@ class Discover(_Msg):
     tick: Tick
     position: Vec2
     radius: Radius
+    listen: Listen
 
 
 class Found(_Msg):
@@ -127,7 +130,7 @@ class Found(_Msg):
     sender: AgentId
     tick: Tick
     position: Vec2
-    listen_radius: Radius
+    listen: Listen
 
 
 class DiscoveryRecord(_Msg):

@@ -95,6 +95,11 @@ class WorldSim:
             p = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                          reliability=zenoh.Reliability.RELIABLE)
             self._pubs[key] = p
+            if "/state/" in key:
+                # see agentd: a fresh publisher may drop puts until it knows the subscriber
+                deadline = time.monotonic() + 2.0
+                while not p.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.0005)
         return p
 
     def _send(self, key: str, msg) -> None:
