@@ -65,7 +65,7 @@ def _vec(a) -> np.ndarray:
 class Knowledge:
     """Partners, announcements and completeness radii of one agent."""
 
-    def __init__(self, *, sensing_range: float | None, margin: float = 0.1,
+    def __init__(self, *, sensing_range: float | None, margin: float = 0.05,
                  query_slack: float = 0.25):
         self.sensing_range = sensing_range
         self.margin = margin
@@ -133,7 +133,8 @@ class Knowledge:
         self.current.pop(peer, None)
 
     def certified(self, support) -> bool:
-        return bool(np.all(2.0 * np.asarray(support) <= self.completeness))
+        # 1e-12: support points computed on the range circle may exceed r by an ulp
+        return bool(np.all(2.0 * np.asarray(support) <= self.completeness * (1 + 1e-12)))
 
     def query_radius(self, support, max_step: float) -> float:
         """Radius of a discovery query that certifies the cell (with slack)."""
@@ -148,7 +149,7 @@ class Knowledge:
 
     def end_tick(self, support, step_length: float) -> None:
         """Close the tick: partners become the previous tick's, A for the next tick."""
-        raw = 2.0 * np.asarray(support, float) * (1.0 + self.margin) + 6.0 * step_length
+        raw = 2.0 * np.asarray(support, float) * (1.0 + self.margin) + 3.0 * step_length
         # widen each sector to its neighbours' needs: an agent can drift one sector per
         # tick, so completeness is a min over adjacent sectors (see begin_tick)
         nxt = np.maximum(raw, np.maximum(np.roll(raw, 1), np.roll(raw, -1)))

@@ -285,4 +285,6 @@ def sector_support(cell: Cell, sectors: int = 8) -> np.ndarray:
         gap = np.where(inside, 0.0, np.minimum(d - width, 2 * math.pi - d))
         val = rad * np.cos(np.minimum(gap, math.pi / 2))
         out[k] = max(out[k], float(val.max(initial=0.0)))
+    if cell.sensing_range is not None:
+        out = np.minimum(out, float(cell.sensing_range))
     return out

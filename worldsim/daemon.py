@@ -309,7 +309,8 @@ class WorldSim:
                 self._run_lockstep(progress)
             else:
                 self._run_realtime(progress)
-            self._send(k.world(), m.World(status="done", tick=self.ticks, live=sorted(self.alive),
+            self.final_live = sorted(self.alive)
+            self._send(k.world(), m.World(status="done", tick=self.ticks, live=self.final_live,
                                           stamp_ns=time.time_ns()))
             # collect the agents' last counters
             deadline = time.monotonic() + 1.0
@@ -337,7 +338,8 @@ class WorldSim:
                 "final_positions": self.pos.tolist(), "ticks": self.ticks,
                 "converged": self.converged, "max_error": self.max_error,
                 "violations": self.violations, "unsafe_commands": self.unsafe,
-                "dropped_messages": self.dropped, "live_agents": sorted(self.alive),
+                "dropped_messages": self.dropped,
+                "live_agents": getattr(self, "final_live", sorted(self.alive)),
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
 
 
