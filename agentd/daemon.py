@@ -80,9 +80,15 @@ class TileGrid:
 
 
 def tile_size_for(problem: Problem) -> float:
-    r = problem.scenario.sensing_range
+    """About one agent spacing: a query then reaches few agents beyond its disc.
+
+    Every agent derives the same value from the shared scenario (bounding box and
+    agent count), so all agents agree on the grid."""
+    minx, miny, maxx, maxy = problem.env.region.bounds
+    n = max(1, len(problem.scenario.agents))
+    spacing = math.sqrt(max((maxx - minx) * (maxy - miny), 1e-12) / n)
     scale = problem.env.scale
-    return 2.0 * r if r is not None else max(scale / 4.0, 1e-6)
+    return min(max(spacing, scale / 64.0), scale / 2.0)
 
 
 class Counters:
@@ -198,10 +204,12 @@ class AgentDaemon:
     def _on_world_alive(self, sample: zenoh.Sample):
         self.events.put(("world_alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
-    def _update_queryables(self, p) -> None:
-        """Queryables on the tile of p and every tile within half a tile of it, so that a
-        move into the next tile is already announced when it happens."""
-        want = set(self.tiles.meeting_disc(p, 0.5 * self.tiles.size))
+    def _update_queryables(self, *points) -> None:
+        """Queryables on exactly the tiles holding the given points. At the end of a tick
+        the agent declares the tile of its next position (known exactly: worldsim
+        integrates p + dt u) before sending its command, so it is reachable there when the
+        next tick starts; the old tile is dropped at the start of that tick."""
+        want = {self.tiles.index(p) for p in points}
         for t in list(self._queryables):
             if t not in want:
                 self._queryables.pop(t).undeclare()
@@ -460,13 +468,17 @@ class AgentDaemon:
                 cmd = self._control(p, known)
                 support = sector_support(cmd.cell) if cmd is not None else np.zeros(8)
                 certified = self.know.certified(support) if cmd is not None else False
+        if cmd is not None:
+            nxt = p + self.pb.scenario.dt * np.asarray(cmd.velocity)
+            self._update_queryables(p, nxt)
         self._publish_command(t, p, cmd, known, certified)
         step = float(np.hypot(*cmd.velocity)) * self.pb.scenario.dt if cmd is not None else 0.0
         # the announcement's slack must cover the motion of others too: an unknown agent
         # comes closer by up to 2 max_step per tick
         self.know.end_tick(support, max(step, st.max_step))
         self.closed_tick = t
-        self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, t))
+        if t % 10 == 0:  # cumulative counters; the last ones are sent on exit too
+            self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, t))
 
     def _control(self, p, known: dict[int, np.ndarray]):
         ids = sorted(known)
@@ -651,7 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", required=True, help="scenario JSON (the known map)")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                    help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                         "default: $VISCOVER_CONNECT)")
     ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh config file (JSON5)")
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
@@ -677,7 +690,10 @@ def main(argv=None) -> int:
     if args.id < 0:
         print("agentd: error: --id must be >= 0", file=sys.stderr)
         return EXIT_USAGE
-    conf = client_config(args.connect, config_file=args.zenoh_config)
+    import os
+
+    connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
+    conf = client_config(connect, config_file=args.zenoh_config)
     with zenoh.open(conf) as session:
         daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
                              hz=args.hz, world_timeout=args.world_timeout)

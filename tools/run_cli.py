@@ -125,7 +125,25 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_compose(args) -> int:
+    from tools.compose import compose_yaml
+    from tools.scenario_io import load_scenario
+
+    pb = load_scenario(args.scenario)
+    print(compose_yaml(args.scenario, len(pb.scenario.agents), run_id=args.run,
+                       steps=args.steps))
+    return 0
+
+
 def add_commands(sub) -> None:
+    c = sub.add_parser("compose", help="print a docker-compose.yml for a scenario",
+                       description="Print a docker-compose.yml: zenoh router, worldsim and one "
+                                   "agent service per agent (image built from the Dockerfile).")
+    c.add_argument("scenario", help="scenario path relative to the repo root")
+    c.add_argument("--run", default="compose", help="run id")
+    c.add_argument("--steps", type=int)
+    c.set_defaults(func=cmd_compose)
+
     r = sub.add_parser(
         "run", help="distributed run: router, worldsim and one process per agent over zenoh",
         description="Start a zenoh router (or use --connect), worldsim and one agentd process "

@@ -309,6 +309,7 @@ class WorldSim:
                 self._run_lockstep(progress)
             else:
                 self._run_realtime(progress)
+            self.wall = time.monotonic() - t0  # the loop only, not start-up or shutdown
             self.final_live = sorted(self.alive)
             self._send(k.world(), m.World(status="done", tick=self.ticks, live=self.final_live,
                                           stamp_ns=time.time_ns()))
@@ -318,7 +319,8 @@ class WorldSim:
                 self._pump({}, None, 0.05)
             return EXIT_OK
         finally:
-            self.wall = time.monotonic() - t0
+            if not self.wall:
+                self.wall = time.monotonic() - t0
             token.undeclare()
             lsub.undeclare()
             for s in subs:
@@ -351,7 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "traffic of the run to MCAP.")
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh router endpoint (repeatable; default: $VISCOVER_CONNECT)")
     ap.add_argument("--zenoh-config", metavar="FILE")
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--steps", type=int, help="tick limit (default: the scenario's max_steps)")
@@ -376,7 +379,10 @@ def main(argv=None) -> int:
     except (ScenarioError, ValueError) as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    conf = client_config(args.connect, config_file=args.zenoh_config)
+    import os
+
+    connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
+    conf = client_config(connect, config_file=args.zenoh_config)
     with zenoh.open(conf) as session:
         scene = None
         if not args.no_foxglove:

@@ -89,11 +89,14 @@ class Recorder:
 
     def _write(self, key: str, data: bytes, log_time: int) -> None:
         publish = log_time
-        if data[:1] == b"{" and b'"stamp_ns"' in data[:64]:
-            try:
-                publish = int(json.loads(data).get("stamp_ns") or log_time)
-            except (ValueError, AttributeError, TypeError):
-                pass
+        i = data.find(b'"stamp_ns":', 0, 80)  # our encoder puts it near the front
+        if i >= 0:
+            j = i + 11
+            k = j
+            while k < len(data) and k < j + 24 and data[k:k + 1].isdigit():
+                k += 1
+            if k > j:
+                publish = int(data[j:k]) or log_time
         self._seq += 1
         self._w.add_message(self._channel(key), log_time=log_time, data=data,
                             publish_time=max(publish, 0), sequence=self._seq)

@@ -1,0 +1,77 @@
+"""docker-compose.yml and Dockerfile, validated by parsing (no Docker engine here)."""
+
+import re
+import shlex
+from importlib.metadata import version
+
+import yaml
+
+from conftest import ROOT, scenario_dict
+from tools.compose import compose_yaml
+
+
+def _load():
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def test_compose_matches_generator():
+    text = (ROOT / "docker-compose.yml").read_text()
+    assert text.strip() == compose_yaml("scenarios/scene_b.json", 4).strip()
+
+
+def test_compose_services_images_commands_env():
+    doc = _load()
+    services = doc["services"]
+    n = len(scenario_dict("scene_b")["agents"])
+    assert set(services) == {"router", "worldsim", *(f"agent{i}" for i in range(n))}
+    router = services["router"]
+    assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    assert "--no-multicast-scouting" in router["command"]
+    assert any(re.fullmatch(r"tcp/0\.0\.0\.0:7447", a) for a in router["command"])
+    ids = set()
+    for name, svc in services.items():
+        if name == "router":
+            continue
+        assert svc["build"] == "." and svc["image"] == "viscover:latest"
+        assert svc["environment"]["VISCOVER_CONNECT"] == "tcp/router:7447"
+        assert "router" in svc["depends_on"]
+        cmd = svc["command"]
+        scen = cmd[cmd.index("--scenario") + 1]
+        assert scen == "/app/scenarios/scene_b.json"
+        assert "./scenarios:/app/scenarios:ro" in svc["volumes"]
+        run = cmd[cmd.index("--run") + 1]
+        assert run == "compose"
+        if name == "worldsim":
+            assert cmd[0] == "worldsim" and cmd[cmd.index("--record") + 1].startswith("/out/")
+        else:
+            assert cmd[0] == "agentd"
+            ids.add(int(cmd[cmd.index("--id") + 1]))
+    assert ids == set(range(n))
+
+
+def test_commands_parse_with_the_real_parsers():
+    from agentd.daemon import build_parser as agent_parser
+    from worldsim.daemon import build_parser as world_parser
+
+    doc = _load()
+    for name, svc in doc["services"].items():
+        if name == "router":
+            continue
+        parser = world_parser() if name == "worldsim" else agent_parser()
+        args = parser.parse_args(svc["command"][1:])
+        assert args.run == "compose"
+
+
+def test_dockerfile_installs_the_project_with_console_scripts():
+    text = (ROOT / "Dockerfile").read_text()
+    lines = [l.strip() for l in text.splitlines() if l.strip() and not l.startswith("#")]
+    assert lines[0].startswith("FROM python:3.")
+    assert any(l.startswith("RUN pip install") and l.endswith(".") for l in lines)
+    copied = {shlex.split(l)[1] for l in lines if l.startswith("COPY")}
+    import tomllib
+
+    pkgs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    for p in pkgs:
+        assert f"./{p}" in {f"./{c}" for c in copied} or p in copied, p
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"agentd", "worldsim", "viscover"} <= set(scripts)
