@@ -248,7 +248,7 @@ class AgentDaemon:
             self.events.put(("learned", msg, ann))
             try:
                 query.reply(key, data)
-                self.counters.sent(msg.sender, len(data))
+                self.counters.sent(None, len(data))  # per-peer counts are position messages
                 with self.counters.lock:
                     self.counters.query_replies += 1
             except zenoh.ZError as exc:
@@ -386,10 +386,11 @@ class AgentDaemon:
                 if f.sender == self.id or key_sender != f.sender or f.tick != tick or d > radius:
                     self.counters.drop()
                     continue
-                self.counters.received(f.sender, len(raw))
+                self.counters.received(None, len(raw))
                 found[f.sender] = f
-        rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles,
-                                found=sorted(found), stamp_ns=time.time_ns())
+        ids = sorted(found)
+        rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles, found=ids,
+                                positions=[found[k].position for k in ids], stamp_ns=time.time_ns())
         self._send(self.keys.disc(self.id), rec)
         return found
 
@@ -506,7 +507,7 @@ class AgentDaemon:
                             position=(float(p[0]), float(p[1])), mass=cmd.cell.mass,
                             rho=cmd.cell.rho, certified=bool(certified), known=ids,
                             neighbors=[ids[j] for j in cmd.cell.neighbor_index],
-                            stamp_ns=time.time_ns())
+                            cell=_outline(cmd.cell), stamp_ns=time.time_ns())
         self._send(self.keys.cmd(self.id), out)
 
     def _run_lockstep(self) -> int:
@@ -629,6 +630,24 @@ class AgentDaemon:
                 for query, _ in self.pending:
                     query.drop()
                 self.pending = []
+
+
+def _outline(cell, max_points: int = 400) -> list[tuple[float, float]]:
+    """The cell's boundary for viewers: the exact ring, or ring ∩ range disc sampled."""
+    if cell.sensing_range is None or not len(cell.arc_theta1):
+        ring = cell.ring
+    else:
+        pts = [cell.seg_a, cell.seg_b]
+        r = cell.sensing_range
+        for t1, t2 in zip(cell.arc_theta1, cell.arc_theta2):
+            th = np.linspace(t1, t2, max(2, int(abs(t2 - t1) / 0.1) + 1))
+            pts.append(np.stack([r * np.cos(th), r * np.sin(th)], 1))
+        rel = np.concatenate([q for q in pts if len(q)])
+        order = np.lexsort((np.hypot(rel[:, 0], rel[:, 1]), np.arctan2(rel[:, 1], rel[:, 0])))
+        ring = rel[order] + cell.position
+    if len(ring) > max_points:
+        ring = ring[:: int(np.ceil(len(ring) / max_points))]
+    return [(float(x), float(y)) for x, y in ring]
 
 
 def _full(listen) -> np.ndarray:

@@ -86,6 +86,9 @@ class Command(_Msg):
     certified: bool
     known: Annotated[list[AgentId], Field(max_length=4096)] = Field(default_factory=list)
     neighbors: Annotated[list[AgentId], Field(max_length=4096)] = Field(default_factory=list)
+    cell: Annotated[list[Vec2], Field(max_length=4096,
+                    description="outline of the agent's own VLVC, for viewers")] = Field(
+        default_factory=list)
 
 
 class PeerCount(BaseModel):
@@ -142,6 +145,9 @@ class DiscoveryRecord(_Msg):
     radius: Radius
     tiles: Annotated[list[tuple[int, int]], Field(max_length=100_000)]
     found: Annotated[list[AgentId], Field(max_length=100_000)]
+    positions: Annotated[list[Vec2], Field(max_length=100_000,
+                         description="positions of the found agents, same order")] = Field(
+        default_factory=list)
 
 
 class World(_Msg):

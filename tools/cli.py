@@ -217,12 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
     b.set_defaults(func=cmd_bench)
 
-    try:
-        from tools import run_cli
+    from tools import log_cli, run_cli
 
-        run_cli.add_commands(sub)
-    except ImportError:  # the runtime is optional for the geometry-only commands
-        pass
+    run_cli.add_commands(sub)
+    log_cli.add_commands(sub)
     return p
 
 

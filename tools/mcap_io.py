@@ -89,19 +89,15 @@ def read_run(path) -> RunLog:
 
 def _read_stream(raw: bytes, log: RunLog) -> None:
     """Non-seeking read up to the last readable record (a crash-truncated file)."""
-    from mcap.records import Channel, Message, Metadata
-
-    channels: dict[int, str] = {}
     reader = NonSeekingReader(io.BytesIO(raw), validate_crcs=False)
     try:
-        for rec in reader.iter_records():
-            if isinstance(rec, Channel):
-                channels[rec.id] = rec.topic
-            elif isinstance(rec, Message):
-                topic = channels.get(rec.channel_id)
-                if topic is not None:
-                    log.records.append(Record(topic, rec.log_time, rec.publish_time, rec.data))
-            elif isinstance(rec, Metadata):
-                log.metadata[rec.name] = dict(rec.metadata)
+        # file order: sorting by log time would read to the (missing) end first
+        for _schema, channel, msg in reader.iter_messages(log_time_order=False):
+            log.records.append(Record(channel.topic, msg.log_time, msg.publish_time, msg.data))
     except Exception:  # noqa: BLE001 - the tail of a crashed file is garbage by nature
+        pass
+    try:
+        for md in NonSeekingReader(io.BytesIO(raw), validate_crcs=False).iter_metadata():
+            log.metadata[md.name] = dict(md.metadata)
+    except Exception:  # noqa: BLE001
         pass

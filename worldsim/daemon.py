@@ -105,6 +105,16 @@ class WorldSim:
     def _send(self, key: str, msg) -> None:
         self._pub(key).put(m.encode(msg))
 
+    def _scene(self, *args) -> None:
+        """Visualisation must never stop the physics: errors are logged and skipped."""
+        if self.scene_publisher is None:
+            return
+        try:
+            self.scene_publisher.publish(*args)
+        except Exception:  # noqa: BLE001
+            log.exception("could not publish the Foxglove scene; disabling it")
+            self.scene_publisher = None
+
     def _on_all(self, sample: zenoh.Sample) -> None:
         if self.recorder is not None:
             self.recorder.put(str(sample.key_expr), sample.payload.to_bytes())
@@ -219,8 +229,7 @@ class WorldSim:
             errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
                     for i, c in cmds.items() if i in self.alive]
             self.max_error = max(errs, default=0.0)
-            if self.scene_publisher is not None:
-                self.scene_publisher.publish(t, self.pos, cmds, self.alive)
+            self._scene(t, self.pos, cmds, self.alive)
             self._send(self.keys.tick(), m.TickSummary(tick=t, max_error=self.max_error,
                                                       live=len(self.alive), violations=self.violations,
                                                       stamp_ns=time.time_ns()))
@@ -273,8 +282,8 @@ class WorldSim:
             errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
                     for i, c in cmds.items() if i in self.alive]
             self.max_error = max(errs, default=math.inf)
-            if self.scene_publisher is not None and t % 5 == 0:
-                self.scene_publisher.publish(t, self.pos, cmds, self.alive)
+            if t % 5 == 0:
+                self._scene(t, self.pos, cmds, self.alive)
             self._send(self.keys.tick(), m.TickSummary(tick=t, max_error=min(self.max_error, 1e9),
                                                       live=len(self.alive), violations=self.violations,
                                                       stamp_ns=time.time_ns()))

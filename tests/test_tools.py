@@ -1,0 +1,176 @@
+"""Tools over recorded runs: replay, verify, plot, animate, publish, commload, Foxglove."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+import zenoh
+from PIL import Image
+
+from bus import client_config, open_router
+from conftest import ROOT, scenario_dict
+from protocol.foxglove import SCENE_UPDATE_SCHEMA
+from runtime_helpers import run
+from tools.cli import main
+from tools.mcap_io import read_run
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rec")
+    summary, log = run(tmp, ROOT / "scenarios" / "scene_b_range.json", name="rec", steps=40)
+    return tmp / "rec.mcap", summary, log
+
+
+def test_replay_summary_json(recorded, capsys):
+    path, summary, log = recorded
+    assert main(["replay", str(path), "--json", "--verify"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["scenario"] == "scene_b_range" and rep["agents"] == 4
+    assert rep["ticks"] == summary["ticks"] == 40
+    assert rep["violations"] == 0 and not rep["truncated"]
+    assert rep["H_vis_first"] > 0 and rep["H_vis_last"] > 0
+    assert rep["final_positions"]["0"] == summary["final_positions"][0]
+    sent = sum(v["sent"] for v in rep["position_messages"].values())
+    assert sent == len(log.by_kind("pos"))
+    # the log is evidence: cells recomputed from what each agent received match
+    assert rep["verify"]["checked"] == 41 * 4
+    assert rep["verify"]["max_centroid_deviation"] <= 1e-9
+
+
+def test_verify_catches_a_tampered_log(recorded, tmp_path, capsys):
+    """Change one reported centroid in a copy of the log: --verify must see it."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    src, _, _ = recorded
+    dst = tmp_path / "tampered.mcap"
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        chans, schemas = {}, {}
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        done = False
+        for schema, ch, msg in reader.iter_messages():
+            if schema and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.id not in chans:
+                chans[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                  schemas.get(ch.schema_id, 0))
+            data = msg.data
+            if not done and "/cmd/" in ch.topic and json.loads(data)["tick"] == 20:
+                d = json.loads(data)
+                d["centroid"] = [d["centroid"][0] + 0.01, d["centroid"][1]]
+                data = json.dumps(d).encode()
+                done = True
+            w.add_message(chans[ch.id], msg.log_time, data, msg.publish_time)
+        w.finish()
+    assert main(["replay", str(dst), "--json", "--verify"]) == 0
+    v = json.loads(capsys.readouterr().out)["verify"]
+    assert v["max_centroid_deviation"] == pytest.approx(0.01, rel=1e-6)
+    assert v["worst"]["tick"] == 20
+
+
+def test_replay_plot_and_animation(recorded, tmp_path, capsys):
+    path, _, _ = recorded
+    png, gif = tmp_path / "r.png", tmp_path / "r.gif"
+    assert main(["replay", str(path), "--plot", str(png), "--animate", str(gif)]) == 0
+    assert Image.open(png).size[0] > 500
+    im = Image.open(gif)
+    assert im.n_frames > 10
+
+
+def test_commload_from_raw_traffic_and_counters(recorded, tmp_path, capsys):
+    path, summary, log = recorded
+    png = tmp_path / "load.png"
+    assert main(["commload", str(path), "--json", "--plot", str(png)]) == 0
+    rep = json.loads(capsys.readouterr().out.split("wrote")[0])
+    assert rep["broadcast_peers"] == 3
+    assert rep["disagreements"] == [] and rep["counters_checked"] == 4
+    sent = {}
+    for r in log.by_kind("pos"):
+        sender = int(r.topic.split("/")[4])
+        sent[sender] = sent.get(sender, 0) + 1
+    for i, a in rep["agents"].items():
+        assert a["sent_msgs"]["mean"] == pytest.approx(sent.get(int(i), 0) / a["ticks"])
+        assert a["peers"]["max"] <= 3
+    assert Image.open(png).size[0] > 500
+    assert main(["commload", str(path)]) == 0
+    assert "agrees with the counters" in capsys.readouterr().out
+
+
+def test_truncated_log_is_read_with_a_warning(recorded, tmp_path, capsys):
+    path, _, log = recorded
+    raw = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    assert main(["replay", str(cut), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert "truncated" in err
+    rep = json.loads(out)
+    assert rep["truncated"] and 0 < rep["ticks"] < 40
+
+
+def test_bad_files_one_line_exit_2(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap")
+    assert main(["replay", str(junk)]) == 2
+    assert main(["commload", str(tmp_path / "missing.mcap")]) == 2
+    from mcap.writer import Writer
+
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        c = w.register_channel("/camera", "json", 0)
+        w.add_message(c, 1, b"{}", 1)
+        w.finish()
+    assert main(["replay", str(other)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("viscover: error:") for line in err)
+    assert "not an MCAP" in err[0] and "cannot read" in err[1] and "no viscover channels" in err[2]
+
+
+def test_foxglove_scene_updates_validate(recorded):
+    path, _, log = recorded
+    scenes = [r for r in log.records if r.topic.endswith("/foxglove/scene")]
+    assert len(scenes) >= 41  # static + one per tick
+    validator = jsonschema.Draft202012Validator(SCENE_UPDATE_SCHEMA)
+    for r in scenes:
+        validator.validate(json.loads(r.data))
+    ids = {e["id"] for r in scenes for e in json.loads(r.data)["entities"]}
+    assert {"environment", "q_delta", "agent0", "agent3"} <= ids
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for schema, ch, _ in make_reader(f).iter_messages(topics=[scenes[0].topic]):
+            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
+            assert json.loads(schema.data)["title"] == "foxglove.SceneUpdate"
+            break
+
+
+def test_publish_replays_traffic_with_timing(recorded):
+    path, _, log = recorded
+    with open_router() as (endpoint, _):
+        got = []
+        with zenoh.open(client_config([endpoint])) as s:
+            sub = s.declare_subscriber(f"viscover/{log.run_id}/**", lambda smp: got.append(
+                time.monotonic()))
+            proc = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(path),
+                                   "--publish", "--speed", "4", "--connect", endpoint],
+                                  cwd=ROOT, capture_output=True, text=True, timeout=120)
+            deadline = time.monotonic() + 10
+            while len(got) < len(log.records) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            sub.undeclare()
+    assert proc.returncode == 0, proc.stderr
+    assert len(got) == len(log.records)
+    span = (max(r.log_time for r in log.records) - min(r.log_time for r in log.records)) / 1e9
+    assert got[-1] - got[0] == pytest.approx(span / 4, rel=0.3, abs=0.3)

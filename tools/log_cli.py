@@ -1,0 +1,244 @@
+"""``viscover replay`` and ``viscover commload``: tools over recorded runs (MCAP)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+__all__ = ["add_commands"]
+
+
+def _load(path):
+    from tools.analysis import load_run
+    from tools.fileio import CliError
+    from tools.mcap_io import NotAnMcap
+
+    try:
+        run = load_run(path)
+    except NotAnMcap as exc:
+        raise CliError(str(exc)) from None
+    if run.log.truncated:
+        n = len(run.log.records)
+        print(f"viscover: warning: {path} is truncated (no summary; worldsim was probably "
+              f"killed); read {n} messages up to the last readable record", file=sys.stderr)
+    return run
+
+
+def _bar(total, desc):
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, leave=False)
+
+
+def cmd_replay(args) -> int:
+    from tools import analysis
+    from tools.fileio import atomic_output
+
+    run = _load(args.mcap)
+    if args.publish:
+        return _publish(run, args)
+    rep = analysis.summary(run)
+    if args.verify:
+        rep["verify"] = analysis.verify(run)
+    if args.json:
+        print(analysis.dumps(rep))
+    else:
+        _print_summary(rep)
+    if args.plot:
+        from tools.plot import plot_run
+        from worldsim.simulate import step_all
+        import numpy as np
+
+        ticks = run.ticks
+        traj = [[run.positions(t).get(i, run.positions(ticks[0])[i]) for i in range(run.n)]
+                for t in ticks]
+        stride = max(1, len(ticks) // 150)
+        sel = ticks[::stride]
+        H = analysis.H_series(run, sel)
+        last = run.positions(ticks[-1])
+        ids = sorted(last)
+        cells = [c.cell for c in step_all(run.problem, np.array([last[i] for i in ids]),
+                                          hold_outside=True) if c]
+        atomic_output(args.plot, lambda tmp: plot_run(
+            run.problem.env, traj, cells, H, tmp, title=f"{rep['scenario']} (replay)",
+            sensing_range=run.problem.scenario.sensing_range))
+        print(f"wrote {args.plot}")
+    if args.animate:
+        from tools.animate import animate_run
+
+        bar = _bar(60, "animating")
+
+        def prog(k, n):
+            if bar is not None:
+                bar.total = n
+                bar.n = k
+                bar.refresh()
+        try:
+            atomic_output(args.animate, lambda tmp: animate_run(run, tmp, progress=prog))
+        finally:
+            if bar is not None:
+                bar.close()
+        print(f"wrote {args.animate}")
+    return 0
+
+
+def _print_summary(rep):
+    print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents")
+    print(f"  ticks        {rep['ticks']} in {rep.get('wall_time_s', 0):.1f} s"
+          + ("  (TRUNCATED log)" if rep.get("truncated") else ""))
+    if "converged" in rep:
+        err = rep["final_max_error"]
+        print(f"  converged    {'yes' if rep['converged'] else 'no'} "
+              f"(max |c - p| at the end = {err:.3g})" if err is not None else "  converged    ?")
+        print(f"  H_vis        {rep['H_vis_first']:.6g} -> {rep['H_vis_last']:.6g}")
+        print(f"  violations   {rep['violations']} positions closer than delta to a wall")
+        print("  position messages per agent (sent / received):")
+        for i, v in rep["position_messages"].items():
+            print(f"    agent {i:>3}: {v['sent']:>7} / {v['received']:>7}")
+    if "verify" in rep:
+        v = rep["verify"]
+        print(f"  verify       {v['checked']} cells recomputed from what each agent received: "
+              f"max centroid deviation {v['max_centroid_deviation']:.3g}")
+
+
+def _publish(run, args) -> int:
+    """Re-publish the recorded traffic with its original relative timing."""
+    import zenoh
+
+    from bus import client_config, open_router
+
+    records = sorted(run.log.records, key=lambda r: r.log_time)
+    if not records:
+        return 0
+    speed = args.speed
+    if not speed > 0:
+        from tools.fileio import CliError
+
+        raise CliError(f"--speed must be > 0, got {speed}")
+
+    def go(session):
+        pubs = {}
+        t0 = records[0].log_time
+        start = time.monotonic()
+        bar = _bar(len(records), "publishing")
+        for k, r in enumerate(records):
+            due = start + (r.log_time - t0) / 1e9 / speed
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            pub = pubs.get(r.topic)
+            if pub is None:
+                pub = pubs[r.topic] = session.declare_publisher(r.topic)
+            pub.put(r.data)
+            if bar is not None and k % 50 == 0:
+                bar.n = k
+                bar.refresh()
+        if bar is not None:
+            bar.close()
+        print(f"published {len(records)} messages on viscover/{run.log.run_id}/** "
+              f"({(records[-1].log_time - t0) / 1e9 / speed:.1f} s at speed {speed})")
+
+    if args.connect:
+        with zenoh.open(client_config(args.connect)) as s:
+            go(s)
+    else:
+        with open_router() as (endpoint, s):
+            print(f"embedded router at {endpoint}; connect viewers there", file=sys.stderr)
+            if args.wait > 0:
+                time.sleep(args.wait)
+            go(s)
+    return 0
+
+
+def cmd_commload(args) -> int:
+    from tools import analysis
+    from tools.fileio import atomic_output
+
+    run = _load(args.mcap)
+    rep = analysis.commload(run)
+    if args.json:
+        print(analysis.dumps(rep))
+    else:
+        n1 = rep["broadcast_peers"]
+        print(f"communication load per agent per tick (position messages), broadcast baseline "
+              f"= {n1} peers")
+        print(f"{'agent':>5} {'sent mean/max':>14} {'bytes mean':>10} {'recv mean/max':>14} "
+              f"{'peers':>7} {'vs N-1':>7} {'degree':>7} {'queries/tick':>12}")
+        for i, a in rep["agents"].items():
+            print(f"{i:>5} {a['sent_msgs']['mean']:>8.2f}/{a['sent_msgs']['max']:<5} "
+                  f"{a['sent_bytes']['mean']:>10.0f} {a['recv_msgs']['mean']:>8.2f}/"
+                  f"{a['recv_msgs']['max']:<5} {a['peers']['mean']:>7.2f} "
+                  f"{a['peers']['mean'] / max(n1, 1):>6.0%} {a['vlvc_degree']:>7.2f} "
+                  f"{a['queries_per_tick']:>12.2f}")
+        if rep["disagreements"]:
+            print(f"WARNING: {len(rep['disagreements'])} disagreements between the raw traffic "
+                  f"and the agents' counters, e.g. {rep['disagreements'][0]}")
+        else:
+            print(f"raw traffic agrees with the counters of {rep['counters_checked']} agents")
+    if args.plot:
+        atomic_output(args.plot, lambda tmp: _plot_load(run, rep, tmp))
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _plot_load(run, rep, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from collections import Counter
+
+    ids = list(rep["agents"])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    x = np.arange(len(ids))
+    a1.bar(x - 0.2, [rep["agents"][i]["sent_msgs"]["mean"] for i in ids], 0.4, label="sent")
+    a1.bar(x + 0.2, [rep["agents"][i]["recv_msgs"]["mean"] for i in ids], 0.4, label="received")
+    a1.plot(x, [rep["agents"][i]["vlvc_degree"] for i in ids], "k.", label="VLVC degree")
+    a1.axhline(rep["broadcast_peers"], color="crimson", ls="--", label="broadcast (N-1)")
+    a1.set_xticks(x, ids)
+    a1.set_xlabel("agent")
+    a1.set_ylabel("position messages per tick")
+    a1.legend()
+    per = Counter(t for t, *_ in run.pos)
+    ticks = run.ticks
+    a2.plot(ticks, [per[t] / max(1, len(run.states[t])) for t in ticks], label="per agent")
+    a2.axhline(rep["broadcast_peers"], color="crimson", ls="--", label="broadcast (N-1)")
+    a2.set_xlabel("tick")
+    a2.set_ylabel("position messages per agent")
+    a2.set_title("load over time")
+    a2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def add_commands(sub) -> None:
+    r = sub.add_parser("replay", help="summarise, plot, animate, verify or re-publish a recorded run",
+                       description="Read a run's MCAP (also one truncated by a crash) and print "
+                                   "its summary; optionally plot, animate, verify the agents' "
+                                   "cells, or re-publish its traffic onto zenoh.")
+    r.add_argument("mcap", metavar="RUN.mcap")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--plot", metavar="RUN.png", help="environment, trajectories, final cells, H_vis")
+    r.add_argument("--animate", metavar="RUN.gif", help="cells and agents over the ticks (.gif/.mp4)")
+    r.add_argument("--verify", action="store_true",
+                   help="recompute each agent's cell from what it received; report the deviation")
+    r.add_argument("--publish", action="store_true", help="re-publish the recorded traffic")
+    r.add_argument("--speed", type=float, default=1.0, help="--publish: time scale (2 = twice as fast)")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="--publish: router to publish to (default: an embedded one)")
+    r.add_argument("--wait", type=float, default=0.0,
+                   help="--publish with the embedded router: seconds to wait for viewers")
+    r.set_defaults(func=cmd_replay)
+    c = sub.add_parser("commload", help="per-agent communication load of a recorded run",
+                       description="Messages, bytes, peers and discovery queries per agent per "
+                                   "tick, from the raw traffic, against the broadcast baseline; "
+                                   "cross-checked with the agents' own counters.")
+    c.add_argument("mcap", metavar="RUN.mcap")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--plot", metavar="LOAD.png", help="bars per agent and load over time")
+    c.set_defaults(func=cmd_commload)
