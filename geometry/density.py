@@ -24,7 +24,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import erfc
 
 __all__ = ["Density", "Moments", "region_moments"]
 
@@ -136,6 +135,8 @@ def _nodes(a, b, r, th1, th2, h_panel):
 
 def _gaussian_green(x, y, w, mean, var, peak):
     """oint F dy for mass, first moments and polar moment of one Gaussian component."""
+    from scipy.special import erfc  # lazy: 20 MB of RSS that uniform-density agents never need
+
     mx, my = mean
     vx, vy = var
     sx = math.sqrt(2.0 * vx)
