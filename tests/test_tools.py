@@ -141,7 +141,7 @@ def test_bad_files_one_line_exit_2(tmp_path, capsys):
 def test_foxglove_scene_updates_validate(recorded):
     path, _, log = recorded
     scenes = [r for r in log.records if r.topic.endswith("/foxglove/scene")]
-    assert len(scenes) >= 41  # static + one per tick
+    assert len(scenes) >= 9  # static + one every 5 ticks
     validator = jsonschema.Draft202012Validator(SCENE_UPDATE_SCHEMA)
     for r in scenes:
         validator.validate(json.loads(r.data))

@@ -229,7 +229,8 @@ class WorldSim:
             errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
                     for i, c in cmds.items() if i in self.alive]
             self.max_error = max(errs, default=0.0)
-            self._scene(t, self.pos, cmds, self.alive)
+            if t % 5 == 0:  # the 3D view needs no more; it costs ~25 % of a tick at N = 16
+                self._scene(t, self.pos, cmds, self.alive)
             self._send(self.keys.tick(), m.TickSummary(tick=t, max_error=self.max_error,
                                                       live=len(self.alive), violations=self.violations,
                                                       stamp_ns=time.time_ns()))
