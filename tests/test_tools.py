@@ -174,3 +174,14 @@ def test_publish_replays_traffic_with_timing(recorded):
     assert len(got) == len(log.records)
     span = (max(r.log_time for r in log.records) - min(r.log_time for r in log.records)) / 1e9
     assert got[-1] - got[0] == pytest.approx(span / 4, rel=0.3, abs=0.3)
+
+
+def test_animation_mp4_with_bundled_ffmpeg(recorded, tmp_path, capsys):
+    import imageio_ffmpeg
+
+    path, _, _ = recorded
+    mp4 = tmp_path / "r.mp4"
+    assert main(["replay", str(path), "--animate", str(mp4)]) == 0
+    out = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-i", str(mp4)], capture_output=True,
+                         text=True).stderr
+    assert "Video: h264" in out
