@@ -1,7 +1,8 @@
-"""The agent's control law as a pure function (paper eq. 11/12 and 14).
+"""The agent's control law as a pure function (paper eq. 11/12 and 14), and baselines.
 
-u_i = k (c*_i - p_i), with c*_i the phi-weighted centroid of the agent's (range-limited)
-VLVC computed from *local* data: the agent's position and the neighbour positions it has.
+``vlvc`` (this paper): u_i = k (c*_i - p_i), with c*_i the phi-weighted centroid of the
+agent's (range-limited) VLVC computed from *local* data: the agent's position and the
+neighbour positions it has.
 
 Discrete time: one Euler step p + dt*u may leave the cell, because the centroid of a
 star-shaped cell need not lie inside it (the paper argues in continuous time, where the
@@ -10,6 +11,16 @@ We keep the direction of u and shorten the step to the cell's radial extent in t
 direction. The cell is star-shaped w.r.t. p, so the whole segment [p, p + dt*u] stays in
 the cell and hence in Q_delta: this is exactly the continuous trajectory stopped where it
 meets the boundary, and the next step continues from there. No projection, no planner.
+
+Baselines (paper Table I), with no step limiting, so that their failures show:
+
+``lloyd``: Cortes et al. 2004 applied naively: centroid of the plain Voronoi cell ∩ Q
+(no visibility, no contraction); centroids can lie in obstacles, paths cross walls.
+
+``projected``: after Lu et al. / Breitenmoser et al.: the centroid of the visible
+Voronoi cell projected to the closest point of Q_delta, approached in a straight line (no
+path planner). An agent that ends up outside Q_delta computes its visibility from the
+nearest point of Q_delta (it cannot see from inside a wall), but moves from where it is.
 """
 
 from __future__ import annotations
@@ -18,9 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry import Cell, Density, Environment, compute_cell, radial_extent
+from geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
+                      compute_voronoi_cell, radial_extent)
 
-__all__ = ["Command", "control"]
+__all__ = ["Command", "control", "CONTROLLERS"]
+
+CONTROLLERS = ("vlvc", "lloyd", "projected")
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,14 +46,40 @@ class Command:
 
     @property
     def error(self) -> float:
-        """|c - p|: the convergence measure."""
+        """|c - p|: the convergence measure (c = the controller's target)."""
         return float(np.hypot(*(self.centroid - self.cell.position)))
 
 
+def _nearest_free(env: Environment, q) -> np.ndarray:
+    import shapely
+    from shapely.ops import nearest_points
+
+    pt = shapely.Point(float(q[0]), float(q[1]))
+    if env.free.covers(pt):
+        return np.asarray(q, dtype=float)
+    near = nearest_points(env.free, pt)[0]
+    return np.array([near.x, near.y])
+
+
 def control(env: Environment, position, neighbors, *, density: Density, gain: float,
-            dt: float, sensing_range: float | None = None) -> Command:
+            dt: float, sensing_range: float | None = None, controller: str = "vlvc") -> Command:
     """Velocity command of one agent from its own position and known neighbours."""
     p = np.asarray(position, dtype=float)
+    if controller == "lloyd":
+        cell = compute_voronoi_cell(env, p, neighbors, density=density,
+                                    sensing_range=sensing_range)
+        c = cell.centroid
+        return Command(cell=cell, centroid=c, velocity=gain * (c - p), clipped=False)
+    if controller == "projected":
+        try:
+            cell = compute_cell(env, p, neighbors, density=density, sensing_range=sensing_range)
+        except OutsideFreeSpaceError:
+            cell = compute_cell(env, _nearest_free(env, p), neighbors, density=density,
+                                sensing_range=sensing_range)
+        target = _nearest_free(env, cell.centroid)
+        return Command(cell=cell, centroid=target, velocity=gain * (target - p), clipped=False)
+    if controller != "vlvc":
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     cell = compute_cell(env, p, neighbors, density=density, sensing_range=sensing_range)
     c = cell.centroid
     step = gain * dt * (c - p)

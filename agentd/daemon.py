@@ -136,12 +136,13 @@ class AgentDaemon:
     def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, agent_id: int,
                  *, comm: str = "neighbors", mode: str = "lockstep", hz: float = 20.0,
                  tick_timeout: float = 30.0, world_timeout: float = 10.0,
-                 query_timeout: float = 5.0):
+                 query_timeout: float = 5.0, controller: str = "vlvc"):
         if comm not in ("neighbors", "broadcast"):
             raise ValueError(f"comm must be 'neighbors' or 'broadcast', got {comm!r}")
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
         self.s = session
+        self.controller = controller
         self.keys = keys
         self.pb = problem
         self.id = int(agent_id)
@@ -487,7 +488,7 @@ class AgentDaemon:
         scn = self.pb.scenario
         try:
             cmd = control(self.pb.env, p, nb, density=self.density, gain=scn.gain, dt=scn.dt,
-                          sensing_range=scn.sensing_range)
+                          sensing_range=scn.sensing_range, controller=self.controller)
         except OutsideFreeSpaceError as exc:
             log.error("own position outside Q_delta (%s); holding still", exc)
             return None
@@ -689,6 +690,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
     ap.add_argument("--hz", type=float, default=20.0, help="realtime control rate")
+    ap.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
+                    help="vlvc: this paper; lloyd, projected: baselines (see agentd.controller)")
     ap.add_argument("--world-timeout", type=float, default=10.0,
                     help="seconds to wait for a vanished worldsim before exiting (status 3)")
     ap.add_argument("--log-level", default="WARNING",
@@ -715,7 +718,8 @@ def main(argv=None) -> int:
     conf = client_config(connect, config_file=args.zenoh_config)
     with zenoh.open(conf) as session:
         daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
-                             hz=args.hz, world_timeout=args.world_timeout)
+                             hz=args.hz, world_timeout=args.world_timeout,
+                             controller=args.controller)
 
         def _stop(signum, frame):
             daemon.stop.set()

@@ -23,7 +23,8 @@ from .density import Density, Moments, region_moments
 from .environment import Environment
 from .visibility import visibility_polygon
 
-__all__ = ["Cell", "compute_cell", "radial_extent", "sector_support", "OBSTACLE", "ARC"]
+__all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
+           "OBSTACLE", "ARC"]
 
 #: Edge label of a visibility (environment or shadow) edge.
 OBSTACLE = -1
@@ -288,3 +289,60 @@ def sector_support(cell: Cell, sectors: int = 8) -> np.ndarray:
     if cell.sensing_range is not None:
         out = np.minimum(out, float(cell.sensing_range))
     return out
+
+
+def compute_voronoi_cell(env: Environment, position, neighbors, *, density: Density | None = None,
+                         sensing_range: float | None = None) -> Cell:
+    """The plain Voronoi cell ∩ Q (no visibility, no delta): the naive Lloyd baseline.
+
+    Not star-shaped in general, possibly disconnected (Voronoi cell ∩ a nonconvex Q); the
+    moments are exact over all its rings. ``position`` may lie anywhere, even inside an
+    obstacle (that is how the baseline fails). The range disc, if any, is polygonised
+    finely (256 segments per quarter).
+    """
+    import shapely
+    from shapely.geometry import Point, Polygon
+
+    density = density or Density.uniform()
+    p = np.asarray(position, dtype=float).reshape(2)
+    nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
+    minx, miny, maxx, maxy = env.region.bounds
+    pad = env.scale
+    ring = np.array([[minx - pad, miny - pad], [maxx + pad, miny - pad], [maxx + pad, maxy + pad],
+                     [minx - pad, maxy + pad]]) - p
+    labels = np.full(4, OBSTACLE, dtype=int)
+    rel = nb - p
+    for j in np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable"):
+        d2 = float(rel[j] @ rel[j])
+        if d2 == 0:
+            continue
+        ring, labels = _clip_halfplane(ring, labels, rel[j], 0.5 * d2, int(j))
+    convex = Polygon(ring + p)
+    region = convex.intersection(env.region)
+    if sensing_range is not None:
+        region = region.intersection(Point(*p).buffer(sensing_range, quad_segs=256))
+    a_list, b_list = [], []
+    for poly in getattr(region, "geoms", [region]):
+        if poly.geom_type != "Polygon" or poly.is_empty:
+            continue
+        poly = shapely.geometry.polygon.orient(poly, 1.0)
+        for r in [poly.exterior, *poly.interiors]:
+            xy = np.asarray(r.coords)[:-1] - p
+            a_list.append(xy)
+            b_list.append(np.roll(xy, -1, axis=0))
+    seg_a = np.concatenate(a_list) if a_list else np.zeros((0, 2))
+    seg_b = np.concatenate(b_list) if b_list else np.zeros((0, 2))
+    mom = region_moments(density, p, seg_a, seg_b)
+    rho = float(np.hypot(seg_a[:, 0], seg_a[:, 1]).max(initial=0.0)) if len(seg_a) else 0.0
+    nbr = []
+    for k, lab in enumerate(labels):
+        if lab >= 0:
+            from shapely.geometry import LineString
+
+            edge = LineString([ring[k] + p, ring[(k + 1) % len(ring)] + p])
+            if edge.intersection(env.region).length > env.tol:
+                nbr.append(int(lab))
+    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=None, seg_a=seg_a,
+                seg_b=seg_b, seg_labels=np.full(len(seg_a), OBSTACLE), arc_theta1=np.zeros(0),
+                arc_theta2=np.zeros(0), moments=mom, rho=rho,
+                neighbor_index=tuple(sorted(set(nbr))))

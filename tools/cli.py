@@ -135,7 +135,7 @@ def cmd_simulate(args) -> int:
     show = sys.stderr.isatty() and not args.quiet
     update, close = _progress(steps, pb.scenario.name, show)
     try:
-        res = simulate(pb, steps=steps, progress=update)
+        res = simulate(pb, steps=steps, progress=update, controller=args.controller)
     finally:
         close()
     out = res.to_json()
@@ -152,7 +152,8 @@ def cmd_simulate(args) -> int:
             sensing_range=pb.scenario.sensing_range))
     status = "converged" if res.converged else "did not converge"
     print(f"{pb.scenario.name}: {status} after {res.steps} steps; max|c-p|={res.errors[-1]:.3g}; "
-          f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}")
+          f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}; "
+          f"collisions {res.collisions}")
     return 0
 
 
@@ -204,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
     s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
+                   help="vlvc: this paper (default); lloyd, projected: Table I baselines")
     s.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",
@@ -217,10 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
     b.set_defaults(func=cmd_bench)
 
-    from tools import log_cli, run_cli
+    from tools import log_cli, paper, run_cli
 
     run_cli.add_commands(sub)
     log_cli.add_commands(sub)
+    paper.add_commands(sub)
     return p
 
 

@@ -50,6 +50,7 @@ class RunOptions:
     start_timeout: float = 120.0
     agent_ids: list[int] | None = None
     foxglove: bool = True
+    controller: str = "vlvc"
     agent_args: dict[int, list[str]] = field(default_factory=dict)
 
 
@@ -82,7 +83,8 @@ class Launch:
         o = self.opts
         return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
-                "--log-level", o.log_level, *self._zenoh_args(), *o.agent_args.get(i, [])]
+                "--log-level", o.log_level, "--controller", o.controller, *self._zenoh_args(),
+                *o.agent_args.get(i, [])]
 
     def world_command(self) -> list[str]:
         o = self.opts
@@ -96,6 +98,8 @@ class Launch:
             cmd += ["--record", str(o.record)]
         if not o.foxglove:
             cmd.append("--no-foxglove")
+        if o.controller != "vlvc":
+            cmd.append("--no-safety")  # baselines' collisions are measured, not prevented
         return cmd
 
     def start_agent(self, i: int) -> subprocess.Popen:

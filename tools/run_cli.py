@@ -54,7 +54,7 @@ def cmd_run(args) -> int:
                       record=str(Path(args.record).resolve()) if args.record else None,
                       mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
                       time_scale=args.time_scale, zenoh_config=args.zenoh_config,
-                      log_level=args.agent_log_level)
+                      log_level=args.agent_log_level, controller=args.controller)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -166,6 +166,8 @@ def add_commands(sub) -> None:
     r.add_argument("--time-scale", type=float, default=1.0,
                    help="realtime: simulated seconds per wall-clock second")
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
+    r.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
+                   help="vlvc: this paper (default); lloyd, projected: Table I baselines")
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")

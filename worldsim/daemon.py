@@ -54,7 +54,7 @@ class WorldSim:
     def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, *,
                  mode: str = "lockstep", steps: int | None = None, record: str | None = None,
                  start_timeout: float = 60.0, hz: float = 50.0, time_scale: float = 1.0,
-                 metadata: dict | None = None, scene_publisher=None):
+                 metadata: dict | None = None, scene_publisher=None, safety: bool = True):
         self.s = session
         self.keys = keys
         self.pb = problem
@@ -71,6 +71,8 @@ class WorldSim:
         self.stop = threading.Event()
         self.violations = 0
         self.unsafe = 0
+        self.collisions = 0
+        self.safety = safety
         self.dropped = 0
         self.stats: dict[int, m.Stats] = {}
         self.trajectory: list[list[list[float]]] = []
@@ -186,8 +188,12 @@ class WorldSim:
             ok = env.in_true_free_space(new[moved])
             for i in moved[~ok]:
                 self.unsafe += 1
-                log.warning("refused command of agent %d: would leave Q_delta", i)
-                new[i] = self.pos[i]
+                if self.safety:
+                    log.warning("refused command of agent %d: would leave Q_delta", i)
+                    new[i] = self.pos[i]
+        from worldsim.simulate import count_collisions
+
+        self.collisions += len(count_collisions(env.region, self.pos, new))
         step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
         self.pos = new
         bad = ~env.in_true_free_space(self.pos)
@@ -350,6 +356,7 @@ class WorldSim:
                 "final_positions": self.pos.tolist(), "ticks": self.ticks,
                 "converged": self.converged, "max_error": self.max_error,
                 "violations": self.violations, "unsafe_commands": self.unsafe,
+                "collisions": self.collisions,
                 "dropped_messages": self.dropped,
                 "live_agents": getattr(self, "final_live", sorted(self.alive)),
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
@@ -376,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="realtime: simulated seconds per wall-clock second")
     ap.add_argument("--no-foxglove", action="store_true", help="do not publish SceneUpdates")
+    ap.add_argument("--no-safety", action="store_true",
+                    help="apply commands that bring an agent closer than delta to a wall "
+                         "(for baselines: their collisions are counted, not prevented)")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -404,7 +414,8 @@ def main(argv=None) -> int:
                 scene = None
         sim = WorldSim(session, keys, pb, mode=args.mode, steps=args.steps, record=args.record,
                        start_timeout=args.start_timeout, hz=args.hz, time_scale=args.time_scale,
-                       metadata={"scenario_file": args.scenario}, scene_publisher=scene)
+                       metadata={"scenario_file": args.scenario}, scene_publisher=scene,
+                       safety=not args.no_safety)
 
         def _stop(signum, frame):
             sim.stop.set()

@@ -33,6 +33,8 @@ class SimResult:
     errors: list[float] = field(default_factory=list)           # max |c - p| per step
     violations: int = 0
     violation_log: list[tuple[int, int, float]] = field(default_factory=list)
+    collisions: int = 0
+    collision_log: list[tuple[int, int]] = field(default_factory=list)
     converged: bool = False
     steps: int = 0
     final_commands: list[Command] = field(default_factory=list)
@@ -48,10 +50,12 @@ class SimResult:
             "steps": self.steps,
             "violations": self.violations,
             "violation_log": [list(v) for v in self.violation_log],
+            "collisions": self.collisions,
         }
 
 
-def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False):
+def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False,
+             controller: str = "vlvc"):
     """Every agent's command at the given configuration (central computation).
 
     With ``hold_outside`` an agent outside Q_delta (a Theorem 1 violation, which the
@@ -63,7 +67,8 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
         others = np.delete(positions, i, axis=0)
         try:
             cmds.append(control(problem.env, positions[i], others, density=problem.density,
-                                gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range))
+                                gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
+                                controller=controller))
         except OutsideFreeSpaceError:
             if not hold_outside:
                 raise
@@ -71,8 +76,20 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     return cmds
 
 
+def count_collisions(region, before: np.ndarray, after: np.ndarray) -> list[int]:
+    """Agents whose straight move left Q (crossed an obstacle or the boundary)."""
+    import shapely
+
+    moved = np.flatnonzero(np.any(before != after, axis=1))
+    if not len(moved):
+        return []
+    segs = shapely.linestrings(np.stack([before[moved], after[moved]], axis=1))
+    return [int(i) for i in moved[~shapely.covers(region, segs)]]
+
+
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
-             progress: Callable[[int, float], None] | None = None) -> SimResult:
+             progress: Callable[[int, float], None] | None = None,
+             controller: str = "vlvc") -> SimResult:
     """Run the control law until max |c - p| < tolerance or ``steps`` steps.
 
     Every configuration is checked against Theorem 1 with the *true* delta (clearance to
@@ -89,7 +106,7 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
         for i in np.flatnonzero(~ok):
             res.violations += 1
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
-        cmds = step_all(problem, pos, hold_outside=True)
+        cmds = step_all(problem, pos, hold_outside=True, controller=controller)
         cells = [c.cell for c in cmds if c is not None]
         err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
@@ -107,5 +124,9 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
         if t == limit:
             break
         vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
-        pos = integrate(pos, vel, scn.dt)
+        new = integrate(pos, vel, scn.dt)
+        for i in count_collisions(env.region, pos, new):
+            res.collisions += 1
+            res.collision_log.append((t, i))
+        pos = new
     return res
