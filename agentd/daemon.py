@@ -136,13 +136,14 @@ class AgentDaemon:
     def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, agent_id: int,
                  *, comm: str = "neighbors", mode: str = "lockstep", hz: float = 20.0,
                  tick_timeout: float = 30.0, world_timeout: float = 10.0,
-                 query_timeout: float = 5.0, controller: str = "vlvc"):
+                 query_timeout: float = 5.0, controller: str = "vlvc", delay_ms: float = 0.0):
         if comm not in ("neighbors", "broadcast"):
             raise ValueError(f"comm must be 'neighbors' or 'broadcast', got {comm!r}")
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
         self.s = session
         self.controller = controller
+        self.delay_ms = delay_ms
         self.keys = keys
         self.pb = problem
         self.id = int(agent_id)
@@ -171,6 +172,7 @@ class AgentDaemon:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._queryables: dict[tuple[int, int], zenoh.Queryable] = {}
         self.closed_tick = -1
+        self._epoch = 0
         self.density = problem.density
 
     # -- zenoh plumbing -------------------------------------------------------------
@@ -274,6 +276,12 @@ class AgentDaemon:
                 if self.mode == "lockstep":
                     self.counters.drop()
                     return
+            if not self._plausible(msg.position):
+                self.counters.drop()  # outside the environment: nobody can be there
+                return
+            if self.mode == "lockstep" and sender in self.inbox.get(msg.tick, {}):
+                self.counters.drop()  # a second position for the same tick: keep the first
+                return
             self.counters.received(sender, len(data))
             if self.mode == "lockstep":
                 self.inbox[msg.tick][sender] = msg
@@ -319,14 +327,30 @@ class AgentDaemon:
         elif kind == "state":
             pass  # handled by the loops
 
+    def _plausible(self, position) -> bool:
+        """A position anybody could hold: inside Q for this paper's controller (which
+        keeps everyone in Q_delta), inside Q's bounding box for the baselines."""
+        x, y = position
+        minx, miny, maxx, maxy = self.pb.env.region.bounds
+        if not (minx <= x <= maxx and miny <= y <= maxy):
+            return False
+        if self.controller == "vlvc":
+            import shapely
+
+            return bool(shapely.intersects_xy(self.pb.env.region, x, y))
+        return True
+
     def _state(self, data) -> m.State | None:
         try:
             msg = m.decode(data, m.State)
         except m.DecodeError:
             self.counters.drop()
             return None
-        if msg.agent != self.id:
+        if msg.agent != self.id or not self._plausible(msg.position):
             self.counters.drop()
+            return None
+        if self.mode == "lockstep" and msg.tick <= self.closed_tick:
+            self.counters.drop()  # a replayed or spoofed old tick
             return None
         return msg
 
@@ -422,6 +446,10 @@ class AgentDaemon:
             contacts = sorted(self.alive - {self.id})
         else:
             contacts = self.know.begin_tick(t, p, st.max_step)
+        if st.epoch != self._epoch:
+            # an agent (re)joined somewhere: it may sit inside our completeness radius
+            self._epoch = st.epoch
+            self.know.completeness[:] = 0.0
         self._open_tick(st)
         ann = self.know.announce.copy()
         msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
@@ -455,6 +483,8 @@ class AgentDaemon:
             # a position from a non-contact is still that agent's true position now
             known[k] = np.asarray(pm.position, float)
             self.know.record(k, pm.position, _full(pm.listen), ann)
+        if self.delay_ms > 0:  # fault injection: a slow agent (see --delay-ms)
+            time.sleep(self.delay_ms / 1000.0)
         cmd = self._control(p, known)
         certified = True
         support = sector_support(cmd.cell) if cmd is not None else np.zeros(8)
@@ -571,6 +601,8 @@ class AgentDaemon:
                 for k in targets:
                     self._send(self.keys.pos(k, self.id), msg, peer=k)
                 known = {k: v[0] for k, v in fresh.items()}
+                if self.delay_ms > 0:
+                    time.sleep(self.delay_ms / 1000.0)
                 cmd = self._control(p, known)
                 if cmd is not None and self.comm == "neighbors":
                     drift = 4 * max_step * (now - last_query) * self.hz
@@ -692,6 +724,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hz", type=float, default=20.0, help="realtime control rate")
     ap.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
                     help="vlvc: this paper; lloyd, projected: baselines (see agentd.controller)")
+    ap.add_argument("--delay-ms", type=float, default=0.0,
+                    help="fault injection: sleep this long in every lockstep tick")
     ap.add_argument("--world-timeout", type=float, default=10.0,
                     help="seconds to wait for a vanished worldsim before exiting (status 3)")
     ap.add_argument("--log-level", default="WARNING",
@@ -719,7 +753,7 @@ def main(argv=None) -> int:
     with zenoh.open(conf) as session:
         daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
                              hz=args.hz, world_timeout=args.world_timeout,
-                             controller=args.controller)
+                             controller=args.controller, delay_ms=args.delay_ms)
 
         def _stop(signum, frame):
             daemon.stop.set()

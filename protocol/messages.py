@@ -55,6 +55,8 @@ class State(_Msg):
     tick: Tick
     position: Vec2
     max_step: Radius = 0.0
+    epoch: Annotated[int, Field(ge=0, description="agents (re)joined since the start; a change "
+                                "means someone may have appeared from nowhere")] = 0
 
 
 class Position(_Msg):

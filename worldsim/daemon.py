@@ -73,6 +73,8 @@ class WorldSim:
         self.unsafe = 0
         self.collisions = 0
         self.safety = safety
+        self.running = False
+        self.joins = 0
         self.dropped = 0
         self.stats: dict[int, m.Stats] = {}
         self.trajectory: list[list[list[float]]] = []
@@ -137,6 +139,8 @@ class WorldSim:
             if k is None or k >= self.n:
                 return
             if data:
+                if self.running and k not in self.alive:
+                    self.joins += 1  # tells agents to distrust their completeness radii
                 self.alive.add(k)
             else:
                 self.alive.discard(k)
@@ -158,6 +162,9 @@ class WorldSim:
             if self.mode == "lockstep":
                 self.dropped += 1  # stale or from the future
                 return
+        if self.mode == "lockstep" and sender in cmds:
+            self.dropped += 1  # a second command for the same tick: keep the first
+            return
         cmds[sender] = msg
 
     def _pump(self, cmds, tick, timeout: float) -> bool:
@@ -213,7 +220,7 @@ class WorldSim:
         for i in sorted(self.alive):
             p = self.pos[i]
             self._send(self.keys.state(i), m.State(agent=i, tick=tick, position=(float(p[0]), float(p[1])),
-                                                  max_step=max_step, stamp_ns=now))
+                                                  max_step=max_step, epoch=self.joins, stamp_ns=now))
 
     # -- loops ------------------------------------------------------------------------
     def _run_lockstep(self, progress=None) -> None:
@@ -224,10 +231,11 @@ class WorldSim:
             if self.stop.is_set():
                 break
             self.trajectory.append(self.pos.tolist())
+            barrier = set(self.alive)  # an agent that joins mid-tick starts next tick
             self._publish_states(t, max_step)
             cmds: dict[int, m.Command] = {}
             while not self.stop.is_set():
-                missing = [i for i in self.alive if i not in cmds]
+                missing = [i for i in barrier & self.alive if i not in cmds]
                 if not missing:
                     break
                 self._pump(cmds, t, 0.2)
@@ -321,6 +329,7 @@ class WorldSim:
             self._send(k.world(), m.World(status="running", live=sorted(self.alive),
                                           stamp_ns=time.time_ns()))
             t0 = time.monotonic()
+            self.running = True
             if self.mode == "lockstep":
                 self._run_lockstep(progress)
             else:
