@@ -33,6 +33,7 @@ import zenoh
 from agentd.controller import control
 from agentd.knowledge import Knowledge
 from bus import client_config
+from bus.publishers import PublisherCache
 from geometry import OutsideFreeSpaceError, sector_support
 from protocol import messages as m
 from protocol.keys import RunKeys
@@ -169,31 +170,16 @@ class AgentDaemon:
         self.world_gone_since: float | None = None
         self.stop = threading.Event()
         self.done = False
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers = PublisherCache(session, wait_for=("/pos/", "/cmd/"))
         self._queryables: dict[tuple[int, int], zenoh.Queryable] = {}
         self.closed_tick = -1
         self._epoch = 0
         self.density = problem.density
 
     # -- zenoh plumbing -------------------------------------------------------------
-    def _publisher(self, key: str) -> zenoh.Publisher:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                           reliability=zenoh.Reliability.RELIABLE)
-            self._publishers[key] = pub
-            if "/pos/" in key or "/cmd/" in key:
-                # a fresh publisher filters on the subscribers it has heard of; until the
-                # router's answer arrives a put can be dropped (measured: at tick 0 of a
-                # 32-agent broadcast run). Wait (bounded) for the recipient's subscriber.
-                deadline = time.monotonic() + 2.0
-                while not pub.matching_status.matching and time.monotonic() < deadline:
-                    time.sleep(0.0005)
-        return pub
-
     def _send(self, key: str, msg, peer: int | None = None) -> None:
         data = m.encode(msg)
-        self._publisher(key).put(data)
+        self._publishers.get(key).put(data)
         self.counters.sent(peer, len(data))
 
     def _on_sample(self, kind: str):

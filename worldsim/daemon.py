@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from bus import client_config
+from bus.publishers import PublisherCache
 from protocol import messages as m
 from protocol.keys import RunKeys
 from tools.scenario_io import Problem, ScenarioError, load_scenario
@@ -90,24 +91,11 @@ class WorldSim:
             meta["run"].update({"run_id": keys.run, "mode": mode, "steps": str(self.steps)})
             extra = scene_publisher.schemas() if scene_publisher else None
             self.recorder = Recorder(record, keys, metadata=meta, extra_schemas=extra)
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._pubs = PublisherCache(session, wait_for=("/state/",))
 
     # -- plumbing -------------------------------------------------------------------
-    def _pub(self, key: str) -> zenoh.Publisher:
-        p = self._pubs.get(key)
-        if p is None:
-            p = self.s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                         reliability=zenoh.Reliability.RELIABLE)
-            self._pubs[key] = p
-            if "/state/" in key:
-                # see agentd: a fresh publisher may drop puts until it knows the subscriber
-                deadline = time.monotonic() + 2.0
-                while not p.matching_status.matching and time.monotonic() < deadline:
-                    time.sleep(0.0005)
-        return p
-
     def _send(self, key: str, msg) -> None:
-        self._pub(key).put(m.encode(msg))
+        self._pubs.get(key).put(m.encode(msg))
 
     def _scene(self, *args) -> None:
         """Visualisation must never stop the physics: errors are logged and skipped."""
