@@ -62,6 +62,14 @@ class TileGrid:
         return (int(math.floor((p[0] - self.minx) / self.size)),
                 int(math.floor((p[1] - self.miny) / self.size)))
 
+    def farthest(self, tile: tuple[int, int], p) -> float:
+        """Distance from p to the farthest corner of a tile."""
+        lx = self.minx + tile[0] * self.size
+        ly = self.miny + tile[1] * self.size
+        dx = max(abs(lx - p[0]), abs(lx + self.size - p[0]))
+        dy = max(abs(ly - p[1]), abs(ly + self.size - p[1]))
+        return math.hypot(dx, dy)
+
     def meeting_disc(self, p, radius: float) -> list[tuple[int, int]]:
         """Tiles whose square meets the closed disc (p, radius)."""
         x0, y0 = self.index((p[0] - radius, p[1] - radius))
@@ -216,10 +224,24 @@ class AgentDaemon:
         if msg.sender == self.id:
             return
         with self.lock:
+            if self.mode == "realtime":
+                # no common tick: answer with the newest position we have
+                if self.latest_tick >= 0:
+                    self._answer(query, msg, self.snap[self.latest_tick])
+                else:
+                    query.drop()
+                return
             snap = self.snap.get(msg.tick)
             if snap is None:
-                if msg.tick > self.latest_tick:
-                    self.pending.append((query, msg))  # answered when we reach that tick
+                if self.latest_tick >= 0 and msg.tick == self.latest_tick + 1 or \
+                        self.latest_tick < 0 and msg.tick == 0:
+                    # the querier is one tick ahead: we get that tick's state as soon as
+                    # worldsim closes ours; answer then
+                    self.pending.append((query, msg))
+                else:
+                    # we are not in that tick (a newcomer before its first state, say):
+                    # finalize at once so the querier does not wait for us
+                    query.drop()
                 return
             self._answer(query, msg, snap)
 
@@ -227,7 +249,7 @@ class AgentDaemon:
         """Reply to a discovery query (caller holds self.lock)."""
         p, ann = snap
         d = math.hypot(p[0] - msg.position[0], p[1] - msg.position[1])
-        if d <= msg.radius:
+        if msg.inner < d <= msg.radius or (msg.inner == 0 and d == 0):
             found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
                             listen=[float(a) for a in ann], stamp_ns=time.time_ns())
             data = m.encode(found)
@@ -366,10 +388,12 @@ class AgentDaemon:
                 and time.monotonic() - self.world_gone_since > self.world_timeout)
 
     # -- discovery ------------------------------------------------------------------
-    def _discover(self, tick: int, p, radius: float) -> dict[int, m.Found]:
-        tiles = self.tiles.meeting_disc(p, radius)
+    def _discover(self, tick: int, p, radius: float, inner: float = 0.0) -> dict[int, m.Found]:
+        """Ask the tiles meeting the annulus inner < d <= radius who is there."""
+        tiles = [t for t in self.tiles.meeting_disc(p, radius)
+                 if self.tiles.farthest(t, p) > inner]
         q = m.Discover(sender=self.id, tick=tick, position=(float(p[0]), float(p[1])),
-                       radius=radius, listen=[float(a) for a in self.know.announce],
+                       radius=radius, inner=inner, listen=[float(a) for a in self.know.announce],
                        stamp_ns=time.time_ns())
         data = m.encode(q)
         handlers = []
@@ -394,7 +418,8 @@ class AgentDaemon:
                     continue
                 key_sender = self.keys.last_int(str(reply.ok.key_expr))
                 d = math.hypot(f.position[0] - p[0], f.position[1] - p[1])
-                if f.sender == self.id or key_sender != f.sender or f.tick != tick or d > radius:
+                if f.sender == self.id or key_sender != f.sender or f.tick != tick or d > radius \
+                        or d <= inner:
                     self.counters.drop()
                     continue
                 self.counters.received(None, len(raw))
@@ -432,6 +457,11 @@ class AgentDaemon:
             contacts = sorted(self.alive - {self.id})
         else:
             contacts = self.know.begin_tick(t, p, st.max_step)
+        if st.density is not None:
+            try:
+                self.density = _density_from_spec(st.density)
+            except ValueError:
+                self.counters.drop()
         if st.epoch != self._epoch:
             # an agent (re)joined somewhere: it may sit inside our completeness radius
             self._epoch = st.epoch
@@ -477,15 +507,27 @@ class AgentDaemon:
         if self.comm == "neighbors" and cmd is not None:
             certified = self.know.certified(support)
             if not certified:
-                radius = self.know.query_radius(support, st.max_step)
-                found = self._discover(t, p, radius)
-                for k, f in found.items():
-                    known[k] = np.asarray(f.position, float)
-                    self.know.record(k, f.position, _full(f.listen), self.know.announce)
-                self.know.after_query(radius)
-                cmd = self._control(p, known)
-                support = sector_support(cmd.cell) if cmd is not None else np.zeros(8)
-                certified = self.know.certified(support) if cmd is not None else False
+                # expanding search: start at the radius we can already vouch for (or two
+                # tiles) and widen only while the cell, shrunk by who was found, needs it
+                full = self.know.query_radius(support, st.max_step)
+                inner = 0.0
+                radius = min(full, max(2.0 * self.tiles.size, float(self.know.completeness.min())))
+                while True:
+                    found = self._discover(t, p, radius, inner)
+                    for k, f in found.items():
+                        known[k] = np.asarray(f.position, float)
+                        self.know.record(k, f.position, _full(f.listen), self.know.announce)
+                    self.know.after_query(radius)
+                    cmd = self._control(p, known)
+                    if cmd is None:
+                        certified = False
+                        break
+                    support = sector_support(cmd.cell)
+                    certified = self.know.certified(support)
+                    if certified or radius >= full:
+                        break
+                    inner, radius = radius, min(full, max(2.0 * radius,
+                                                          self.know.query_radius(support, st.max_step)))
         if cmd is not None:
             nxt = p + self.pb.scenario.dt * np.asarray(cmd.velocity)
             self._update_queryables(p, nxt)
@@ -566,6 +608,11 @@ class AgentDaemon:
                         if st is not None:
                             p = np.asarray(st.position, float)
                             max_step = st.max_step
+                            if st.density is not None:
+                                try:
+                                    self.density = _density_from_spec(st.density)
+                                except ValueError:
+                                    self.counters.drop()
                             self._open_tick(st)
                     else:
                         self._handle(ev)

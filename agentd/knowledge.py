@@ -145,7 +145,8 @@ class Knowledge:
         return max(r, need)
 
     def after_query(self, radius: float) -> None:
-        self.completeness = np.full(SECTORS, float(radius))
+        """Everybody within ``radius`` is known now (on top of what was known)."""
+        self.completeness = np.maximum(self.completeness, float(radius))
 
     def end_tick(self, support, step_length: float) -> None:
         """Close the tick: partners become the previous tick's, A for the next tick."""

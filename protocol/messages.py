@@ -57,6 +57,8 @@ class State(_Msg):
     max_step: Radius = 0.0
     epoch: Annotated[int, Field(ge=0, description="agents (re)joined since the start; a change "
                                 "means someone may have appeared from nowhere")] = 0
+    density: dict | None = Field(default=None, description="a new density (scenario format), "
+                                 "sent with the first state after each change")
 
 
 class Position(_Msg):
@@ -125,6 +127,8 @@ class Discover(_Msg):
     tick: Tick
     position: Vec2
     radius: Radius
+    inner: Radius = Field(default=0.0, description="answer only if inner < distance <= radius: "
+                          "an expanding search does not ask the same agents twice")
     listen: Listen
 
 

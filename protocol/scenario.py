@@ -29,7 +29,7 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 __all__ = [
-    "Scenario", "UniformDensity", "GaussianMixtureDensity", "GaussianComponent",
+    "Scenario", "DensityChange", "DensitySchedule", "UniformDensity", "GaussianMixtureDensity", "GaussianComponent",
     "DensitySpec", "Point",
 ]
 
@@ -116,3 +116,26 @@ class Scenario(BaseModel):
         if isinstance(self.density, UniformDensity):
             return 1.0, []
         return self.density.base, [(c.mean, c.variance, c.peak) for c in self.density.components]
+
+
+class DensityChange(BaseModel):
+    """From ``tick`` on, phi is ``density`` (scenario format)."""
+
+    model_config = _STRICT
+    tick: Annotated[int, Field(ge=0)]
+    density: DensitySpec
+
+
+class DensitySchedule(BaseModel):
+    """A list of density changes, applied by worldsim at their ticks (``--density-schedule``)."""
+
+    model_config = _STRICT
+    changes: Annotated[list[DensityChange], Field(min_length=1)]
+
+    @field_validator("changes")
+    @classmethod
+    def _sorted(cls, changes):
+        ticks = [c.tick for c in changes]
+        if ticks != sorted(ticks) or len(set(ticks)) != len(ticks):
+            raise ValueError("ticks must be strictly increasing")
+        return changes

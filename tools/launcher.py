@@ -51,6 +51,9 @@ class RunOptions:
     agent_ids: list[int] | None = None
     foxglove: bool = True
     controller: str = "vlvc"
+    spawn: list[tuple[int, float, float]] = field(default_factory=list)   # (tick, x, y)
+    retire: list[tuple[int, int]] = field(default_factory=list)           # (tick, agent id)
+    density_schedule: str | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
 
 
@@ -100,6 +103,10 @@ class Launch:
             cmd.append("--no-foxglove")
         if o.controller != "vlvc":
             cmd.append("--no-safety")  # baselines' collisions are measured, not prevented
+        for k, (_, x, y) in enumerate(o.spawn):
+            cmd += ["--spawn", f"{self.n + k}:{x!r},{y!r}"]
+        if o.density_schedule:
+            cmd += ["--density-schedule", o.density_schedule]
         return cmd
 
     def start_agent(self, i: int) -> subprocess.Popen:
@@ -213,13 +220,41 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
             on_tick(msg)
 
     launch = Launch(opts, n)
+    import queue as _queue
+
+    actions: _queue.Queue = _queue.Queue()
+    pending = sorted([(t, "spawn", n + k) for k, (t, _, _) in enumerate(opts.spawn)] +
+                     [(t, "retire", i) for t, i in opts.retire])
+
+    def _act(msg):
+        while pending and pending[0][0] <= msg.tick:
+            actions.put(pending.pop(0))
+
+    def _tick_and_act(sample):
+        _tick(sample)
+        try:
+            _act(m.decode(sample.payload.to_bytes(), m.TickSummary))
+        except m.DecodeError:
+            pass
+
     try:
         with launch:
-            sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick)
+            sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick_and_act)
+            code = None
+            deadline = None if timeout is None else time.monotonic() + timeout
             try:
-                code = launch.wait_world(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                code = None
+                while True:
+                    try:  # spawning and retiring happen here, never in a zenoh callback
+                        _, what, ident = actions.get(timeout=0.05)
+                        if what == "spawn":
+                            launch.start_agent(ident)
+                        elif ident in launch.agents and launch.agents[ident].poll() is None:
+                            launch.agents[ident].send_signal(signal.SIGTERM)
+                    except _queue.Empty:
+                        pass
+                    code = launch.world.poll()
+                    if code is not None or (deadline and time.monotonic() > deadline):
+                        break
             finally:
                 sub.undeclare()
             launch.wait_agents(timeout=10.0)

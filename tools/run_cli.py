@@ -42,6 +42,51 @@ def _plot(pb, summary, path):
         sensing_range=pb.scenario.sensing_range))
 
 
+def _spawns(items, pb):
+    from geometry.checks import InputError, check_agents
+    from tools.fileio import CliError
+
+    out = []
+    for item in items or []:
+        try:
+            tick, xy = item.split(":")
+            x, y = (float(v) for v in xy.split(","))
+            out.append((int(tick), x, y))
+        except ValueError:
+            raise CliError(f"--spawn: expected TICK:X,Y, got {item!r}") from None
+        try:
+            check_agents(pb.env, [(x, y)])
+        except InputError as exc:
+            raise CliError(f"--spawn {item}: {exc.reason}") from None
+    return out
+
+
+def _retires(items, pb):
+    from tools.fileio import CliError
+
+    out = []
+    for item in items or []:
+        try:
+            tick, ident = (int(v) for v in item.split(":"))
+        except ValueError:
+            raise CliError(f"--retire: expected TICK:ID, got {item!r}") from None
+        out.append((tick, ident))
+    return out
+
+
+def _schedule(path):
+    if not path:
+        return None
+    from worldsim.daemon import _load_schedule
+    from tools.fileio import CliError
+
+    try:
+        _load_schedule(path)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    return str(Path(path).resolve())
+
+
 def cmd_run(args) -> int:
     from tools.fileio import CliError, atomic_write_json
     from tools.launcher import RunOptions, run_distributed
@@ -54,7 +99,9 @@ def cmd_run(args) -> int:
                       record=str(Path(args.record).resolve()) if args.record else None,
                       mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
                       time_scale=args.time_scale, zenoh_config=args.zenoh_config,
-                      log_level=args.agent_log_level, controller=args.controller)
+                      log_level=args.agent_log_level, controller=args.controller,
+                      spawn=_spawns(args.spawn, pb), retire=_retires(args.retire, pb),
+                      density_schedule=_schedule(args.density_schedule))
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -168,6 +215,12 @@ def add_commands(sub) -> None:
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
     r.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines")
+    r.add_argument("--spawn", action="append", metavar="TICK:X,Y",
+                   help="start a new agent process at TICK at (X, Y) (repeatable)")
+    r.add_argument("--retire", action="append", metavar="TICK:ID",
+                   help="stop agent ID cleanly at TICK (repeatable)")
+    r.add_argument("--density-schedule", metavar="FILE",
+                   help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -55,7 +55,9 @@ class WorldSim:
     def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, *,
                  mode: str = "lockstep", steps: int | None = None, record: str | None = None,
                  start_timeout: float = 60.0, hz: float = 50.0, time_scale: float = 1.0,
-                 metadata: dict | None = None, scene_publisher=None, safety: bool = True):
+                 metadata: dict | None = None, scene_publisher=None, safety: bool = True,
+                 spawns: dict[int, tuple[float, float]] | None = None,
+                 density_schedule=None):
         self.s = session
         self.keys = keys
         self.pb = problem
@@ -65,8 +67,17 @@ class WorldSim:
         self.start_timeout = start_timeout
         self.hz = hz
         self.time_scale = time_scale
-        self.n = len(scn.agents)
-        self.pos = np.asarray(scn.agents, dtype=float).copy()
+        self.n0 = len(scn.agents)
+        self.spawns = dict(sorted((spawns or {}).items()))
+        if self.spawns and list(self.spawns) != list(range(self.n0, self.n0 + len(self.spawns))):
+            raise ValueError(f"spawned agents must have ids {self.n0}..; got {list(self.spawns)}")
+        self.n = self.n0 + len(self.spawns)
+        self.pos = np.asarray(list(scn.agents) + list(self.spawns.values()), dtype=float).reshape(-1, 2)
+        self.schedule = {c.tick: c.density.model_dump() for c in
+                         (density_schedule.changes if density_schedule else [])}
+        self.density_version = 0
+        self.density_spec = None
+        self._density_sent: dict[int, int] = {}
         self.events: queue.Queue = queue.Queue()
         self.alive: set[int] = set()
         self.stop = threading.Event()
@@ -132,6 +143,7 @@ class WorldSim:
                 self.alive.add(k)
             else:
                 self.alive.discard(k)
+                self._density_sent.pop(k, None)  # a restarted agent needs the density again
                 log.info("agent %d gone", k)
             return
         sender = self.keys.last_int(key)
@@ -197,7 +209,7 @@ class WorldSim:
 
     def _wait_for_agents(self) -> bool:
         deadline = time.monotonic() + self.start_timeout
-        while len(self.alive) < self.n and not self.stop.is_set():
+        while len(self.alive & set(range(self.n0))) < self.n0 and not self.stop.is_set():
             if time.monotonic() > deadline:
                 return False
             self._pump({}, None, 0.1)
@@ -205,10 +217,20 @@ class WorldSim:
 
     def _publish_states(self, tick: int, max_step: float) -> None:
         now = time.time_ns()
+        if tick in self.schedule:
+            self.density_version += 1
+            self.density_spec = self.schedule[tick]
+            self._send(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
+                                                            stamp_ns=now))
         for i in sorted(self.alive):
             p = self.pos[i]
+            dens = None
+            if self._density_sent.get(i, 0) != self.density_version:
+                dens = self.density_spec
+                self._density_sent[i] = self.density_version
             self._send(self.keys.state(i), m.State(agent=i, tick=tick, position=(float(p[0]), float(p[1])),
-                                                  max_step=max_step, epoch=self.joins, stamp_ns=now))
+                                                  max_step=max_step, epoch=self.joins,
+                                                  density=dens, stamp_ns=now))
 
     # -- loops ------------------------------------------------------------------------
     def _run_lockstep(self, progress=None) -> None:
@@ -359,6 +381,33 @@ class WorldSim:
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
 
 
+def _parse_spawns(items) -> dict[int, tuple[float, float]]:
+    out = {}
+    for item in items:
+        try:
+            i, xy = item.split(":")
+            x, y = xy.split(",")
+            out[int(i)] = (float(x), float(y))
+        except ValueError:
+            raise ValueError(f"--spawn: expected ID:X,Y, got {item!r}") from None
+    return out
+
+
+def _load_schedule(path):
+    from pydantic import ValidationError
+
+    from protocol.scenario import DensitySchedule
+
+    try:
+        return DensitySchedule.model_validate_json(open(path, "rb").read())
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror}") from None
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"])
+        raise ValueError(f"{path}: {loc}: {err['msg']}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="worldsim",
@@ -380,6 +429,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="realtime: simulated seconds per wall-clock second")
     ap.add_argument("--no-foxglove", action="store_true", help="do not publish SceneUpdates")
+    ap.add_argument("--spawn", action="append", default=[], metavar="ID:X,Y",
+                    help="an agent that may join later (ids continue after the scenario's)")
+    ap.add_argument("--density-schedule", metavar="FILE",
+                    help='JSON {"changes": [{"tick": T, "density": {...}}, ...]}')
     ap.add_argument("--no-safety", action="store_true",
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
@@ -399,6 +452,12 @@ def main(argv=None) -> int:
     import os
 
     connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
+    try:
+        spawns = _parse_spawns(args.spawn)
+        schedule = _load_schedule(args.density_schedule) if args.density_schedule else None
+    except ValueError as exc:
+        print(f"worldsim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     conf = client_config(connect, config_file=args.zenoh_config)
     with zenoh.open(conf) as session:
         scene = None
@@ -412,7 +471,7 @@ def main(argv=None) -> int:
         sim = WorldSim(session, keys, pb, mode=args.mode, steps=args.steps, record=args.record,
                        start_timeout=args.start_timeout, hz=args.hz, time_scale=args.time_scale,
                        metadata={"scenario_file": args.scenario}, scene_publisher=scene,
-                       safety=not args.no_safety)
+                       safety=not args.no_safety, spawns=spawns, density_schedule=schedule)
 
         def _stop(signum, frame):
             sim.stop.set()
