@@ -145,7 +145,8 @@ class AgentDaemon:
     def __init__(self, session: zenoh.Session, keys: RunKeys, problem: Problem, agent_id: int,
                  *, comm: str = "neighbors", mode: str = "lockstep", hz: float = 20.0,
                  tick_timeout: float = 30.0, world_timeout: float = 10.0,
-                 query_timeout: float = 5.0, controller: str = "vlvc", delay_ms: float = 0.0):
+                 query_timeout: float = 5.0, controller: str = "vlvc", delay_ms: float = 0.0,
+                 map_mode: str = "known"):
         if comm not in ("neighbors", "broadcast"):
             raise ValueError(f"comm must be 'neighbors' or 'broadcast', got {comm!r}")
         if mode not in ("lockstep", "realtime"):
@@ -153,6 +154,13 @@ class AgentDaemon:
         self.s = session
         self.controller = controller
         self.delay_ms = delay_ms
+        if map_mode not in ("known", "sensed"):
+            raise ValueError(f"map must be 'known' or 'sensed', got {map_mode!r}")
+        if map_mode == "sensed" and not problem.density.is_uniform:
+            raise ValueError("--map sensed needs a uniform density: an agent without a map "
+                             "cannot integrate phi over regions it has not seen")
+        self.map_mode = map_mode
+        self.local_env = None
         self.keys = keys
         self.pb = problem
         self.id = int(agent_id)
@@ -342,7 +350,7 @@ class AgentDaemon:
         minx, miny, maxx, maxy = self.pb.env.region.bounds
         if not (minx <= x <= maxx and miny <= y <= maxy):
             return False
-        if self.controller == "vlvc":
+        if self.controller == "vlvc" and self.map_mode == "known":
             import shapely
 
             return bool(shapely.intersects_xy(self.pb.env.region, x, y))
@@ -462,6 +470,8 @@ class AgentDaemon:
                 self.density = _density_from_spec(st.density)
             except ValueError:
                 self.counters.drop()
+        if self.map_mode == "sensed":
+            self._sense(st)
         if st.epoch != self._epoch:
             # an agent (re)joined somewhere: it may sit inside our completeness radius
             self._epoch = st.epoch
@@ -540,12 +550,30 @@ class AgentDaemon:
         if t % 10 == 0:  # cumulative counters; the last ones are sent on exit too
             self._send(self.keys.stats(self.id), self.counters.snapshot(self.id, t))
 
+    def _sense(self, st: m.State) -> None:
+        """Build this tick's own Q_delta from the scan alone (geometry.sensing)."""
+        from geometry.sensing import local_environment
+
+        if st.scan is None:
+            log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
+            self.local_env = None
+            return
+        env = self.pb.env
+        q = self.pb.scenario.arc_segments
+        offset = env.delta / math.cos(math.pi / (4 * q))  # exact for segment buffers
+        self.local_env = local_environment(st.position, np.asarray(st.scan.vertices),
+                                           np.asarray(st.scan.obstacle), delta=env.delta,
+                                           offset=offset, arc_segments=q)
+
     def _control(self, p, known: dict[int, np.ndarray]):
         ids = sorted(known)
         nb = np.array([known[k] for k in ids]).reshape(-1, 2)
         scn = self.pb.scenario
+        env = self.local_env if self.map_mode == "sensed" else self.pb.env
+        if env is None:
+            return None
         try:
-            cmd = control(self.pb.env, p, nb, density=self.density, gain=scn.gain, dt=scn.dt,
+            cmd = control(env, p, nb, density=self.density, gain=scn.gain, dt=scn.dt,
                           sensing_range=scn.sensing_range, controller=self.controller)
         except OutsideFreeSpaceError as exc:
             log.error("own position outside Q_delta (%s); holding still", exc)
@@ -613,6 +641,8 @@ class AgentDaemon:
                                     self.density = _density_from_spec(st.density)
                                 except ValueError:
                                     self.counters.drop()
+                            if self.map_mode == "sensed":
+                                self._sense(st)
                             self._open_tick(st)
                     else:
                         self._handle(ev)
@@ -757,6 +787,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hz", type=float, default=20.0, help="realtime control rate")
     ap.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
                     help="vlvc: this paper; lloyd, projected: baselines (see agentd.controller)")
+    ap.add_argument("--map", choices=["known", "sensed"], default="known", dest="map_mode",
+                    help="known: the scenario's map; sensed: only worldsim's scans (uniform phi)")
     ap.add_argument("--delay-ms", type=float, default=0.0,
                     help="fault injection: sleep this long in every lockstep tick")
     ap.add_argument("--world-timeout", type=float, default=10.0,
@@ -784,9 +816,14 @@ def main(argv=None) -> int:
     connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
     conf = client_config(connect, config_file=args.zenoh_config)
     with zenoh.open(conf) as session:
-        daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
-                             hz=args.hz, world_timeout=args.world_timeout,
-                             controller=args.controller, delay_ms=args.delay_ms)
+        try:
+            daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
+                                 hz=args.hz, world_timeout=args.world_timeout,
+                                 controller=args.controller, delay_ms=args.delay_ms,
+                                 map_mode=args.map_mode)
+        except ValueError as exc:
+            print(f"agentd: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
 
         def _stop(signum, frame):
             daemon.stop.set()

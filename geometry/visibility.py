@@ -222,7 +222,12 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     # ray that starts in the free space; back faces and edges through p are skipped.
     e = env.edge_b - env.edge_a
     w = p - env.edge_a
-    front = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) > 0
+    # cross / |e| is the signed distance from p to the edge's line. Edges whose line
+    # passes within tol of p are seen edge-on (radial edges, e.g. the shadow edges of a
+    # scanned visibility polygon): they block no ray, and their fp-noise "hits" at t ~ 0
+    # would collapse whole angular intervals onto p.
+    elen = np.hypot(e[:, 0], e[:, 1])
+    front = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) > tol * np.maximum(elen, 1e-300)
     candidates = front & ~incident
     if max_range is not None:
         candidates &= dist <= max_range

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 __all__ = [
-    "PROTOCOL_VERSION", "MAX_PAYLOAD", "State", "Position", "Command", "Stats", "Discover",
+    "Scan", "PROTOCOL_VERSION", "MAX_PAYLOAD", "State", "Position", "Command", "Stats", "Discover",
     "Found", "DiscoveryRecord", "World", "TickSummary", "DensityUpdate", "Message", "decode",
     "encode", "DecodeError", "MODELS",
 ]
@@ -42,6 +42,21 @@ class _Msg(BaseModel):
     stamp_ns: Stamp = 0
 
 
+class Scan(BaseModel):
+    """The sensor's view from the agent: the visibility polygon of Q, edge k from vertex k
+    to k+1 marked ``obstacle`` (on a wall) or not (a window onto unseen space)."""
+
+    model_config = _WIRE
+    vertices: Annotated[list[Vec2], Field(min_length=1, max_length=20_000)]
+    obstacle: Annotated[list[bool], Field(min_length=1, max_length=20_000)]
+
+    @model_validator(mode="after")
+    def _same_length(self):
+        if len(self.vertices) != len(self.obstacle):
+            raise ValueError("vertices and obstacle flags differ in length")
+        return self
+
+
 class State(_Msg):
     """worldsim -> agent: the agent's position at ``tick`` (lockstep: start of the tick).
 
@@ -59,6 +74,7 @@ class State(_Msg):
                                 "means someone may have appeared from nowhere")] = 0
     density: dict | None = Field(default=None, description="a new density (scenario format), "
                                  "sent with the first state after each change")
+    scan: Scan | None = Field(default=None, description="sensed mode: what the agent sees")
 
 
 class Position(_Msg):

@@ -10,7 +10,7 @@ from tools.launcher import RunOptions, run_distributed
 from tools.mcap_io import read_run
 
 
-def run(tmp_path, scenario, *, name="run", timeout=300, **opts):
+def run(tmp_path, scenario, *, name="run", timeout=300, **opts):  # noqa: D401
     """Run a scenario (path or dict) distributed; returns (summary, RunLog)."""
     if isinstance(scenario, dict):
         path = tmp_path / f"{name}.json"

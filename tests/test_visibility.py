@@ -158,3 +158,33 @@ def test_random_polygons(data, u, w, where, q):
         a, b = env.edge_a[k], env.edge_b[k]
         p = tuple(a) if where == "vertex" else tuple(a + w * (b - a))
     check_visibility(env, np.asarray(p), n_samples=120)
+
+
+def test_edges_whose_line_passes_through_p():
+    """Regression: an edge seen exactly edge-on (its line through p) hit at t ~ 1e-17 by
+    fp noise and collapsed whole intervals onto p (found with scanned polygons, whose
+    shadow edges are radial)."""
+    from geometry.sensing import environment_of_region
+
+    p = np.array([1.0, 1.0]) * (1 / 3) * 3  # exactly (1, 1)
+    for tri in ([(3, 3), (4, 4), (4, 3)], [(0.5 + 2.5 * 0.1, 0.5 + 2.5 * 0.1 + 2), (2, 4), (1, 4)]):
+        region = Polygon([(0, 0), (6, 0), (6, 6), (0, 6)], [tri])
+        env = environment_of_region(region)
+        check_visibility(env, p, n_samples=300)
+    # the case that found it, exactly as it happened (float bits matter)
+    import json
+    from pathlib import Path
+
+    case = json.loads((Path(__file__).parent / "data" / "radial_edge_case.json").read_text())
+    env = environment_of_region(Polygon(case["exterior"], case["holes"]))
+    check_visibility(env, np.array(case["p"]), n_samples=400)
+    # radial edges of a scanned star polygon
+    from geometry.sensing import scan_exact
+
+    region = Polygon([(0, 0), (10, 0), (10, 6), (0, 6)], [[(4, 2), (6, 2), (6, 4), (4, 4)]])
+    q_env = environment_of_region(region)
+    q = np.array([1.2345678901234, 2.9876543210987])
+    v, _ = scan_exact(q_env, q)
+    star = environment_of_region(Polygon(v))
+    out = Polygon(visibility_polygon(star, q))
+    assert out.area == pytest.approx(Polygon(v).area, rel=1e-9)

@@ -54,6 +54,10 @@ class RunOptions:
     spawn: list[tuple[int, float, float]] = field(default_factory=list)   # (tick, x, y)
     retire: list[tuple[int, int]] = field(default_factory=list)           # (tick, agent id)
     density_schedule: str | None = None
+    map_mode: str = "known"          # "sensed": agents use only worldsim's scans
+    sensor: str = "exact"            # "exact" polygon sensor or "lidar"
+    beams: int = 360
+    sensor_range: float | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
 
 
@@ -86,7 +90,8 @@ class Launch:
         o = self.opts
         return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
-                "--log-level", o.log_level, "--controller", o.controller, *self._zenoh_args(),
+                "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
+                *self._zenoh_args(),
                 *o.agent_args.get(i, [])]
 
     def world_command(self) -> list[str]:
@@ -107,6 +112,10 @@ class Launch:
             cmd += ["--spawn", f"{self.n + k}:{x!r},{y!r}"]
         if o.density_schedule:
             cmd += ["--density-schedule", o.density_schedule]
+        if o.map_mode == "sensed":
+            cmd += ["--sensor", o.sensor, "--beams", str(o.beams)]
+            if o.sensor_range is not None:
+                cmd += ["--sensor-range", str(o.sensor_range)]
         return cmd
 
     def start_agent(self, i: int) -> subprocess.Popen:

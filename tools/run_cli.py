@@ -95,13 +95,19 @@ def cmd_run(args) -> int:
     pb = load_scenario(args.scenario)  # validate before starting anything
     if args.record and not Path(args.record).resolve().parent.exists():
         raise CliError(f"{args.record}: directory does not exist")
+    if args.map == "sensed" and (pb.scenario.density.kind != "uniform" or args.density_schedule):
+        raise CliError("--map sensed: the density must be uniform (an agent without a map "
+                       "cannot integrate phi over regions it has not seen)")
+    if args.beams < 3:
+        raise CliError(f"--beams must be >= 3, got {args.beams}")
     opts = RunOptions(scenario=str(Path(args.scenario).resolve()), steps=args.steps,
                       record=str(Path(args.record).resolve()) if args.record else None,
                       mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
                       time_scale=args.time_scale, zenoh_config=args.zenoh_config,
                       log_level=args.agent_log_level, controller=args.controller,
                       spawn=_spawns(args.spawn, pb), retire=_retires(args.retire, pb),
-                      density_schedule=_schedule(args.density_schedule))
+                      density_schedule=_schedule(args.density_schedule), map_mode=args.map,
+                      sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -215,6 +221,12 @@ def add_commands(sub) -> None:
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
     r.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines")
+    r.add_argument("--map", choices=["known", "sensed"], default="known",
+                   help="known: agents load the map; sensed: agents see only their scans")
+    r.add_argument("--sensor", choices=["exact", "lidar"], default="exact",
+                   help="sensed mode: exact visibility polygon of Q, or a lidar approximation")
+    r.add_argument("--beams", type=int, default=360, help="lidar beams")
+    r.add_argument("--sensor-range", type=float, help="sensor range (default unlimited)")
     r.add_argument("--spawn", action="append", metavar="TICK:X,Y",
                    help="start a new agent process at TICK at (X, Y) (repeatable)")
     r.add_argument("--retire", action="append", metavar="TICK:ID",

@@ -57,7 +57,8 @@ class WorldSim:
                  start_timeout: float = 60.0, hz: float = 50.0, time_scale: float = 1.0,
                  metadata: dict | None = None, scene_publisher=None, safety: bool = True,
                  spawns: dict[int, tuple[float, float]] | None = None,
-                 density_schedule=None):
+                 density_schedule=None, sensor: str | None = None, beams: int = 360,
+                 sensor_range: float | None = None):
         self.s = session
         self.keys = keys
         self.pb = problem
@@ -78,6 +79,13 @@ class WorldSim:
         self.density_version = 0
         self.density_spec = None
         self._density_sent: dict[int, int] = {}
+        self.sensor = sensor
+        self.beams = beams
+        self.sensor_range = sensor_range
+        if sensor is not None:
+            from geometry.sensing import environment_of_region
+
+            self._q_env = environment_of_region(problem.env.region)
         self.events: queue.Queue = queue.Queue()
         self.alive: set[int] = set()
         self.stop = threading.Event()
@@ -230,7 +238,20 @@ class WorldSim:
                 self._density_sent[i] = self.density_version
             self._send(self.keys.state(i), m.State(agent=i, tick=tick, position=(float(p[0]), float(p[1])),
                                                   max_step=max_step, epoch=self.joins,
-                                                  density=dens, stamp_ns=now))
+                                                  density=dens, scan=self._scan(p), stamp_ns=now))
+
+    def _scan(self, p):
+        """The sensor: visibility polygon of Q from p (exact, or a lidar approximation)."""
+        if self.sensor is None:
+            return None
+        from geometry.sensing import scan_exact, scan_lidar
+
+        if self.sensor == "exact":
+            v, flags = scan_exact(self._q_env, p, max_range=self.sensor_range)
+        else:
+            v, flags = scan_lidar(self._q_env, p, self.beams, max_range=self.sensor_range)
+        return m.Scan(vertices=[(float(x), float(y)) for x, y in v],
+                      obstacle=[bool(f) for f in flags])
 
     # -- loops ------------------------------------------------------------------------
     def _run_lockstep(self, progress=None) -> None:
@@ -433,6 +454,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="an agent that may join later (ids continue after the scenario's)")
     ap.add_argument("--density-schedule", metavar="FILE",
                     help='JSON {"changes": [{"tick": T, "density": {...}}, ...]}')
+    ap.add_argument("--sensor", choices=["exact", "lidar"],
+                    help="send each agent its scan (visibility polygon of Q) with its state")
+    ap.add_argument("--beams", type=int, default=360, help="lidar: number of beams")
+    ap.add_argument("--sensor-range", type=float, help="sensor range (default unlimited)")
     ap.add_argument("--no-safety", action="store_true",
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
@@ -471,7 +496,8 @@ def main(argv=None) -> int:
         sim = WorldSim(session, keys, pb, mode=args.mode, steps=args.steps, record=args.record,
                        start_timeout=args.start_timeout, hz=args.hz, time_scale=args.time_scale,
                        metadata={"scenario_file": args.scenario}, scene_publisher=scene,
-                       safety=not args.no_safety, spawns=spawns, density_schedule=schedule)
+                       safety=not args.no_safety, spawns=spawns, density_schedule=schedule,
+                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range)
 
         def _stop(signum, frame):
             sim.stop.set()
