@@ -126,7 +126,9 @@ def _sweep(p, a, b, wedges, far: float):
     if len(a):
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
-        span = np.mod(th_b - th_a, _TWO_PI)
+        # a front-facing edge subtends less than pi; a tiny negative difference (a
+        # micro-edge or a nearly radial one) must give span 0, not 2 pi
+        span = np.clip(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0, math.pi)
         s0 = lo[0] + np.mod(th_a - lo[0], _TWO_PI)
         s1 = s0 + span
         i0 = np.searchsorted(mid, s0, side="right")

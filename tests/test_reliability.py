@@ -267,3 +267,22 @@ def test_slow_agent_slows_lockstep_but_never_desynchronises(tmp_path):
     assert summary["wall_time_s"] >= 13 * 0.2  # every tick waited for the slow agent
     ref = simulate(parse_scenario(d), steps=12)
     assert np.abs(np.array(summary["trajectory"]) - np.array(ref.positions)).max() <= 1e-9
+
+
+def test_slow_agent_in_realtime_mode_does_not_hold_the_others(tmp_path):
+    d = scenario_dict("scene_a_convex")
+    launch, mcap, _ = _launch(tmp_path, name="scene_a_convex", steps=150, mode="realtime",
+                              hz=20.0, time_scale=4.0)
+    launch.opts.agent_args = {1: ["--delay-ms", "200"]}
+    with launch:
+        code = launch.wait_world(timeout=300)
+    launch.cleanup()
+    assert code == 0
+    counts = {}
+    for r in read_run(mcap).by_kind("cmd"):
+        s = r.json()["sender"]
+        counts[s] = counts.get(s, 0) + 1
+    others = [counts[i] for i in counts if i != 1]
+    print("realtime commands per agent (agent 1 is 200 ms slow):", counts)
+    # the slow agent manages < 5 commands per second, the others run at ~20 Hz
+    assert min(others) > 2.5 * counts[1]

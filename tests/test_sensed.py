@@ -70,11 +70,12 @@ def test_sensed_mode_rejects_a_non_uniform_density(capsys):
     assert "uniform" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["scene_a", "office"])
+@pytest.mark.parametrize("name", UNIFORM)
 def test_distributed_sensed_cells_equal_known_map_every_tick(tmp_path, name):
+    """Every shipped scene with a uniform density (scene_b_range's Gaussian is refused)."""
     pb = load_scenario(ROOT / "scenarios" / f"{name}.json")
-    s, log = run(tmp_path, ROOT / "scenarios" / f"{name}.json", name=name, steps=20,
-                 map_mode="sensed")
+    s, log = run(tmp_path, ROOT / "scenarios" / f"{name}.json", name=name,
+                 steps=20 if name in ("scene_a", "office") else 6, map_mode="sensed")
     assert s["violations"] == 0 and s["unsafe_commands"] == 0
     pos = positions_by_tick(log)
     cmds = commands_by_tick(log)

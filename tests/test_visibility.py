@@ -175,9 +175,10 @@ def test_edges_whose_line_passes_through_p():
     import json
     from pathlib import Path
 
-    case = json.loads((Path(__file__).parent / "data" / "radial_edge_case.json").read_text())
-    env = environment_of_region(Polygon(case["exterior"], case["holes"]))
-    check_visibility(env, np.array(case["p"]), n_samples=400)
+    for name in ("radial_edge_case.json", "micro_edge_case.json"):
+        case = json.loads((Path(__file__).parent / "data" / name).read_text())
+        env = environment_of_region(Polygon(case["exterior"], case["holes"]))
+        check_visibility(env, np.array(case["p"]), n_samples=400)
     # radial edges of a scanned star polygon
     from geometry.sensing import scan_exact
 
