@@ -814,7 +814,7 @@ def main(argv=None) -> int:
     import os
 
     connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
-    conf = client_config(connect, config_file=args.zenoh_config)
+    conf = client_config(connect, config_file=args.zenoh_config, role="agent", ident=args.id)
     with zenoh.open(conf) as session:
         try:
             daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,

@@ -8,7 +8,7 @@ import socket
 
 import zenoh
 
-__all__ = ["client_config", "router_config", "open_router", "free_port"]
+__all__ = ["client_config", "router_config", "open_router", "free_port", "render_template"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -18,17 +18,36 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def _base(config_file: str | None) -> zenoh.Config:
-    return zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+def _base(config_file: str | None, *, role: str | None = None,
+          ident: int | None = None) -> zenoh.Config:
+    """Load a config file; with ``role``, ``${ROLE}``/``${ID}`` in it are filled in first
+    (one template gives every process its own credentials, e.g. for an ACL)."""
+    if not config_file:
+        return zenoh.Config()
+    if role is None:
+        return zenoh.Config.from_file(config_file)
+    import os
+    import tempfile
+
+    with open(config_file, encoding="utf-8") as f:
+        text = render_template(f.read(), role=role, ident=ident)
+    fd, path = tempfile.mkstemp(suffix=".json5")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return zenoh.Config.from_file(path)
+    finally:
+        os.unlink(path)
 
 
-def client_config(connect: list[str], *, config_file: str | None = None) -> zenoh.Config:
+def client_config(connect: list[str], *, config_file: str | None = None,
+                  role: str | None = None, ident: int | None = None) -> zenoh.Config:
     """A zenoh *client* of the given router(s); multicast scouting off.
 
     Clients route everything through the router, which is what lets the router (and the
     ACLs of the security issue) see and police every message.
     """
-    conf = _base(config_file)
+    conf = _base(config_file, role=role, ident=ident)
     conf.insert_json5("mode", '"client"')
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -46,9 +65,19 @@ def router_config(listen: list[str], *, config_file: str | None = None) -> zenoh
 
 @contextlib.contextmanager
 def open_router(*, host: str = "127.0.0.1", port: int | None = None,
-                config_file: str | None = None):
-    """Run an embedded zenoh router in this process; yields its endpoint string."""
+                config_file: str | None = None, scheme: str = "tcp"):
+    """Run an embedded zenoh router in this process; yields (client endpoint, session).
+
+    ``scheme="tls"`` listens with TLS (the config file must name the listening key and
+    certificate); clients then connect to ``tls/localhost:PORT`` so that the certificate's
+    name can be checked.
+    """
     port = port or free_port(host)
-    endpoint = f"tcp/{host}:{port}"
-    with zenoh.open(router_config([endpoint], config_file=config_file)) as session:
-        yield endpoint, session
+    with zenoh.open(router_config([f"{scheme}/{host}:{port}"], config_file=config_file)) as session:
+        client_host = "localhost" if scheme == "tls" else host
+        yield f"{scheme}/{client_host}:{port}", session
+
+
+def render_template(text: str, *, role: str, ident: int | None = None) -> str:
+    """Fill ``${ROLE}`` and ``${ID}`` in a zenoh config template (per-process identity)."""
+    return text.replace("${ROLE}", role).replace("${ID}", "" if ident is None else str(ident))

@@ -75,3 +75,34 @@ def test_dockerfile_installs_the_project_with_console_scripts():
         assert f"./{p}" in {f"./{c}" for c in copied} or p in copied, p
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert {"agentd", "worldsim", "viscover"} <= set(scripts)
+
+
+def test_secure_compose_mounts_configs_and_uses_tls():
+    doc = yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, secure=True))
+    router = doc["services"]["router"]
+    assert router["command"][:2] == ["-c", "/secure/router.json5"]
+    assert "tls/0.0.0.0:7447" in router["command"] and "./secure:/secure:ro" in router["volumes"]
+    from agentd.daemon import build_parser as agent_parser
+
+    for name, svc in doc["services"].items():
+        if name == "router":
+            continue
+        assert svc["environment"]["VISCOVER_CONNECT"] == "tls/router:7447"
+        cmd = svc["command"]
+        assert cmd[cmd.index("--zenoh-config") + 1] == "/secure/client.json5"
+        if name != "worldsim":
+            assert agent_parser().parse_args(cmd[1:]).zenoh_config == "/secure/client.json5"
+
+
+def test_daemons_fill_the_config_template_with_their_identity(tmp_path):
+    import json
+
+    from bus import client_config
+
+    tpl = tmp_path / "client.json5"
+    tpl.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
+        "user": "${ROLE}${ID}", "password": "pw-${ROLE}${ID}"}}}}))
+    conf = client_config(["tcp/127.0.0.1:1"], config_file=str(tpl), role="agent", ident=3)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "agent3"
+    conf = client_config(["tcp/127.0.0.1:1"], config_file=str(tpl), role="world")
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "world"

@@ -44,7 +44,9 @@ class RunOptions:
     hz: float = 20.0
     world_hz: float = 50.0
     time_scale: float = 1.0
-    zenoh_config: str | None = None
+    zenoh_config: str | None = None     # client config template (${ROLE}, ${ID})
+    router_config: str | None = None    # config of the embedded router (auth, TLS, ACL)
+    listen_scheme: str = "tcp"          # "tls" with a router config that has TLS keys
     run_id: str | None = None
     log_level: str = "WARNING"
     start_timeout: float = 120.0
@@ -78,12 +80,17 @@ class Launch:
         self.summary_path = Path(self._tmp.name) / "summary.json"
 
     # -- processes ------------------------------------------------------------------
-    def _zenoh_args(self) -> list[str]:
+    def _zenoh_args(self, role: str = "agent", ident: int | None = None) -> list[str]:
+        from bus.config import render_template
+
         out = []
         for ep in ([self.endpoint] if self.endpoint else []):
             out += ["--connect", ep]
         if self.opts.zenoh_config:
-            out += ["--zenoh-config", self.opts.zenoh_config]
+            text = Path(self.opts.zenoh_config).read_text()
+            path = Path(self._tmp.name) / f"zenoh-{role}{'' if ident is None else ident}.json5"
+            path.write_text(render_template(text, role=role, ident=ident))
+            out += ["--zenoh-config", str(path)]
         return out
 
     def agent_command(self, i: int) -> list[str]:
@@ -91,7 +98,7 @@ class Launch:
         return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
-                *self._zenoh_args(),
+                *self._zenoh_args("agent", i),
                 *o.agent_args.get(i, [])]
 
     def world_command(self) -> list[str]:
@@ -99,7 +106,8 @@ class Launch:
         cmd = [sys.executable, "-m", "worldsim.daemon", "--scenario", o.scenario,
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
                "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
-               "--time-scale", str(o.time_scale), "--log-level", o.log_level, *self._zenoh_args()]
+               "--time-scale", str(o.time_scale), "--log-level", o.log_level,
+               *self._zenoh_args("world")]
         if o.steps is not None:
             cmd += ["--steps", str(o.steps)]
         if o.record:
@@ -128,8 +136,8 @@ class Launch:
             self.endpoint = self.opts.connect[0]
             self.router_session = None
         else:
-            self._router_cm = open_router(config_file=self.opts.zenoh_config
-                                          if self.opts.zenoh_config else None)
+            self._router_cm = open_router(config_file=self.opts.router_config,
+                                          scheme=self.opts.listen_scheme)
             self.endpoint, self.router_session = self._router_cm.__enter__()
         self.world = subprocess.Popen(self.world_command(), stdin=subprocess.DEVNULL)
         for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
@@ -141,8 +149,9 @@ class Launch:
         if self.router_session is not None:
             return self.router_session
         if not hasattr(self, "_observer"):
-            self._observer = zenoh.open(client_config([self.endpoint],
-                                                      config_file=self.opts.zenoh_config))
+            args = self._zenoh_args("observer")
+            cfg = args[args.index("--zenoh-config") + 1] if "--zenoh-config" in args else None
+            self._observer = zenoh.open(client_config([self.endpoint], config_file=cfg))
         return self._observer
 
     def stop(self, grace: float = 10.0) -> None:

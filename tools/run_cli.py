@@ -42,6 +42,16 @@ def _plot(pb, summary, path):
         sensing_range=pb.scenario.sensing_range))
 
 
+def _path(p):
+    if not p:
+        return None
+    from tools.fileio import CliError
+
+    if not Path(p).is_file():
+        raise CliError(f"{p}: no such file")
+    return str(Path(p).resolve())
+
+
 def _spawns(items, pb):
     from geometry.checks import InputError, check_agents
     from tools.fileio import CliError
@@ -103,7 +113,8 @@ def cmd_run(args) -> int:
     opts = RunOptions(scenario=str(Path(args.scenario).resolve()), steps=args.steps,
                       record=str(Path(args.record).resolve()) if args.record else None,
                       mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
-                      time_scale=args.time_scale, zenoh_config=args.zenoh_config,
+                      time_scale=args.time_scale, zenoh_config=_path(args.zenoh_config),
+                      router_config=_path(args.router_config), listen_scheme=args.listen,
                       log_level=args.agent_log_level, controller=args.controller,
                       spawn=_spawns(args.spawn, pb), retire=_retires(args.retire, pb),
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
@@ -184,7 +195,7 @@ def cmd_compose(args) -> int:
 
     pb = load_scenario(args.scenario)
     print(compose_yaml(args.scenario, len(pb.scenario.agents), run_id=args.run,
-                       steps=args.steps))
+                       steps=args.steps, secure=args.secure))
     return 0
 
 
@@ -195,6 +206,9 @@ def add_commands(sub) -> None:
     c.add_argument("scenario", help="scenario path relative to the repo root")
     c.add_argument("--run", default="compose", help="run id")
     c.add_argument("--steps", type=int)
+    c.add_argument("--secure", action="store_true",
+                   help="router with ./secure/router.json5 (auth, TLS, ACL); clients with "
+                        "./secure/client.json5 (template with ${ROLE}/${ID})")
     c.set_defaults(func=cmd_compose)
 
     r = sub.add_parser(
@@ -214,7 +228,14 @@ def add_commands(sub) -> None:
                    help="neighbors: positions only to who needs them; broadcast: baseline")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="use an existing zenoh router (e.g. tcp/10.0.0.5:7447)")
-    r.add_argument("--zenoh-config", metavar="FILE", help="zenoh config (JSON5) for all processes")
+    r.add_argument("--zenoh-config", metavar="FILE",
+                   help="zenoh client config (JSON5) for worldsim and agents; ${ROLE} (agent, "
+                        "world, observer) and ${ID} are filled in per process, e.g. for usrpwd "
+                        "credentials matching an ACL")
+    r.add_argument("--router-config", metavar="FILE",
+                   help="config of the embedded router: auth dictionary, TLS keys, ACL")
+    r.add_argument("--listen", choices=["tcp", "tls"], default="tcp",
+                   help="the embedded router's transport (tls needs --router-config with keys)")
     r.add_argument("--hz", type=float, default=20.0, help="realtime: agents' control rate")
     r.add_argument("--time-scale", type=float, default=1.0,
                    help="realtime: simulated seconds per wall-clock second")

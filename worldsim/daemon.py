@@ -483,7 +483,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    conf = client_config(connect, config_file=args.zenoh_config)
+    conf = client_config(connect, config_file=args.zenoh_config, role="world", ident=None)
     with zenoh.open(conf) as session:
         scene = None
         if not args.no_foxglove:
