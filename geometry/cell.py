@@ -146,7 +146,9 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     olen = np.hypot(*(outer_v - outer_u).T)
     sel = olen > 0
     th1, th2 = arcs(outer_u[sel], outer_v[sel])
-    nonzero = np.abs(th2 - th1) > 0
+    # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre) are no arcs:
+    # counted, they would claim the cell reaches r there (rho, radial extent)
+    nonzero = np.abs(th2 - th1) > 1e-12
     return seg_a, seg_b, seg_lab, th1[nonzero], th2[nonzero]
 
 
@@ -172,6 +174,8 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     density = density or Density.uniform()
     p = np.asarray(position, dtype=float).reshape(2)
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
+    if not np.all(np.isfinite(nb)):
+        raise ValueError("neighbour positions must be finite")
     vis = visibility_polygon(env, p, max_range=sensing_range) - p
     labels = np.full(len(vis), OBSTACLE, dtype=int)
     ring = vis
@@ -241,7 +245,13 @@ def radial_extent(cell: Cell, direction, tol: float) -> float:
         if ok.any():
             best = float(t[ok].min())
     if cell.sensing_range is not None and len(cell.arc_theta1):
-        best = min(best, float(cell.sensing_range))
+        # only arcs that actually span this direction bound the ray at r
+        ang = math.atan2(d[1], d[0])
+        lo = np.minimum(cell.arc_theta1, cell.arc_theta2)
+        width = np.abs(cell.arc_theta2 - cell.arc_theta1)
+        rel = np.mod(ang - lo, 2 * math.pi)
+        if np.any(rel <= width):
+            best = min(best, float(cell.sensing_range))
     return 0.0 if not np.isfinite(best) else best
 
 

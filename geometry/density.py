@@ -30,7 +30,8 @@ __all__ = ["Density", "Moments", "region_moments"]
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(12)
 _GL_S = 0.5 * (_GL_NODES + 1.0)
 _GL_W = 0.5 * _GL_WEIGHTS
-_MAX_PANELS = 256
+_MAX_PANELS = 200_000  # per piece; only reached for sigma ~ length / 1e5
+_WINDOW = 40.0  # beyond 40 sigma in y a Gaussian is exactly 0 in double precision
 
 
 @dataclass(frozen=True)
@@ -102,16 +103,37 @@ def _fan(a: np.ndarray, b: np.ndarray, r: float, th1: np.ndarray, th2: np.ndarra
     return area, np.array([mx, my]), polar
 
 
-def _nodes(a, b, r, th1, th2, h_panel):
-    """Gauss-Legendre nodes (x, y, w*dy/ds) on all boundary pieces."""
+def _nodes(a, b, r, th1, th2, h_panel, window=None):
+    """Gauss-Legendre nodes (x, y, w*dy/ds) on all boundary pieces.
+
+    Panels are at most ``h_panel`` long. With ``window = (my, half_width)`` the straight
+    pieces are only sampled where |y - my| <= half_width: outside, the component's
+    factor exp(-(y-my)^2/2vy) is exactly zero in double precision, so narrow Gaussians
+    on long walls cost panels only where they matter.
+    """
     xs, ys, ws = [], [], []
     if len(a):
         d = b - a
         length = np.hypot(d[:, 0], d[:, 1])
-        npan = np.clip(np.ceil(length / h_panel), 1, _MAX_PANELS).astype(int)
+        s0 = np.zeros(len(a))
+        s1 = np.ones(len(a))
+        if window is not None:
+            my, half = window
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lo = (my - half - a[:, 1]) / d[:, 1]
+                hi = (my + half - a[:, 1]) / d[:, 1]
+            flat = d[:, 1] == 0
+            inside_flat = np.abs(a[:, 1] - my) <= half
+            s0 = np.where(flat, np.where(inside_flat, 0.0, 1.0), np.clip(np.minimum(lo, hi), 0, 1))
+            s1 = np.where(flat, np.where(inside_flat, 1.0, 1.0), np.clip(np.maximum(lo, hi), 0, 1))
+        span = s1 - s0
+        keep = span > 0
+        a, d, length, s0, span = a[keep], d[keep], length[keep], s0[keep], span[keep]
+        npan = np.clip(np.ceil(span * length / h_panel), 1, _MAX_PANELS).astype(int)
         seg = np.repeat(np.arange(len(a)), npan)
-        start = np.concatenate([np.arange(n) for n in npan]) / np.repeat(npan, npan)
-        width = 1.0 / np.repeat(npan, npan)
+        rep = np.repeat(npan, npan)
+        start = s0[seg] + span[seg] * np.concatenate([np.arange(n) for n in npan] or [[]]) / rep
+        width = span[seg] / rep
         s = start[:, None] + width[:, None] * _GL_S[None, :]
         xs.append((a[seg, 0][:, None] + s * d[seg, 0][:, None]).ravel())
         ys.append((a[seg, 1][:, None] + s * d[seg, 1][:, None]).ravel())
@@ -182,9 +204,12 @@ def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.
     first = density.base * first1
     polar = density.base * polar1
     if not density.is_uniform:
-        h_panel = float(np.sqrt(density.variances.min()))
-        x, y, w = _nodes(a, b, radius, th1, th2, h_panel)
         for m, v, h in zip(density.means, density.variances, density.peaks):
+            sig = float(np.sqrt(min(v)))
+            x, y, w = _nodes(a, b, radius, th1, th2, sig,
+                             window=(float(m[1] - o[1]), _WINDOW * float(np.sqrt(v[1]))))
+            if len(x) == 0:
+                continue
             gm, gf, gp = _gaussian_green(x, y, w, m - o, v, h)
             mass += gm
             first = first + gf

@@ -192,3 +192,47 @@ def test_radial_extent_keeps_step_inside():
             q = p + t * d
             assert env.free.buffer(1e-9).covers(Point(*q))
             assert Polygon(cell.ring).buffer(1e-9).covers(Point(*q))
+
+
+def test_step_from_a_reflex_arc_vertex_with_range_stays_in_free_space():
+    """Review finding: with a range, a direction covered by no arc got extent r."""
+    from agentd.controller import control
+
+    env = build_environment([(-10, -10), (10, -10), (10, 10), (-10, 10)],
+                            [[(0, 0), (1, 0), (1, 1), (0, 1)]], delta=0.1)
+    verts = np.asarray(env.components[0].interiors[0].coords)[:-1]
+    for p in verts:
+        u = (p - verts.mean(0)) / np.hypot(*(p - verts.mean(0)))
+        for r in (3.0, None):
+            cmd = control(env, p, [p + 0.02 * u], density=Density.uniform(), gain=1.0, dt=0.1,
+                          sensing_range=r)
+            q = p + 0.1 * cmd.velocity
+            assert env.distance_to_free(q[None])[0] <= 1e-9
+            assert env.clearance(q[None])[0] >= env.delta - 1e-9
+
+
+def test_no_spurious_arcs_for_boundary_points():
+    env = build_environment([(0, 0), (10, 0), (10, 6), (0, 6)], [[(3, 2), (5, 2), (5, 4), (3, 4)]],
+                            delta=0.3)
+    for k in range(env.n_edges):
+        p = 0.5 * (env.edge_a[k] + env.edge_b[k])
+        c = compute_cell(env, p, [], sensing_range=100.0)
+        assert len(c.arc_theta1) == 0
+        assert c.rho == pytest.approx(np.hypot(*(c.ring - p).T).max())
+
+
+@pytest.mark.parametrize("v,mean,side", [(1e-7, (0.123, 0.877), 1.0), (1e-8, (0.123, 0.877), 1.0),
+                                         (1e-10, (0.5, 0.5), 1.0), (1e-5, (37.3, 61.7), 100.0)])
+def test_narrow_gaussians_on_long_walls(v, mean, side):
+    """Review finding: a cap on panels per wall lost narrow Gaussians (error up to 163 %)."""
+    ring = np.array([[0, 0], [side, 0], [side, side], [0, side]], float)
+    d = Density.gaussian_mixture(0.0, [(mean, (v, v), 1.0)])
+    mom = region_moments(d, np.zeros(2), ring, np.roll(ring, -1, axis=0))
+    assert mom.mass == pytest.approx(2 * math.pi * v, rel=1e-9)
+    assert mom.centroid(np.zeros(2)) == pytest.approx(np.array(mean), rel=1e-9)
+
+
+def test_non_finite_neighbours_are_refused():
+    env = build_environment([(0, 0), (4, 0), (4, 4), (0, 4)], delta=0.1)
+    with pytest.raises(ValueError, match="finite"):
+        compute_cell(env, (1, 1), [(math.nan, 1.0)])
