@@ -240,9 +240,10 @@ class AgentDaemon:
                     query.drop()
                 return
             snap = self.snap.get(msg.tick)
+            unplaced = "/tile/u/u/" in str(query.key_expr)
             if snap is None:
                 if self.latest_tick >= 0 and msg.tick == self.latest_tick + 1 or \
-                        self.latest_tick < 0 and msg.tick == 0:
+                        self.latest_tick < 0 and (msg.tick == 0 or unplaced):
                     # the querier is one tick ahead: we get that tick's state as soon as
                     # worldsim closes ours; answer then
                     self.pending.append((query, msg))
@@ -400,19 +401,22 @@ class AgentDaemon:
         """Ask the tiles meeting the annulus inner < d <= radius who is there."""
         tiles = [t for t in self.tiles.meeting_disc(p, radius)
                  if self.tiles.farthest(t, p) > inner]
+        keys = [self.keys.tile_query(ix, iy) for ix, iy in tiles]
+        if getattr(self, "_ask_unplaced", False):
+            keys.append(self.keys.tile_unplaced_query())  # newcomers of this tick
         q = m.Discover(sender=self.id, tick=tick, position=(float(p[0]), float(p[1])),
                        radius=radius, inner=inner, listen=[float(a) for a in self.know.announce],
                        stamp_ns=time.time_ns())
         data = m.encode(q)
         handlers = []
-        for ix, iy in tiles:
-            handlers.append(self.s.get(self.keys.tile_query(ix, iy), payload=data,
+        for key in keys:
+            handlers.append(self.s.get(key, payload=data,
                                        target=zenoh.QueryTarget.ALL,
                                        consolidation=zenoh.ConsolidationMode.NONE,
                                        timeout=self.query_timeout))
             self.counters.sent(None, len(data))
         with self.counters.lock:
-            self.counters.queries += len(tiles)
+            self.counters.queries += len(keys)
         found: dict[int, m.Found] = {}
         for h in handlers:
             for reply in h:
@@ -456,6 +460,9 @@ class AgentDaemon:
                     query.drop()
             self.pending = keep
         self._update_queryables(p)
+        if getattr(self, "_unplaced", None) is not None:
+            self._unplaced.undeclare()
+            self._unplaced = None
 
     def _lockstep_tick(self, st: m.State) -> None:
         t = st.tick
@@ -472,10 +479,12 @@ class AgentDaemon:
                 self.counters.drop()
         if self.map_mode == "sensed":
             self._sense(st)
+        self._ask_unplaced = False
         if st.epoch != self._epoch:
             # an agent (re)joined somewhere: it may sit inside our completeness radius
             self._epoch = st.epoch
             self.know.completeness[:] = 0.0
+            self._ask_unplaced = True
         self._open_tick(st)
         ann = self.know.announce.copy()
         msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
@@ -704,9 +713,15 @@ class AgentDaemon:
         lv = self.s.liveliness()
         lsubs = [lv.declare_subscriber(k.alive_agents(), self._on_alive, history=True),
                  lv.declare_subscriber(k.alive_world(), self._on_world_alive, history=True)]
-        self._update_queryables(np.asarray(self.pb.scenario.agents[self.id], float)
-                                if self.id < len(self.pb.scenario.agents) else
-                                np.asarray(self.pb.env.free.representative_point().coords[0]))
+        if self.id < len(self.pb.scenario.agents):
+            self._update_queryables(np.asarray(self.pb.scenario.agents[self.id], float))
+        # Until its first state an agent does not know where it is (a spawned or restarted
+        # one); it is reachable on the "unplaced" key, which agents query at the tick the
+        # join epoch changes (the tick worldsim first includes the newcomer), and it
+        # answers as soon as it has that state. Declared before the liveliness token, so
+        # it is in place before anybody can know about this agent.
+        self._unplaced = self.s.declare_queryable(k.tile_unplaced(self.id), self._on_query,
+                                                  complete=False)
         token = lv.declare_token(k.alive_agent(self.id))
         try:
             if self.mode == "lockstep":

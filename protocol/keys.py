@@ -70,6 +70,14 @@ class RunKeys:
     def tile_query(self, ix: int, iy: int) -> str:
         return f"{self.prefix}/tile/{ix}/{iy}/*"
 
+    def tile_unplaced(self, agent: int) -> str:
+        """Queryable of an agent that does not know its position yet (before its first
+        state): newcomers are found here at the tick they join."""
+        return f"{self.prefix}/tile/u/u/{agent}"
+
+    def tile_unplaced_query(self) -> str:
+        return f"{self.prefix}/tile/u/u/*"
+
     def disc(self, agent: int) -> str:
         return f"{self.prefix}/disc/{agent}"
 

@@ -40,10 +40,12 @@ def test_spawn_and_retire_keep_local_cells_exact_and_reconverge(tmp_path):
     for t in sorted(cmds):
         if t < joined:
             continue
-        ids = sorted(pos[t])
+        # the live agents of the tick: those that answered it (a retiring agent's last
+        # state may go out while it is already stopping)
+        ids = sorted(i for i in cmds[t] if i in pos[t])
         allp = np.array([pos[t][i] for i in ids])
         for i, c in cmds[t].items():
-            if i not in pos[t]:
+            if i not in ids:
                 continue
             k = ids.index(i)
             central = compute_cell(pb.env, allp[k], np.delete(allp, k, 0))

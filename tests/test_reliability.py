@@ -246,9 +246,11 @@ def test_restarted_agent_rejoins_and_is_certified(tmp_path):
 
     pb = parse_scenario(d)
     for t in back[:5] + back[-3:]:
-        allp = np.array([pos[t][i] for i in sorted(pos[t])])
-        for i, c in cmds[t].items():
-            central = compute_cell(pb.env, allp[i], np.delete(allp, i, 0))
+        ids = sorted(cmds[t])
+        allp = np.array([pos[t][i] for i in ids])
+        for k, i in enumerate(ids):
+            c = cmds[t][i]
+            central = compute_cell(pb.env, allp[k], np.delete(allp, k, 0))
             assert c["certified"]
             assert np.abs(np.array(c["centroid"]) - central.centroid).max() <= 1e-9
 
