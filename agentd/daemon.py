@@ -182,6 +182,7 @@ class AgentDaemon:
         self.latest_tick = -1
         self.inbox: dict[int, dict[int, m.Position]] = defaultdict(dict)
         self.alive: set[int] = set()
+        self.dead: set[int] = set()  # seen leaving (liveliness DELETE) and not back
         self.world_alive = False
         self.world_gone_since: float | None = None
         self.stop = threading.Event()
@@ -318,8 +319,10 @@ class AgentDaemon:
                 return
             if up:
                 self.alive.add(k)
+                self.dead.discard(k)
             else:
                 self.alive.discard(k)
+                self.dead.add(k)
                 self.know.forget(k)
         elif kind == "world_alive":
             self.world_alive = ev[2]
@@ -469,7 +472,10 @@ class AgentDaemon:
         p = np.asarray(st.position, dtype=float)
         if self.comm == "broadcast":
             self.know.begin_tick(t, p, st.max_step)
-            contacts = sorted(self.alive - {self.id})
+            # everyone of the scenario (worldsim waited for all of them) plus joiners,
+            # minus the departed: independent of when each liveliness PUT arrived here
+            everyone = set(range(len(self.pb.scenario.agents))) | self.alive
+            contacts = sorted(everyone - self.dead - {self.id})
         else:
             contacts = self.know.begin_tick(t, p, st.max_step)
         if st.density is not None:
@@ -495,7 +501,7 @@ class AgentDaemon:
         deadline = time.monotonic() + self.tick_timeout
         while not self.stop.is_set():
             box = self.inbox.get(t, {})
-            missing = [k for k in contacts if k not in box and k in self.alive]
+            missing = [k for k in contacts if k not in box and k not in self.dead]
             if not missing:
                 break
             if time.monotonic() > deadline:
@@ -510,6 +516,8 @@ class AgentDaemon:
                 log.warning("state message during tick %d ignored", t)
                 continue
             self._handle(ev)
+        if self.stop.is_set():
+            return  # stopping mid-tick: never act on a partial view
         box = self.inbox.pop(t, {})
         for old in [k for k in self.inbox if k < t]:
             del self.inbox[old]

@@ -129,16 +129,8 @@ class Environment:
         return int(np.argmin(d))
 
 
-def build_environment(boundary, obstacles=(), *, delta: float,
-                      arc_segments: int = DEFAULT_ARC_SEGMENTS) -> Environment:
-    """Build Q from rings (either orientation) and contract it by ``delta``.
-
-    The rings must already be valid (the scenario model checks that); this function only
-    orients and prepares them.
-    """
-    region = orient(Polygon(boundary, [list(o) for o in obstacles]), sign=1.0)
-    free, offset = contract(region, delta, arc_segments=arc_segments)
-    comps = tuple(orient(p, sign=1.0) for p in _polygons(free))
+def edge_arrays(comps):
+    """Oriented edges of polygons: (a, b, index of the previous edge, component index)."""
     a_list, b_list, prev_list, comp_list = [], [], [], []
     base = 0
     for ci, poly in enumerate(comps):
@@ -150,17 +142,26 @@ def build_environment(boundary, obstacles=(), *, delta: float,
             prev_list.append(base + (np.arange(n) - 1) % n)
             comp_list.append(np.full(n, ci))
             base += n
+    if not a_list:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    return (np.concatenate(a_list), np.concatenate(b_list), np.concatenate(prev_list),
+            np.concatenate(comp_list))
+
+
+def build_environment(boundary, obstacles=(), *, delta: float,
+                      arc_segments: int = DEFAULT_ARC_SEGMENTS) -> Environment:
+    """Build Q from rings (either orientation) and contract it by ``delta``.
+
+    The rings must already be valid (the scenario model checks that); this function only
+    orients and prepares them.
+    """
+    region = orient(Polygon(boundary, [list(o) for o in obstacles]), sign=1.0)
+    free, offset = contract(region, delta, arc_segments=arc_segments)
+    comps = tuple(orient(p, sign=1.0) for p in _polygons(free))
+    edge_a, edge_b, edge_prev, edge_comp = edge_arrays(comps)
     minx, miny, maxx, maxy = region.bounds
     scale = float(math.hypot(maxx - minx, maxy - miny))
     shapely.prepare(region)
-    if comps:
-        edge_a = np.concatenate(a_list)
-        edge_b = np.concatenate(b_list)
-        edge_prev = np.concatenate(prev_list)
-        edge_comp = np.concatenate(comp_list)
-    else:
-        edge_a = edge_b = np.zeros((0, 2))
-        edge_prev = edge_comp = np.zeros(0, dtype=int)
     if not free.is_empty:
         shapely.prepare(free)
     boundary_geom = region.boundary

@@ -31,7 +31,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.polygon import orient
 
-from .environment import Environment, _polygons
+from .environment import Environment, _polygons, edge_arrays
 from .visibility import point_segment_distance, visibility_polygon
 
 __all__ = ["scan_exact", "scan_lidar", "environment_of_region", "local_environment"]
@@ -40,27 +40,15 @@ __all__ = ["scan_exact", "scan_lidar", "environment_of_region", "local_environme
 def environment_of_region(region: Polygon, *, tol_scale: float | None = None) -> Environment:
     """An Environment whose free space is ``region`` itself (no contraction): for sensing."""
     comps = tuple(orient(p, sign=1.0) for p in _polygons(region))
-    a_list, b_list, prev_list, comp_list = [], [], [], []
-    base = 0
-    for ci, poly in enumerate(comps):
-        for ring in [poly.exterior, *poly.interiors]:
-            xy = np.asarray(ring.coords, dtype=float)[:-1]
-            n = len(xy)
-            a_list.append(xy)
-            b_list.append(np.roll(xy, -1, axis=0))
-            prev_list.append(base + (np.arange(n) - 1) % n)
-            comp_list.append(np.full(n, ci))
-            base += n
+    edge_a, edge_b, edge_prev, edge_comp = edge_arrays(comps)
     minx, miny, maxx, maxy = region.bounds
     scale = tol_scale or float(math.hypot(maxx - minx, maxy - miny))
     free = shapely.MultiPolygon(comps) if len(comps) > 1 else (comps[0] if comps else Polygon())
     if not free.is_empty:
         shapely.prepare(free)
     return Environment(region=free, delta=0.0, arc_segments=0, offset=0.0, free=free,
-                       components=comps, edge_a=np.concatenate(a_list) if a_list else np.zeros((0, 2)),
-                       edge_b=np.concatenate(b_list) if b_list else np.zeros((0, 2)),
-                       edge_prev=np.concatenate(prev_list) if prev_list else np.zeros(0, int),
-                       edge_component=np.concatenate(comp_list) if comp_list else np.zeros(0, int),
+                       components=comps, edge_a=edge_a, edge_b=edge_b, edge_prev=edge_prev,
+                       edge_component=edge_comp,
                        scale=scale, tol=1e-9 * max(1.0, scale), _region_boundary=free.boundary)
 
 
