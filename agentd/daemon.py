@@ -28,11 +28,13 @@ import time
 from collections import defaultdict
 
 import numpy as np
+import shapely
 import zenoh
 
 from agentd.controller import control
 from agentd.knowledge import Knowledge
 from bus import client_config
+from bus.config import add_zenoh_arguments, connect_endpoints
 from bus.publishers import PublisherCache
 from geometry import OutsideFreeSpaceError, sector_support
 from protocol import messages as m
@@ -107,23 +109,25 @@ class Counters:
         self.queries = self.query_replies = self.dropped = 0
         self.lock = threading.Lock()
 
-    def sent(self, peer, nbytes):
+    def _count(self, slot: int, peer, nbytes) -> None:
+        """slot 0: sent, slot 2: received (per-peer columns are [msgs, bytes] pairs)."""
         with self.lock:
-            self.sent_msgs += 1
-            self.sent_bytes += nbytes
+            if slot == 0:
+                self.sent_msgs += 1
+                self.sent_bytes += nbytes
+            else:
+                self.recv_msgs += 1
+                self.recv_bytes += nbytes
             if peer is not None:
                 c = self.per_peer[peer]
-                c[0] += 1
-                c[1] += nbytes
+                c[slot] += 1
+                c[slot + 1] += nbytes
+
+    def sent(self, peer, nbytes):
+        self._count(0, peer, nbytes)
 
     def received(self, peer, nbytes):
-        with self.lock:
-            self.recv_msgs += 1
-            self.recv_bytes += nbytes
-            if peer is not None:
-                c = self.per_peer[peer]
-                c[2] += 1
-                c[3] += nbytes
+        self._count(2, peer, nbytes)
 
     def drop(self):
         with self.lock:
@@ -355,8 +359,6 @@ class AgentDaemon:
         if not (minx <= x <= maxx and miny <= y <= maxy):
             return False
         if self.controller == "vlvc" and self.map_mode == "known":
-            import shapely
-
             return bool(shapely.intersects_xy(self.pb.env.region, x, y))
         return True
 
@@ -800,10 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--id", type=int, required=True, help="agent id (index in the scenario)")
     ap.add_argument("--scenario", required=True, help="scenario JSON (the known map)")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
-                         "default: $VISCOVER_CONNECT)")
-    ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh config file (JSON5)")
+    add_zenoh_arguments(ap)
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
@@ -834,9 +833,7 @@ def main(argv=None) -> int:
     if args.id < 0:
         print("agentd: error: --id must be >= 0", file=sys.stderr)
         return EXIT_USAGE
-    import os
-
-    connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
+    connect = connect_endpoints(args)
     conf = client_config(connect, config_file=args.zenoh_config, role="agent", ident=args.id)
     with zenoh.open(conf) as session:
         try:

@@ -8,7 +8,8 @@ import socket
 
 import zenoh
 
-__all__ = ["client_config", "router_config", "open_router", "free_port", "render_template"]
+__all__ = ["client_config", "router_config", "open_router", "free_port", "render_template",
+           "add_zenoh_arguments", "connect_endpoints"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -76,6 +77,22 @@ def open_router(*, host: str = "127.0.0.1", port: int | None = None,
     with zenoh.open(router_config([f"{scheme}/{host}:{port}"], config_file=config_file)) as session:
         client_host = "localhost" if scheme == "tls" else host
         yield f"{scheme}/{client_host}:{port}", session
+
+
+def add_zenoh_arguments(ap) -> None:
+    """--connect and --zenoh-config, shared by agentd and worldsim."""
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                         "default: $VISCOVER_CONNECT, comma-separated)")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh client config (JSON5); ${ROLE} and ${ID} are filled in")
+
+
+def connect_endpoints(args) -> list[str]:
+    """--connect, else $VISCOVER_CONNECT (how compose points the services at the router)."""
+    import os
+
+    return args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
 
 
 def render_template(text: str, *, role: str, ident: int | None = None) -> str:

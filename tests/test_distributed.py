@@ -97,7 +97,6 @@ def test_mcap_is_readable_without_the_project(lockstep_runs):
     assert "scenario" in meta and json.loads(meta["scenario"]["json"])["name"] == "scene_b"
     assert ("viscover.Position", "json") in schemas
     assert set(counts.values()) == {1}
-    stats = reader.get_summary().statistics if False else None  # noqa: F841
     with open(log.path, "rb") as f:
         summ = make_reader(f).get_summary()
     assert summ is not None and summ.statistics.message_count == len(log.records)
@@ -134,14 +133,6 @@ def test_load_near_degree_and_flat_in_n_while_broadcast_grows(tmp_path):
         assert bcast == pytest.approx(n - 1), bcast
     change = rows[32][2] / rows[8][2] - 1
     assert abs(change) < 0.25, change
-
-
-def _killer(launch, victim, at_tick, killed):
-    def on_tick(msg):
-        if msg.tick == at_tick and not killed:
-            os.kill(launch.agents[victim].pid, signal.SIGKILL)
-            killed.append(msg.tick)
-    return on_tick
 
 
 def test_killed_agent_does_not_stall_and_others_recover(tmp_path):

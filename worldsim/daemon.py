@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from bus import client_config
+from bus.config import add_zenoh_arguments, connect_endpoints
 from bus.publishers import PublisherCache
 from protocol import messages as m
 from protocol.keys import RunKeys
@@ -41,6 +42,7 @@ from tools.scenario_io import Problem, ScenarioError, load_scenario
 
 from .dynamics import integrate
 from .recorder import Recorder
+from .simulate import count_collisions
 
 __all__ = ["WorldSim", "main"]
 
@@ -206,8 +208,6 @@ class WorldSim:
                 if self.safety:
                     log.warning("refused command of agent %d: would leave Q_delta", i)
                     new[i] = self.pos[i]
-        from worldsim.simulate import count_collisions
-
         self.collisions += len(count_collisions(env.region, self.pos, new))
         step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
         self.pos = new
@@ -437,9 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "traffic of the run to MCAP.")
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="zenoh router endpoint (repeatable; default: $VISCOVER_CONNECT)")
-    ap.add_argument("--zenoh-config", metavar="FILE")
+    add_zenoh_arguments(ap)
     ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     ap.add_argument("--steps", type=int, help="tick limit (default: the scenario's max_steps)")
     ap.add_argument("--record", metavar="RUN.mcap", help="record all traffic to this MCAP")
@@ -474,9 +472,7 @@ def main(argv=None) -> int:
     except (ScenarioError, ValueError) as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    import os
-
-    connect = args.connect or [e for e in os.environ.get("VISCOVER_CONNECT", "").split(",") if e]
+    connect = connect_endpoints(args)
     try:
         spawns = _parse_spawns(args.spawn)
         schedule = _load_schedule(args.density_schedule) if args.density_schedule else None
