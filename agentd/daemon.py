@@ -582,7 +582,8 @@ class AgentDaemon:
         offset = env.delta / math.cos(math.pi / (4 * q))  # exact for segment buffers
         self.local_env = local_environment(st.position, np.asarray(st.scan.vertices),
                                            np.asarray(st.scan.obstacle), delta=env.delta,
-                                           offset=offset, arc_segments=q)
+                                           offset=offset, arc_segments=q,
+                                           sensor_range=st.scan.max_range)
 
     def _control(self, p, known: dict[int, np.ndarray]):
         ids = sorted(known)

@@ -74,6 +74,14 @@ def _mark_edges(q_env: Environment, verts: np.ndarray) -> np.ndarray:
 def scan_exact(q_env: Environment, p, *, max_range: float | None = None):
     """The exact polygon sensor: (vertices (k, 2), obstacle flags (k,)) of V_Q(p)."""
     v = visibility_polygon(q_env, p, max_range=max_range)
+    if max_range is not None:
+        # a range sensor sees nothing beyond r: cut the polygon at the disc (its arcs
+        # become window edges, since they lie on no wall)
+        p = np.asarray(p, float)
+        view = shapely.make_valid(Polygon(v)).intersection(
+            Point(float(p[0]), float(p[1])).buffer(max_range, quad_segs=32))
+        part = min(_polygons(view), key=lambda g: g.distance(Point(*p)))
+        v = np.asarray(orient(part, 1.0).exterior.coords)[:-1]
     return v, _mark_edges(q_env, v)
 
 
@@ -101,8 +109,13 @@ def scan_lidar(q_env: Environment, p, beams: int, *, max_range: float | None = N
 
 
 def local_environment(p, verts, obstacle, *, delta: float, offset: float,
-                      arc_segments: int) -> Environment:
-    """The agent's own Q_delta around p, from one scan (see the module docstring)."""
+                      arc_segments: int, sensor_range: float | None = None) -> Environment:
+    """The agent's own Q_delta around p, from one scan (see the module docstring).
+
+    With a range-limited sensor a wall just beyond the range is unseen, yet its delta
+    band reaches inside; only the disc of radius ``sensor_range - offset`` is certain,
+    so the free space is cut there.
+    """
     view = shapely.make_valid(Polygon(np.asarray(verts, float)))
     walls = [LineString([tuple(verts[k]), tuple(verts[(k + 1) % len(verts)])])
              for k in np.flatnonzero(np.asarray(obstacle, bool))]
@@ -110,6 +123,9 @@ def local_environment(p, verts, obstacle, *, delta: float, offset: float,
     if walls:
         grown = shapely.union_all([w.buffer(offset, quad_segs=arc_segments) for w in walls])
         free = view.difference(grown)
+    if sensor_range is not None:
+        free = free.intersection(Point(float(p[0]), float(p[1])).buffer(
+            max(sensor_range - offset, 0.0), quad_segs=32))
     parts = _polygons(free)
     if not parts:
         return environment_of_region(Polygon())

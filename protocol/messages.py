@@ -49,6 +49,7 @@ class Scan(BaseModel):
     model_config = _WIRE
     vertices: Annotated[list[Vec2], Field(min_length=1, max_length=20_000)]
     obstacle: Annotated[list[bool], Field(min_length=1, max_length=20_000)]
+    max_range: Radius | None = Field(default=None, description="the sensor's range, if limited")
 
     @model_validator(mode="after")
     def _same_length(self):

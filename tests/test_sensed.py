@@ -89,3 +89,32 @@ def test_distributed_sensed_cells_equal_known_map_every_tick(tmp_path, name):
             assert c["certified"]
     print(f"{name}: worst sensed-vs-map centroid difference {worst:.2e}")
     assert worst < 2e-3
+
+
+def test_range_limited_sensor_sees_nothing_beyond_its_range():
+    pb = load_scenario(ROOT / "scenarios" / "scene_b.json")
+    q_env = environment_of_region(pb.env.region)
+    pos = np.asarray(pb.scenario.agents, float)
+    r = 3.0
+    q = pb.scenario.arc_segments
+    offset = pb.env.delta / math.cos(math.pi / (4 * q))
+    sensor = r + offset  # a sensor must reach delta beyond the cell to vouch for it
+    for i, p in enumerate(pos):
+        v, flags = scan_exact(q_env, p, max_range=sensor)
+        assert np.hypot(*(v - p).T).max() <= sensor * (1 + 1e-9)
+        vl, fl = scan_lidar(q_env, p, 360, max_range=sensor)
+        assert np.hypot(*(vl - p).T).max() <= sensor * (1 + 1e-9)
+        loc = local_environment(p, v, flags, delta=pb.env.delta, offset=offset,
+                                arc_segments=q, sensor_range=sensor)
+        # nothing the agent can reach is closer than delta to a wall, seen or not
+        import shapely
+        from shapely.geometry import Polygon
+
+        cell = compute_cell(loc, p, np.delete(pos, i, 0))
+        ring = shapely.get_coordinates(Polygon(cell.ring).exterior.segmentize(0.05))
+        assert pb.env.clearance(ring).min() >= pb.env.delta * (1 - 1e-9)
+        others = np.delete(pos, i, 0)
+        known = compute_cell(pb.env, p, others, sensing_range=r)
+        sensed = compute_cell(loc, p, others, sensing_range=r)
+        # the range disc is polygonised in the scan (32 segments per quarter)
+        assert sensed.area == pytest.approx(known.area, rel=2e-3)

@@ -251,7 +251,7 @@ class WorldSim:
         else:
             v, flags = scan_lidar(self._q_env, p, self.beams, max_range=self.sensor_range)
         return m.Scan(vertices=[(float(x), float(y)) for x, y in v],
-                      obstacle=[bool(f) for f in flags])
+                      obstacle=[bool(f) for f in flags], max_range=self.sensor_range)
 
     # -- loops ------------------------------------------------------------------------
     def _run_lockstep(self, progress=None) -> None:
