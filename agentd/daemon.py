@@ -195,6 +195,7 @@ class AgentDaemon:
         self._queryables: dict[tuple[int, int], zenoh.Queryable] = {}
         self.closed_tick = -1
         self._epoch = 0
+        self._placed_tick: int | None = None
         self.density = problem.density
 
     # -- zenoh plumbing -------------------------------------------------------------
@@ -465,9 +466,14 @@ class AgentDaemon:
                     query.drop()
             self.pending = keep
         self._update_queryables(p)
+        # keep the unplaced queryable through the first tick: neighbours may still ask it
+        # for that tick while the new tile queryable is on its way to the router
         if getattr(self, "_unplaced", None) is not None:
-            self._unplaced.undeclare()
-            self._unplaced = None
+            if self._placed_tick is None:
+                self._placed_tick = st.tick
+            elif st.tick > self._placed_tick:
+                self._unplaced.undeclare()
+                self._unplaced = None
 
     def _lockstep_tick(self, st: m.State) -> None:
         t = st.tick
