@@ -497,7 +497,7 @@ class AgentDaemon:
         if st.epoch != self._epoch:
             # an agent (re)joined somewhere: it may sit inside our completeness radius
             self._epoch = st.epoch
-            self.know.completeness[:] = 0.0
+            self.know.reset()
             self._ask_unplaced = True
         self._open_tick(st)
         ann = self.know.announce.copy()
@@ -534,6 +534,7 @@ class AgentDaemon:
             # a position from a non-contact is still that agent's true position now
             known[k] = np.asarray(pm.position, float)
             self.know.record(k, pm.position, _full(pm.listen), ann)
+        self.know.settle()  # contacts not heard from (timed out) are unknown now
         if self.delay_ms > 0:  # fault injection: a slow agent (see --delay-ms)
             time.sleep(self.delay_ms / 1000.0)
         cmd = self._control(p, known)
@@ -547,6 +548,10 @@ class AgentDaemon:
                 full = self.know.query_radius(support, st.max_step)
                 inner = 0.0
                 radius = min(full, max(2.0 * self.tiles.size, float(self.know.completeness.min())))
+                if known:
+                    # with partners the cell is near its true size: one query with the
+                    # slack of query_radius keeps the certificate for many ticks
+                    radius = full
                 while True:
                     found = self._discover(t, p, radius, inner)
                     for k, f in found.items():

@@ -18,11 +18,24 @@ The rule (lockstep):
   same numbers, so each knows whom to send to and whom to wait for; with the cap, two
   agents farther than 2r apart at tick t never exchange positions.
 * The *completeness radii* C_k(t): every agent in sector k closer than C_k is known at
-  tick t. After a discovery query of radius R, C_k = R. Otherwise
-  ``C_k(t) = min over k' in {k-1, k, k+1} of min(C_k'(t-1), A_k'(t-1), cap) - 2 s``:
-  a non-partner was beyond those radii at t-1, moved at most s (and we at most s), and
-  as long as 2s < 0.7 * min C its direction changed by less than one sector (otherwise
-  the minimum over all sectors is taken).
+  tick t. They are the minimum of two bounds:
+
+  - the *isotropic* bound D(t): after a discovery query of radius R, D = R (everybody
+    within R is known); each tick D falls by 2 s (an unknown agent and we each moved at
+    most s). D needs no direction, so it does not smear across sectors;
+  - *ghosts*: an agent known at t-1 that is no partner at t (or whose message did not
+    come) is remembered at its last position q with an uncertainty u, the sum of s since
+    then. It is somewhere in the disc (q, u), so it bounds C_k only in the sectors that
+    disc covers, by ``|q - p| - u``. A ghost is dropped when D alone is the stronger
+    bound, when it is heard again, or at the next discovery query.
+
+  With a sensing range r a cell that reaches the range circle in sector k needs
+  everybody within 2r known; nobody talks beyond 2r, so only a query at that very tick
+  certifies it, and such agents query every tick.
+
+  (An earlier rule, ``C_k = min over k' in {k-1, k, k+1} of min(C_k', A_k') - 2 s``, was
+  sound but smeared the smallest sector over all of them within a few ticks: 45 % of
+  agent-ticks needed a query in a 16-agent run.)
 * The cell is *certified* when ``2 B_k <= C_k`` for every sector (the adaptive-radius
   argument of Cortes et al. 2004, per direction). Otherwise the agent discovers with a
   spatially scoped query of radius ``R >= 2 max B_k`` and recomputes; adding agents only
@@ -73,8 +86,11 @@ class Knowledge:
         self.previous: dict[int, Partner] = {}
         self.current: dict[int, Partner] = {}
         self.completeness = np.zeros(SECTORS)   # C_k at the current tick
+        self.isotropic = 0.0                    # D: everybody unknown is farther
+        self.ghosts: dict[int, list] = {}       # id -> [last position, uncertainty]
+        self.contacts: list[int] = []
+        self._max_step = 0.0
         self.announce = np.zeros(SECTORS)       # A_k carried by this tick's messages
-        self._announce_prev = np.zeros(SECTORS)
         self._position_prev: np.ndarray | None = None
         self.position: np.ndarray | None = None
         self.tick: int | None = None
@@ -94,6 +110,7 @@ class Knowledge:
         """Start tick ``tick`` at ``position``; returns the contacts (sorted ids)."""
         self.tick = tick
         self.position = np.asarray(position, dtype=float)
+        self._max_step = float(max_step)
         cap = self._cap(max_step)
         contacts = []
         if self._position_prev is not None:
@@ -102,14 +119,63 @@ class Knowledge:
                 if d <= min(self.pair_radius(self._position_prev, prt.position,
                                              prt.ann_mine, prt.ann_theirs), cap):
                     contacts.append(k)
-        base = np.minimum(np.minimum(self.completeness, self._announce_prev), cap)
-        if 2.0 * max_step < 0.7 * float(base.min()):
-            spread = np.minimum(base, np.minimum(np.roll(base, 1), np.roll(base, -1)))
-        else:
-            spread = np.full(SECTORS, float(base.min()))
-        self.completeness = np.maximum(0.0, spread - 2.0 * max_step)
+        self.isotropic = max(0.0, self.isotropic - 2.0 * max_step)
+        for g in self.ghosts.values():
+            g[1] += max_step
+        # known at t-1, no partner now: somewhere within max_step of where it was
+        for k, prt in self.previous.items():
+            if k not in contacts:
+                self.ghosts[k] = [prt.position.copy(), float(max_step)]
+        self.contacts = contacts
         self.current = {}
+        self._refresh()
         return sorted(contacts)
+
+    def _ghost_bound(self, q, u: float) -> tuple[float, np.ndarray]:
+        """Lower bound on a ghost's distance, and the sectors its disc (q, u) covers."""
+        rel = np.asarray(q, float) - self.position
+        dist = float(np.hypot(rel[0], rel[1]))
+        lower = dist - u
+        if u >= dist or lower <= 0.0:
+            return max(lower, 0.0), np.ones(SECTORS, bool)
+        half = math.asin(min(1.0, u / dist)) + 1e-12
+        mid = math.atan2(rel[1], rel[0])
+        covered = np.zeros(SECTORS, bool)
+        a0 = (mid - half) % (2.0 * math.pi)
+        span = 2.0 * half
+        k0 = min(int(a0 / _WIDTH), SECTORS - 1)
+        # sectors from the one holding the start angle through the end angle
+        n = int(math.floor((a0 - k0 * _WIDTH + span) / _WIDTH)) + 1
+        for j in range(min(n, SECTORS)):
+            covered[(k0 + j) % SECTORS] = True
+        return lower, covered
+
+    def _refresh(self) -> None:
+        """C_k from the isotropic bound and the ghosts; drop ghosts D already implies."""
+        c = np.full(SECTORS, self.isotropic)
+        for k in list(self.ghosts):
+            q, u = self.ghosts[k]
+            lower, covered = self._ghost_bound(q, u)
+            if lower >= self.isotropic or k in self.current:
+                del self.ghosts[k]
+                continue
+            c[covered] = np.minimum(c[covered], lower)
+        self.completeness = c
+
+    def settle(self) -> None:
+        """The exchange of this tick is over: contacts not heard from become ghosts.
+
+        Called before the certificate is checked; until then C counts on every contact."""
+        for k in self.contacts:
+            if k not in self.current and k not in self.ghosts and k in self.previous:
+                self.ghosts[k] = [self.previous[k].position.copy(), self._max_step]
+        self._refresh()
+
+    def reset(self) -> None:
+        """Distrust everything not heard this tick (an agent joined somewhere)."""
+        self.isotropic = 0.0
+        self.ghosts.clear()
+        self.completeness = np.zeros(SECTORS)
 
     def record(self, peer: int, position, ann_theirs, ann_mine, *, tick: int | None = None) -> None:
         """An exchange with ``peer`` (values merge by max within a tick).
@@ -127,10 +193,16 @@ class Knowledge:
             old.position = pos
             old.ann_theirs = np.maximum(old.ann_theirs, theirs)
             old.ann_mine = np.maximum(old.ann_mine, mine)
+        if table is self.current and peer in self.ghosts:
+            del self.ghosts[peer]
+            if self.position is not None:
+                self._refresh()
 
     def forget(self, peer: int) -> None:
         self.previous.pop(peer, None)
         self.current.pop(peer, None)
+        if self.ghosts.pop(peer, None) is not None and self.position is not None:
+            self._refresh()
 
     def certified(self, support) -> bool:
         # 1e-12: support points computed on the range circle may exceed r by an ulp
@@ -145,8 +217,20 @@ class Knowledge:
         return max(r, need)
 
     def after_query(self, radius: float) -> None:
-        """Everybody within ``radius`` is known now (on top of what was known)."""
-        self.completeness = np.maximum(self.completeness, float(radius))
+        """Everybody within ``radius`` is known now (on top of what was known).
+
+        A ghost whose disc reaches inside ``radius`` and that did not answer is beyond
+        ``radius``; with no position for it any more, D can claim no more than that."""
+        radius = float(radius)
+        inside = [k for k, (q, u) in self.ghosts.items()
+                  if self._ghost_bound(q, u)[0] < radius]
+        for k in inside:
+            del self.ghosts[k]
+        if inside and self.isotropic > radius:
+            self.isotropic = radius
+        else:
+            self.isotropic = max(self.isotropic, radius)
+        self._refresh()
 
     def end_tick(self, support, step_length: float) -> None:
         """Close the tick: partners become the previous tick's, A for the next tick."""
@@ -158,7 +242,6 @@ class Knowledge:
             nxt = np.minimum(nxt, 2.0 * self.sensing_range)
         self.previous = self.current
         self.current = {}
-        self._announce_prev = self.announce
         self.announce = nxt
         self._position_prev = self.position
         self.closed_tick = self.tick
