@@ -13,6 +13,16 @@ happen in the main loop.
 
 If worldsim disappears (its liveliness token goes), the agent stops sending and waits up
 to ``--world-timeout`` seconds for it to come back, then exits with status 3.
+
+When the router goes (killed, or this agent's link cut for longer than the zenoh lease),
+zenoh deletes every remote liveliness token locally; with no router listed by the session
+these DELETEs are the link's, not departures, and are ignored. The agent holds still (no
+router: nothing to send, no tick timeout) for up to ``--router-timeout`` seconds while
+zenoh reconnects. Back on a *restarted* router (new router id), nobody was dropped:
+worldsim resends the open tick's states and every agent resends that tick's position
+messages and command (receivers keep the first copy). Back on the *same* router, this
+agent alone was cut off and worldsim dropped it when its lease expired: it forgets the
+run and rejoins as a newcomer with its id, like a restarted process.
 """
 
 from __future__ import annotations
@@ -35,6 +45,7 @@ from agentd.controller import control
 from agentd.knowledge import Knowledge
 from bus import client_config
 from bus.config import add_zenoh_arguments, connect_endpoints
+from bus.link import Departures, RouterWatch
 from bus.publishers import PublisherCache
 from geometry import OutsideFreeSpaceError, sector_support
 from protocol import messages as m
@@ -150,7 +161,7 @@ class AgentDaemon:
                  *, comm: str = "neighbors", mode: str = "lockstep", hz: float = 20.0,
                  tick_timeout: float = 30.0, world_timeout: float = 10.0,
                  query_timeout: float = 5.0, controller: str = "vlvc", delay_ms: float = 0.0,
-                 map_mode: str = "known"):
+                 map_mode: str = "known", router_timeout: float = 300.0):
         if comm not in ("neighbors", "broadcast"):
             raise ValueError(f"comm must be 'neighbors' or 'broadcast', got {comm!r}")
         if mode not in ("lockstep", "realtime"):
@@ -183,12 +194,24 @@ class AgentDaemon:
         self.lock = threading.Lock()
         self.snap: dict[int, tuple[np.ndarray, float]] = {}
         self.pending: list[tuple[zenoh.Query, m.Discover]] = []
+        self.offline = False  # no router, or back from a partition (guarded by self.lock)
         self.latest_tick = -1
         self.inbox: dict[int, dict[int, m.Position]] = defaultdict(dict)
         self.alive: set[int] = set()
         self.dead: set[int] = set()  # seen leaving (liveliness DELETE) and not back
         self.world_alive = False
         self.world_gone_since: float | None = None
+        # the router link (agentd.daemon docstring: "When the router goes")
+        self.router_zid: str | None = None
+        self.offline_since: float | None = None
+        self.router_timeout = router_timeout
+        self._rejoin_wanted = False
+        self._rejoined_at = -math.inf
+        self._last_sent: tuple[int, bytes, list[int]] | None = None   # tick, position, to whom
+        self._last_cmd: tuple[int, bytes] | None = None
+        self._stashed_state: m.State | None = None
+        self._reconcile_at: float | None = None
+        self.departures: Departures | None = None  # made in run(), with the RouterWatch
         self.stop = threading.Event()
         self.done = False
         self._publishers = PublisherCache(session, wait_for=("/pos/", "/cmd/"))
@@ -200,7 +223,7 @@ class AgentDaemon:
 
     # -- zenoh plumbing -------------------------------------------------------------
     def _send(self, key: str, msg, peer: int | None = None) -> None:
-        data = m.encode(msg)
+        data = msg if isinstance(msg, bytes) else m.encode(msg)
         self._publishers.get(key).put(data)
         self.counters.sent(peer, len(data))
 
@@ -210,10 +233,20 @@ class AgentDaemon:
         return cb
 
     def _on_alive(self, sample: zenoh.Sample):
-        self.events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        # a DELETE is judged later, against the router link (bus.link.Departures)
+        self.events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT,
+                         time.monotonic()))
 
     def _on_world_alive(self, sample: zenoh.Sample):
-        self.events.put(("world_alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        self.events.put(("world_alive", str(sample.key_expr),
+                         sample.kind == zenoh.SampleKind.PUT, time.monotonic()))
+
+    def _on_router(self, zid: str | None) -> None:
+        """From the RouterWatch thread: queries can come before the main loop hears of it."""
+        with self.lock:
+            # gone, or back on the same router (we were cut off and will rejoin): hold queries
+            self.offline = zid is None or zid == self.router_zid
+        self.events.put(("router", None, zid))
 
     def _update_queryables(self, *points) -> None:
         """Queryables on exactly the tiles holding the given points. At the end of a tick
@@ -248,7 +281,11 @@ class AgentDaemon:
             snap = self.snap.get(msg.tick)
             unplaced = "/tile/u/u/" in str(query.key_expr)
             if snap is None:
-                if self.latest_tick >= 0 and msg.tick == self.latest_tick + 1 or \
+                if self.offline and msg.tick > self.latest_tick and len(self.pending) < 256:
+                    # back from a partition, before the main loop noticed: we rejoin at
+                    # that tick; answer when its state comes
+                    self.pending.append((query, msg))
+                elif self.latest_tick >= 0 and msg.tick == self.latest_tick + 1 or \
                         self.latest_tick < 0 and (msg.tick == 0 or unplaced):
                     # the querier is one tick ahead: we get that tick's state as soon as
                     # worldsim closes ours; answer then
@@ -318,20 +355,45 @@ class AgentDaemon:
                 self._rt_seen[msg.sender] = (np.asarray(msg.position, float),
                                              _full(msg.listen), time.monotonic())
         elif kind == "alive":
-            _, key, up = ev
+            _, key, up, at = ev
             k = self.keys.last_int(key)
             if k is None or k == self.id:
                 return
             if up:
+                self.departures.returned(k)
                 self.alive.add(k)
                 self.dead.discard(k)
             else:
-                self.alive.discard(k)
-                self.dead.add(k)
-                self.know.forget(k)
+                self.departures.deleted(k, at)  # a departure once the link is seen up
         elif kind == "world_alive":
-            self.world_alive = ev[2]
-            self.world_gone_since = None if ev[2] else time.monotonic()
+            if ev[2]:
+                self.departures.returned("world")
+                self.world_alive = True
+                self.world_gone_since = None
+            else:
+                self.departures.deleted("world", ev[3])
+        elif kind == "router":
+            zid = ev[2]
+            if zid is None:
+                log.warning("router unreachable: holding still until it is back")
+                self.offline_since = time.monotonic()
+                self.world_gone_since = None  # worldsim's silence is the link's, not its death
+            else:
+                if self.offline_since is not None and zid == self.router_zid:
+                    # the same router, still running: it expired our session, so worldsim
+                    # dropped us; come back as a newcomer (like a restart with this id)
+                    log.warning("link back after %.1fs: rejoining", time.monotonic() - self.offline_since)
+                    if self._rejoined_at < self.offline_since:  # not done already
+                        self._rejoin_wanted = True
+                elif self.offline_since is not None:
+                    log.warning("router back (restarted) after %.1fs: resuming",
+                                time.monotonic() - self.offline_since)
+                if self.offline_since is not None:
+                    # whoever died meanwhile sends no DELETE now: ask who is there
+                    self._reconcile_at = time.monotonic() + 3.0
+                self.router_zid = zid
+                self.offline_since = None
+                self.world_alive = True  # the token returns shortly; do not time out meanwhile
         elif kind == "world":
             try:
                 msg = m.decode(ev[2], m.World)
@@ -351,6 +413,30 @@ class AgentDaemon:
                 self.counters.drop()
         elif kind == "state":
             pass  # handled by the loops
+
+    def _settle_departures(self) -> None:
+        """Act on DELETEs that were departures (not the router link), and after an outage
+        on whoever did not come back."""
+        gone = self.departures.confirmed()
+        if self._reconcile_at is not None and time.monotonic() >= self._reconcile_at:
+            self._reconcile_at = None
+            there = set()
+            for key in (self.keys.alive_agents(), self.keys.alive_world()):
+                for reply in self.s.liveliness().get(key, timeout=2.0):
+                    if reply.ok is not None:
+                        there.add(str(reply.ok.key_expr))
+            if self.keys.alive_world() not in there:
+                gone.append("world")
+            ids = {self.keys.last_int(k) for k in there}
+            gone += [k for k in sorted(self.alive) if k not in ids]
+        for k in gone:
+            if k == "world":
+                self.world_alive = False
+                self.world_gone_since = time.monotonic()
+            else:
+                self.alive.discard(k)
+                self.dead.add(k)
+                self.know.forget(k)
 
     def _plausible(self, position) -> bool:
         """A position anybody could hold: inside Q for this paper's controller (which
@@ -373,23 +459,47 @@ class AgentDaemon:
             self.counters.drop()
             return None
         if self.mode == "lockstep" and msg.tick <= self.closed_tick:
+            if msg.tick == self.closed_tick and self._resend(msg.tick):
+                return None  # worldsim resends a tick after the router came back
             self.counters.drop()  # a replayed or spoofed old tick
             return None
         return msg
 
+    def _resend(self, tick: int) -> bool:
+        """Send this tick's position messages (and command) again: after a router restart
+        some were lost in between; receivers keep the first copy of each."""
+        done = False
+        log.info("resending tick %d (last sent %s, last command %s)", tick,
+                 self._last_sent and (self._last_sent[0], self._last_sent[2]),
+                 self._last_cmd and self._last_cmd[0])
+        if self._last_sent is not None and self._last_sent[0] == tick:
+            _, data, contacts = self._last_sent
+            for k in contacts:
+                self._send(self.keys.pos(k, self.id), data, peer=k)
+            done = True
+        if self._last_cmd is not None and self._last_cmd[0] == tick:
+            self._send(self.keys.cmd(self.id), self._last_cmd[1])
+            done = True
+        return done
+
     def _pump(self, timeout: float):
         """Handle events until a state message arrives; returns it (or None on timeout)."""
+        if self._stashed_state is not None:
+            st, self._stashed_state = self._stashed_state, None
+            return st
         deadline = time.monotonic() + timeout
-        while not self.stop.is_set() and not self.done:
+        while not self.stop.is_set() and not self.done and not self._rejoin_wanted:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
             try:
-                ev = self.events.get(timeout=min(remaining, 0.2))
+                ev = self.events.get(timeout=min(remaining, 0.1))
             except queue.Empty:
-                if self._world_gone_too_long():
+                self._settle_departures()
+                if self._world_gone_too_long() or self._router_gone_too_long():
                     return None
                 continue
+            self._settle_departures()
             if ev[0] == "state":
                 st = self._state(ev[2])
                 if st is not None:
@@ -401,6 +511,29 @@ class AgentDaemon:
     def _world_gone_too_long(self) -> bool:
         return (self.world_gone_since is not None
                 and time.monotonic() - self.world_gone_since > self.world_timeout)
+
+    def _router_gone_too_long(self) -> bool:
+        return (self.offline_since is not None
+                and time.monotonic() - self.offline_since > self.router_timeout)
+
+    def _rejoin(self) -> None:
+        """Forget the run's past and start over as a newcomer with this id (worldsim
+        dropped us while we were cut off; it adds us back with a new join epoch)."""
+        self._rejoin_wanted = False
+        self._rejoined_at = time.monotonic()
+        with self.lock:
+            self.latest_tick = -1
+            self.snap.clear()
+            # queries held while offline are for ticks to come: answered in _open_tick
+        self.closed_tick = -1
+        self.inbox.clear()
+        self.know = Knowledge(sensing_range=self.r)
+        self._epoch = -1
+        self._placed_tick = None
+        self._last_sent = self._last_cmd = None
+        if self._unplaced is None:
+            self._unplaced = self.s.declare_queryable(self.keys.tile_unplaced(self.id),
+                                                      self._on_query, complete=False)
 
     # -- discovery ------------------------------------------------------------------
     def _discover(self, tick: int, p, radius: float, inner: float = 0.0) -> dict[int, m.Found]:
@@ -414,6 +547,29 @@ class AgentDaemon:
                        radius=radius, inner=inner, listen=[float(a) for a in self.know.announce],
                        stamp_ns=time.time_ns())
         data = m.encode(q)
+        while True:
+            began = time.monotonic()
+            found = self._ask(keys, data, tick, p, radius, inner)
+            watch = self.departures.watch if self.departures else None
+            if watch is None or watch.last_down_at < began - 0.2 or self.stop.is_set():
+                break
+            # the router went during the query: some replies may be lost; ask again once
+            # it has been back for a moment (the swarm holds still meanwhile)
+            log.warning("tick %d: router lost during discovery; asking again when back", tick)
+            gave_up = time.monotonic() + self.router_timeout
+            while not self.stop.is_set() and not (watch.last_up_at > watch.last_down_at + 1.0):
+                if time.monotonic() > gave_up:
+                    break
+                time.sleep(0.1)
+            if time.monotonic() > gave_up:
+                break  # the loop will notice the router timeout and exit
+        ids = sorted(found)
+        rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles, found=ids,
+                                positions=[found[k].position for k in ids], stamp_ns=time.time_ns())
+        self._send(self.keys.disc(self.id), rec)
+        return found
+
+    def _ask(self, keys, data, tick, p, radius, inner) -> dict[int, m.Found]:
         handlers = []
         for key in keys:
             handlers.append(self.s.get(key, payload=data,
@@ -442,10 +598,6 @@ class AgentDaemon:
                     continue
                 self.counters.received(None, len(raw))
                 found[f.sender] = f
-        ids = sorted(found)
-        rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles, found=ids,
-                                positions=[found[k].position for k in ids], stamp_ns=time.time_ns())
-        self._send(self.keys.disc(self.id), rec)
         return found
 
     # -- lockstep -------------------------------------------------------------------
@@ -453,6 +605,8 @@ class AgentDaemon:
         p = np.asarray(st.position, dtype=float)
         with self.lock:
             self.latest_tick = st.tick
+            if self.offline_since is None:
+                self.offline = False
             self.snap[st.tick] = (p, self.know.announce.copy())
             for old in [t for t in self.snap if t < st.tick - 2]:
                 del self.snap[old]
@@ -503,8 +657,10 @@ class AgentDaemon:
         ann = self.know.announce.copy()
         msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
                          listen=[float(a) for a in ann], stamp_ns=time.time_ns())
+        data = m.encode(msg)  # the same bytes go to every contact
         for k in contacts:
-            self._send(self.keys.pos(k, self.id), msg, peer=k)
+            self._send(self.keys.pos(k, self.id), data, peer=k)
+        self._last_sent = (t, data, list(contacts))
         # wait for every contact's position of this tick (or its death)
         deadline = time.monotonic() + self.tick_timeout
         while not self.stop.is_set():
@@ -512,18 +668,33 @@ class AgentDaemon:
             missing = [k for k in contacts if k not in box and k not in self.dead]
             if not missing:
                 break
-            if time.monotonic() > deadline:
+            if self.offline_since is not None:
+                deadline = time.monotonic() + self.tick_timeout  # no router: hold, no timeout
+            elif time.monotonic() > deadline:
                 log.warning("tick %d: no position from %s after %.0fs; going on without",
                             t, missing, self.tick_timeout)
                 break
+            self._settle_departures()
             try:
-                ev = self.events.get(timeout=0.2)
+                ev = self.events.get(timeout=0.1)
             except queue.Empty:
                 continue
             if ev[0] == "state":
-                log.warning("state message during tick %d ignored", t)
+                nxt = self._state(ev[2])
+                if nxt is not None and nxt.tick == t:
+                    self._resend(t)  # worldsim resends a tick after the router came back
+                elif nxt is not None and nxt.tick > t:
+                    # the run went on without us (we were cut off and dropped): rejoin it
+                    log.warning("tick %d abandoned: worldsim is at tick %d", t, nxt.tick)
+                    self._stashed_state = nxt
+                    self._rejoin_wanted = True
+                    return
                 continue
             self._handle(ev)
+            if self._rejoin_wanted:
+                return  # the run went on without us; its next state comes to the newcomer
+            if self._router_gone_too_long():
+                return
         if self.stop.is_set():
             return  # stopping mid-tick: never act on a partial view
         box = self.inbox.pop(t, {})
@@ -626,18 +797,32 @@ class AgentDaemon:
                             rho=cmd.cell.rho, certified=bool(certified), known=ids,
                             neighbors=[ids[j] for j in cmd.cell.neighbor_index],
                             cell=_outline(cmd.cell), stamp_ns=time.time_ns())
-        self._send(self.keys.cmd(self.id), out)
+        data = m.encode(out)
+        self._last_cmd = (t, data)
+        self._send(self.keys.cmd(self.id), data)
 
     def _run_lockstep(self) -> int:
         while not self.stop.is_set() and not self.done:
+            if self._rejoin_wanted:
+                self._rejoin()
             st = self._pump(timeout=3600.0)
             if st is None:
                 if self._world_gone_too_long():
                     log.error("worldsim gone for %.0fs; exiting", self.world_timeout)
                     return EXIT_WORLD_GONE
+                if self._router_gone_too_long():
+                    log.error("router unreachable for %.0fs; exiting", self.router_timeout)
+                    return EXIT_WORLD_GONE
                 continue
             if not self.world_alive and self.world_gone_since is not None:
                 continue  # a stale state from a dead world
+            if self.closed_tick >= 0 and st.tick > self.closed_tick + 1:
+                # ticks went by without us: we were cut off and dropped; rejoin with it
+                log.warning("worldsim skipped from tick %d to %d: rejoining", self.closed_tick,
+                            st.tick)
+                self._stashed_state = st
+                self._rejoin()
+                continue
             self._lockstep_tick(st)
         return EXIT_OK
 
@@ -679,6 +864,7 @@ class AgentDaemon:
                         self._handle(ev)
             except queue.Empty:
                 pass
+            self._settle_departures()
             if self._world_gone_too_long():
                 return EXIT_WORLD_GONE
             now = time.monotonic()
@@ -692,8 +878,9 @@ class AgentDaemon:
                     k for k, (q, a, _) in fresh.items()
                     if np.hypot(*(q - p)) <= min(self.know.pair_radius(p, q, ann, a) + 4 * max_step,
                                                  2 * self.r if self.r else math.inf))
+                data = m.encode(msg)
                 for k in targets:
-                    self._send(self.keys.pos(k, self.id), msg, peer=k)
+                    self._send(self.keys.pos(k, self.id), data, peer=k)
                 known = {k: v[0] for k, v in fresh.items()}
                 if self.delay_ms > 0:
                     time.sleep(self.delay_ms / 1000.0)
@@ -745,6 +932,10 @@ class AgentDaemon:
         self._unplaced = self.s.declare_queryable(k.tile_unplaced(self.id), self._on_query,
                                                   complete=False)
         token = lv.declare_token(k.alive_agent(self.id))
+        watch = RouterWatch(self.s, self._on_router, self.stop)
+        self.router_zid = watch.initial
+        self.departures = Departures(watch)
+        watch.start()
         try:
             if self.mode == "lockstep":
                 return self._run_lockstep()
@@ -825,6 +1016,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="known: the scenario's map; sensed: only worldsim's scans (uniform phi)")
     ap.add_argument("--delay-ms", type=float, default=0.0,
                     help="fault injection: sleep this long in every lockstep tick")
+    ap.add_argument("--router-timeout", type=float, default=300.0,
+                    help="seconds to hold still without a router before exiting (status 3)")
     ap.add_argument("--world-timeout", type=float, default=10.0,
                     help="seconds to wait for a vanished worldsim before exiting (status 3)")
     ap.add_argument("--log-level", default="WARNING",
@@ -852,7 +1045,7 @@ def main(argv=None) -> int:
             daemon = AgentDaemon(session, keys, pb, args.id, comm=args.comm, mode=args.mode,
                                  hz=args.hz, world_timeout=args.world_timeout,
                                  controller=args.controller, delay_ms=args.delay_ms,
-                                 map_mode=args.map_mode)
+                                 map_mode=args.map_mode, router_timeout=args.router_timeout)
         except ValueError as exc:
             print(f"agentd: error: {exc}", file=sys.stderr)
             return EXIT_USAGE

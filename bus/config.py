@@ -53,7 +53,21 @@ def client_config(connect: list[str], *, config_file: str | None = None,
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if not _has(conf, "connect/retry"):
+        # after the router restarts, retry every 0.2-1 s (zenoh's default backs off to
+        # ~4 s, measured): the swarm holds still until everyone is back
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     return conf
+
+
+RECONNECT = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def _has(conf: zenoh.Config, key: str) -> bool:
+    try:
+        return conf.get_json(key) not in ("null", "", None)
+    except Exception:  # noqa: BLE001 - absent keys raise in some zenoh versions
+        return False
 
 
 def router_config(listen: list[str], *, config_file: str | None = None) -> zenoh.Config:

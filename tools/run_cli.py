@@ -199,7 +199,43 @@ def cmd_compose(args) -> int:
     return 0
 
 
+def cmd_router(args) -> int:
+    """A zenoh router in this process until SIGTERM/SIGINT (zenohd without installing it)."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from bus.config import router_config
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        conf = router_config(args.listen or ["tcp/127.0.0.1:7447"], config_file=args.router_config)
+        session = zenoh.open(conf)
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        reason = str(exc).splitlines()[0].split(" at /")[0]  # drop zenoh's source location
+        print(f"viscover router: error: {reason}", file=sys.stderr)
+        return 2
+    with session:
+        print(f"zenoh router {session.info.zid()} listening on "
+              f"{', '.join(args.listen or ['tcp/127.0.0.1:7447'])}", flush=True)
+        stop.wait()
+    return 0
+
+
 def add_commands(sub) -> None:
+    z = sub.add_parser("router", help="run a zenoh router (for --connect, several hosts, tests)",
+                       description="Run a zenoh router in the foreground until Ctrl-C or SIGTERM: "
+                                   "what zenohd does, from the Python package. Agents and "
+                                   "worldsim on any host reach it with --connect ENDPOINT.")
+    z.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    z.add_argument("--router-config", metavar="FILE",
+                   help="zenoh router config (JSON5): auth, TLS keys, ACL, lease")
+    z.set_defaults(func=cmd_router)
+
     c = sub.add_parser("compose", help="print a docker-compose.yml for a scenario",
                        description="Print a docker-compose.yml: zenoh router, worldsim and one "
                                    "agent service per agent (image built from the Dockerfile).")

@@ -13,6 +13,14 @@ agent; nobody waits for anybody. A command carries the step the agent allowed it
 (its cell's radial extent), and worldsim never moves an agent farther than that on one
 command, so a late agent cannot be carried out of its cell.
 
+Router outage: when the router goes, zenoh deletes every agent's token locally; with no
+router listed by the session those DELETEs are ignored and the run holds (lockstep: the
+barrier waits; realtime: nobody moves) for up to ``--router-timeout`` seconds. When a
+router is back, worldsim resends the open tick's states (every 2 s until the tick
+completes: agents resend their positions and commands of that tick, receivers keep the
+first copy), and after a grace of 5 s drops agents whose tokens did not come back.
+Messages sent during the outage are lost, so the MCAP has a gap there.
+
 Safety: a command that would put an agent closer than delta to a wall (Theorem 1 says
 the control law never does) is refused and counted (``unsafe_commands``); violations of
 Q_delta in the recorded trajectory are counted too, never clamped silently.
@@ -35,6 +43,7 @@ import zenoh
 
 from bus import client_config
 from bus.config import add_zenoh_arguments, connect_endpoints
+from bus.link import Departures, RouterWatch
 from bus.publishers import PublisherCache
 from protocol import messages as m
 from protocol.keys import RunKeys
@@ -60,7 +69,7 @@ class WorldSim:
                  metadata: dict | None = None, scene_publisher=None, safety: bool = True,
                  spawns: dict[int, tuple[float, float]] | None = None,
                  density_schedule=None, sensor: str | None = None, beams: int = 360,
-                 sensor_range: float | None = None):
+                 sensor_range: float | None = None, router_timeout: float = 300.0):
         self.s = session
         self.keys = keys
         self.pb = problem
@@ -98,6 +107,12 @@ class WorldSim:
         self.running = False
         self.joins = 0
         self.dropped = 0
+        self.router_timeout = router_timeout
+        self.offline_since: float | None = None
+        self._resend_at: float | None = None
+        self._reconcile_at: float | None = None
+        self.outages = 0
+        self.departures: Departures | None = None  # made in run(), with the RouterWatch
         self.stats: dict[int, m.Stats] = {}
         self.trajectory: list[list[list[float]]] = []
         self.ticks = 0
@@ -139,22 +154,57 @@ class WorldSim:
         self.events.put(("stats", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self.events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        # a DELETE is judged later, against the router link (bus.link.Departures)
+        self.events.put(("alive", str(sample.key_expr),
+                         (sample.kind == zenoh.SampleKind.PUT, time.monotonic())))
+
+    def _on_router(self, zid) -> None:
+        now = time.monotonic()
+        if zid is None:
+            log.warning("router unreachable: holding the run until it is back")
+            self.offline_since = now
+            self.outages += 1
+        elif self.offline_since is not None:
+            log.warning("router back after %.1fs: resending the open tick", now - self.offline_since)
+            self.offline_since = None
+            self._resend_at = now + 1.0     # clients need a moment to redeclare
+            self._reconcile_at = now + 5.0  # then whoever is not back is gone
+
+    def _after_outage(self, tick: int, max_step: float, barrier: set[int], cmds) -> None:
+        """Resend the open tick and drop agents that did not come back (lockstep)."""
+        now = time.monotonic()
+        if self._reconcile_at is not None and now >= self._reconcile_at:
+            self._reconcile_at = None
+            back = set()
+            for reply in self.s.liveliness().get(self.keys.alive_agents(), timeout=2.0):
+                if reply.ok is not None:
+                    k = self.keys.last_int(str(reply.ok.key_expr))
+                    if k is not None:
+                        back.add(k)
+            for k in sorted(self.alive - back):
+                log.warning("agent %d did not come back after the outage: dropped", k)
+                self._depart(k)
+        if self._resend_at is not None and now >= self._resend_at:
+            self._resend_at = now + 2.0
+            self._publish_states(tick, max_step, only=sorted(barrier & self.alive))
 
     def _handle(self, ev, cmds: dict[int, m.Command], tick: int | None) -> None:
         kind, key, data = ev
+        if kind == "router":
+            self._on_router(data)
+            return
         if kind == "alive":
             k = self.keys.last_int(key)
+            up, at = data
             if k is None or k >= self.n:
                 return
-            if data:
+            if up:
+                self.departures.returned(k)
                 if self.running and k not in self.alive:
                     self.joins += 1  # tells agents to distrust their completeness radii
                 self.alive.add(k)
             else:
-                self.alive.discard(k)
-                self._density_sent.pop(k, None)  # a restarted agent needs the density again
-                log.info("agent %d gone", k)
+                self.departures.deleted(k, at)  # a departure once the link is seen up
             return
         sender = self.keys.last_int(key)
         try:
@@ -179,11 +229,20 @@ class WorldSim:
 
     def _pump(self, cmds, tick, timeout: float) -> bool:
         try:
-            ev = self.events.get(timeout=timeout)
+            ev = self.events.get(timeout=min(timeout, 0.1))
         except queue.Empty:
-            return False
-        self._handle(ev, cmds, tick)
-        return True
+            ev = None
+        if ev is not None:
+            self._handle(ev, cmds, tick)
+        for k in self.departures.confirmed() if self.departures else []:
+            self._depart(k)
+        return ev is not None
+
+    def _depart(self, k: int) -> None:
+        if k in self.alive:
+            self.alive.discard(k)
+            self._density_sent.pop(k, None)  # a restarted agent needs the density again
+            log.info("agent %d gone", k)
 
     # -- physics ----------------------------------------------------------------------
     def _apply(self, cmds: dict[int, m.Command], dt: float, limit: dict[int, float] | None = None):
@@ -215,6 +274,12 @@ class WorldSim:
         self.violations += int(bad.sum())
         return step
 
+    def _check_router_timeout(self) -> None:
+        if self.offline_since is not None and \
+                time.monotonic() - self.offline_since > self.router_timeout:
+            log.error("router unreachable for %.0fs: ending the run", self.router_timeout)
+            self.stop.set()
+
     def _wait_for_agents(self) -> bool:
         deadline = time.monotonic() + self.start_timeout
         while len(self.alive & set(range(self.n0))) < self.n0 and not self.stop.is_set():
@@ -223,14 +288,14 @@ class WorldSim:
             self._pump({}, None, 0.1)
         return not self.stop.is_set()
 
-    def _publish_states(self, tick: int, max_step: float) -> None:
+    def _publish_states(self, tick: int, max_step: float, only=None) -> None:
         now = time.time_ns()
-        if tick in self.schedule:
+        if tick in self.schedule and only is None:
             self.density_version += 1
             self.density_spec = self.schedule[tick]
             self._send(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
                                                             stamp_ns=now))
-        for i in sorted(self.alive):
+        for i in sorted(self.alive) if only is None else only:
             p = self.pos[i]
             dens = None
             if self._density_sent.get(i, 0) != self.density_version:
@@ -270,6 +335,10 @@ class WorldSim:
                 if not missing:
                     break
                 self._pump(cmds, t, 0.2)
+                if self._resend_at is not None or self._reconcile_at is not None:
+                    self._after_outage(t, max_step, barrier, cmds)
+                self._check_router_timeout()
+            self._resend_at = None
             self.ticks = t
             errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
                     for i, c in cmds.items() if i in self.alive]
@@ -301,6 +370,10 @@ class WorldSim:
         for t in range(self.steps + 1):
             if self.stop.is_set():
                 break
+            while self.offline_since is not None and not self.stop.is_set():
+                self._pump(cmds, None, 0.2)  # no router: nobody hears anything, nobody moves
+                self._check_router_timeout()
+                last = time.monotonic()
             self.trajectory.append(self.pos.tolist())
             self._publish_states(t, max_step)
             deadline = last + period
@@ -346,6 +419,9 @@ class WorldSim:
                 self.s.declare_subscriber(f"{k.prefix}/stats/*", self._on_stats)]
         lsub = self.s.liveliness().declare_subscriber(k.alive_agents(), self._on_alive, history=True)
         token = self.s.liveliness().declare_token(k.alive_world())
+        watch = RouterWatch(self.s, lambda zid: self.events.put(("router", None, zid)), self.stop)
+        self.departures = Departures(watch)
+        watch.start()
         t0 = time.monotonic()
         try:
             self._send(k.world(), m.World(status="waiting", stamp_ns=time.time_ns()))
@@ -397,7 +473,7 @@ class WorldSim:
                 "converged": self.converged, "max_error": self.max_error,
                 "violations": self.violations, "unsafe_commands": self.unsafe,
                 "collisions": self.collisions,
-                "dropped_messages": self.dropped,
+                "dropped_messages": self.dropped, "router_outages": self.outages,
                 "live_agents": getattr(self, "final_live", sorted(self.alive)),
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
 
@@ -459,6 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-safety", action="store_true",
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
+    ap.add_argument("--router-timeout", type=float, default=300.0,
+                    help="seconds to hold the run without a router before ending it")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -493,7 +571,8 @@ def main(argv=None) -> int:
                        start_timeout=args.start_timeout, hz=args.hz, time_scale=args.time_scale,
                        metadata={"scenario_file": args.scenario}, scene_publisher=scene,
                        safety=not args.no_safety, spawns=spawns, density_schedule=schedule,
-                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range)
+                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
+                       router_timeout=args.router_timeout)
 
         def _stop(signum, frame):
             sim.stop.set()

@@ -1,0 +1,97 @@
+"""The client's link to its router, which zenoh-python reports only when asked.
+
+Measured with zenoh 1.10: when the router goes (killed, or the link cut for longer than
+the lease), the session deletes every remote liveliness token locally at once. Whether
+``session.info.routers_zid()`` is already empty when such a DELETE reaches a callback is
+a race (seen both ways), so a DELETE cannot be judged on arrival. :class:`Departures`
+holds it until :class:`RouterWatch` has seen the link up *after* it (then the agent
+really left) or down (then it was the link, and nobody left). A restarted router has a
+new id; after a cut-off link it is the same one.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Hashable
+
+import zenoh
+
+__all__ = ["router_zid", "RouterWatch", "Departures"]
+
+
+def router_zid(session: zenoh.Session) -> str | None:
+    """The id of the router this client is connected to, or None."""
+    try:
+        zids = [str(z) for z in session.info.routers_zid()]
+    except (zenoh.ZError, RuntimeError):  # the session is closing ("already borrowed")
+        return None
+    return zids[0] if zids else None
+
+
+class RouterWatch(threading.Thread):
+    """Polls the router link every ``period`` seconds; calls ``on_change(zid or None)``.
+
+    ``last_up_at`` / ``last_down_at``: monotonic times of the latest polls that found a
+    router / found none."""
+
+    def __init__(self, session: zenoh.Session, on_change: Callable[[str | None], None],
+                 stop: threading.Event, period: float = 0.05):
+        super().__init__(name="router-watch", daemon=True)
+        self.session = session
+        self.on_change = on_change
+        self.stop_event = stop
+        self.period = period
+        self.initial = router_zid(session)
+        self.last_up_at = time.monotonic() if self.initial else -1.0
+        self.last_down_at = -1.0 if self.initial else time.monotonic()
+
+    def run(self) -> None:
+        last = self.initial
+        while not self.stop_event.wait(self.period):
+            try:
+                now = [str(z) for z in self.session.info.routers_zid()]
+            except (zenoh.ZError, RuntimeError):
+                continue  # closing, or busy: ask again next period
+            zid = now[0] if now else None
+            if zid is None:
+                self.last_down_at = time.monotonic()
+            else:
+                self.last_up_at = time.monotonic()
+            if zid != last:
+                self.on_change(zid)
+                last = zid
+
+
+class Departures:
+    """Liveliness DELETEs that become departures once the link is known to be up.
+
+    A DELETE (stamped with its arrival time t in the callback) is a departure once a poll
+    after t + settle found the router and no poll since t - settle found none; if one
+    did, the router went around then and the DELETE was the link's. ``settle`` covers the
+    race between a DELETE and the router list. An agent that really dies during an outage
+    is found by the liveliness query the daemons make once the router is back.
+    Used from the daemon's main loop only."""
+
+    def __init__(self, watch: RouterWatch, settle: float = 0.15):
+        self.watch = watch
+        self.settle = settle
+        self.pending: dict[Hashable, float] = {}
+
+    def deleted(self, key: Hashable, at: float) -> None:
+        self.pending.setdefault(key, at)
+
+    def returned(self, key: Hashable) -> None:
+        self.pending.pop(key, None)
+
+    def confirmed(self) -> list:
+        """Pending DELETEs that are departures now (the link's ones are discarded)."""
+        up, down = self.watch.last_up_at, self.watch.last_down_at
+        out = []
+        for k, t in list(self.pending.items()):
+            if down > t - self.settle:
+                del self.pending[k]  # the router went around then: the link's DELETE
+            elif up > t + self.settle:
+                del self.pending[k]
+                out.append(k)
+        return out
