@@ -8,7 +8,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test bench bench-run simulate-all clean
+.PHONY: demo test bench bench-run bench-soak simulate-all clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,9 @@ bench: $(VENV)/.installed
 
 bench-run: $(VENV)/.installed
 	$(VENV)/bin/viscover bench run
+
+bench-soak: $(VENV)/.installed
+	$(PY) -m benchmarks.bench_soak --agents 64 --steps 1000
 
 simulate-all: $(VENV)/.installed
 	@mkdir -p $(OUT)
