@@ -57,7 +57,20 @@ def client_config(connect: list[str], *, config_file: str | None = None,
         # after the router restarts, retry every 0.2-1 s (zenoh's default backs off to
         # ~4 s, measured): the swarm holds still until everyone is back
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    _no_shared_memory(conf, config_file)
     return conf
+
+
+def _no_shared_memory(conf: zenoh.Config, config_file: str | None) -> None:
+    """Measured in the 64-agent soak: zenoh moves messages over 3 KB between processes on
+    one host through a shared-memory pool, and a process that maps one grows by ~27 MB of
+    RSS (a /dev/shm/*.zenoh segment and a thread) at once. Our messages are small and the
+    swarm spans hosts; plain TCP costs nothing measurable. A config file may turn it on."""
+    if config_file:
+        with open(config_file, encoding="utf-8") as f:
+            if "shared_memory" in f.read():
+                return
+    conf.insert_json5("transport/shared_memory/enabled", "false")
 
 
 RECONNECT = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
@@ -75,6 +88,7 @@ def router_config(listen: list[str], *, config_file: str | None = None) -> zenoh
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    _no_shared_memory(conf, config_file)
     return conf
 
 
