@@ -199,9 +199,20 @@ class Knowledge:
                 self._refresh()
 
     def forget(self, peer: int) -> None:
-        self.previous.pop(peer, None)
-        self.current.pop(peer, None)
-        if self.ghosts.pop(peer, None) is not None and self.position is not None:
+        """``peer`` left (its liveliness token went): no partner any more, but a ghost.
+
+        A departure can be false (a link that flapped, a router restart judged wrong);
+        the certificate must then still account for the agent, so it stays where it was
+        last known until a query or the isotropic bound rules it out. A peer that really
+        left costs one discovery query, which it does not answer."""
+        now = self.current.pop(peer, None)
+        before = self.previous.pop(peer, None)
+        if peer not in self.ghosts:
+            if now is not None:
+                self.ghosts[peer] = [now.position.copy(), 0.0]
+            elif before is not None:
+                self.ghosts[peer] = [before.position.copy(), self._max_step]
+        if self.position is not None:
             self._refresh()
 
     def certified(self, support) -> bool:

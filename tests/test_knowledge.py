@@ -127,3 +127,20 @@ def test_a_query_that_misses_a_ghost_bounds_everything_by_its_radius():
     know.after_query(3.0)  # 1 did not answer: it is beyond 3, and so is everyone unknown
     assert not know.ghosts
     assert np.all(know.completeness == pytest.approx(3.0))
+
+
+def test_a_forgotten_partner_still_bounds_the_certificate_until_a_query():
+    # a departure may be false (the router link flapped): the agent may still be there
+    know = Knowledge(sensing_range=None)
+    know.begin_tick(0, (0.0, 0.0), 0.0)
+    know.record(1, (1.0, 0.0), np.full(SECTORS, 3.0), np.full(SECTORS, 3.0))
+    know.after_query(10.0)
+    know.forget(1)
+    assert not know.certified(np.full(SECTORS, 2.0))  # 1 is 1 away, inside 2 * 2
+    assert know.certified(np.full(SECTORS, 0.5))      # a cell within 0.5 it cannot change
+    know.end_tick(np.full(SECTORS, 2.0), 0.1)
+    know.begin_tick(1, (0.0, 0.0), 0.1)
+    assert 1 not in know.contacts
+    assert know.completeness[0] == pytest.approx(1.0 - 0.1)
+    know.after_query(4.0)  # it did not answer: gone for good
+    assert know.certified(np.full(SECTORS, 2.0))
