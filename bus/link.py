@@ -6,11 +6,14 @@ the lease), the session deletes every remote liveliness token locally at once. W
 a race (seen both ways), so a DELETE cannot be judged on arrival. :class:`Departures`
 holds it until :class:`RouterWatch` has seen the link up *after* it (then the agent
 really left) or down (then it was the link, and nobody left). A restarted router has a
-new id; after a cut-off link it is the same one.
+new id; after a cut-off link it is the same one. (So a router configuration must not
+pin ``id``: a restarted router would look like a cut-off link, and every agent would
+rejoin as a newcomer - safe, but a needless restart of the run's knowledge.)
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Hashable
@@ -54,6 +57,11 @@ class RouterWatch(threading.Thread):
             except (zenoh.ZError, RuntimeError):
                 continue  # closing, or busy: ask again next period
             zid = now[0] if now else None
+            if zid is not None and last is not None and zid != last:
+                # a router restarted between two polls: it was down, even if no poll saw it
+                self.last_down_at = time.monotonic()
+                self.on_change(None)
+                last = None
             if zid is None:
                 self.last_down_at = time.monotonic()
             else:
@@ -61,6 +69,19 @@ class RouterWatch(threading.Thread):
             if zid != last:
                 self.on_change(zid)
                 last = zid
+
+    def up_for(self) -> float:
+        """Seconds the router has been up without a break (0 while it is down)."""
+        if self.last_down_at >= self.last_up_at:
+            return 0.0
+        if self.last_down_at < 0:
+            return math.inf
+        return time.monotonic() - self.last_down_at
+
+    def steady(self, since: float, settle: float = 0.15) -> bool:
+        """No poll since ``since - settle`` found the router missing: what was asked of
+        the bus since then (a liveliness query, say) went through one unbroken link."""
+        return self.last_down_at < since - settle
 
 
 class Departures:
