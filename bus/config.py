@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import socket
 
 import zenoh
@@ -65,12 +66,24 @@ def _no_shared_memory(conf: zenoh.Config, config_file: str | None) -> None:
     """Measured in the 64-agent soak: zenoh moves messages over 3 KB between processes on
     one host through a shared-memory pool, and a process that maps one grows by ~27 MB of
     RSS (a /dev/shm/*.zenoh segment and a thread) at once. Our messages are small and the
-    swarm spans hosts; plain TCP costs nothing measurable. A config file may turn it on."""
+    swarm spans hosts; plain TCP costs nothing measurable. A config file with a
+    ``shared_memory`` section keeps zenoh's handling of it (a mention in a comment is
+    not one)."""
     if config_file:
         with open(config_file, encoding="utf-8") as f:
-            if "shared_memory" in f.read():
+            if _SHM_KEY.search(_strip_json5_comments(f.read())):
                 return
     conf.insert_json5("transport/shared_memory/enabled", "false")
+
+
+_SHM_KEY = re.compile(r"""\bshared_memory["']?\s*:""")
+
+
+def _strip_json5_comments(text: str) -> str:
+    """JSON5 text without its comments (``//`` inside a quoted string is kept)."""
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    return re.sub(r"""("(?:[^"\\\n]|\\.)*"|'(?:[^'\\\n]|\\.)*')|//[^\n]*""",
+                  lambda mt: mt.group(1) or "", text)
 
 
 RECONNECT = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}

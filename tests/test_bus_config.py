@@ -22,3 +22,13 @@ def test_clients_retry_fast_after_the_router_goes_unless_configured(tmp_path):
     own.write_text(json.dumps({"connect": {"retry": {"period_init_ms": 5000}}}))
     got = json.loads(client_config([], config_file=str(own)).get_json("connect/retry"))
     assert got["period_init_ms"] == 5000
+
+
+def test_a_comment_about_shared_memory_does_not_keep_it_on(tmp_path):
+    own = tmp_path / "c.json5"
+    own.write_text('{\n  // shared_memory: {enabled: true} would map a /dev/shm pool\n'
+                   '  /* shared_memory: {} */ connect: {endpoints: ["tcp/127.0.0.1:7447"]},\n'
+                   '  metadata: {note: "tcp//x"},\n}\n')
+    assert client_config([], config_file=str(own)).get_json("transport/shared_memory/enabled") == "false"
+    own.write_text('{transport: {shared_memory: {mode: "lazy"}}}')  # configured: zenoh's own
+    assert client_config([], config_file=str(own)).get_json("transport/shared_memory/enabled") == "true"
