@@ -59,6 +59,9 @@ log = logging.getLogger("agentd")
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_WORLD_GONE = 3
+#: After an outage, seconds the router link must be up before a discovery query or a
+#: liveliness reconciliation: clients retry every 0.2-1 s, so by then the others are back.
+STEADY_LINK = 2.0
 
 
 class TileGrid:
@@ -419,16 +422,15 @@ class AgentDaemon:
         on whoever did not come back."""
         gone = self.departures.confirmed()
         if self._reconcile_at is not None and time.monotonic() >= self._reconcile_at:
-            self._reconcile_at = None
-            there = set()
-            for key in (self.keys.alive_agents(), self.keys.alive_world()):
-                for reply in self.s.liveliness().get(key, timeout=2.0):
-                    if reply.ok is not None:
-                        there.add(str(reply.ok.key_expr))
-            if self.keys.alive_world() not in there:
-                gone.append("world")
-            ids = {self.keys.last_int(k) for k in there}
-            gone += [k for k in sorted(self.alive) if k not in ids]
+            there = self._who_is_there()
+            if there is None:  # the link broke again: ask once it has been steady
+                self._reconcile_at = time.monotonic() + 0.5
+            else:
+                self._reconcile_at = None
+                if self.keys.alive_world() not in there:
+                    gone.append("world")
+                ids = {self.keys.last_int(k) for k in there}
+                gone += [k for k in sorted(self.alive) if k not in ids]
         for k in gone:
             if k == "world":
                 self.world_alive = False
@@ -437,6 +439,20 @@ class AgentDaemon:
                 self.alive.discard(k)
                 self.dead.add(k)
                 self.know.forget(k)
+
+    def _who_is_there(self) -> set[str] | None:
+        """The liveliness tokens of the run, or None if the router link was not steady
+        throughout (a query through a broken link returns nobody, at once)."""
+        watch = self.departures.watch
+        if watch.up_for() < STEADY_LINK:
+            return None
+        began = time.monotonic()
+        there = set()
+        for key in (self.keys.alive_agents(), self.keys.alive_world()):
+            for reply in self.s.liveliness().get(key, timeout=2.0):
+                if reply.ok is not None:
+                    there.add(str(reply.ok.key_expr))
+        return there if watch.steady(began) else None
 
     def _plausible(self, position) -> bool:
         """A position anybody could hold: inside Q for this paper's controller (which
@@ -547,27 +563,35 @@ class AgentDaemon:
                        radius=radius, inner=inner, listen=[float(a) for a in self.know.announce],
                        stamp_ns=time.time_ns())
         data = m.encode(q)
+        watch = self.departures.watch if self.departures else None
         while True:
+            # right after an outage others may still be reconnecting (their queryables
+            # are not back yet): a query then would miss them, so wait until the link
+            # has been steady for a while (the swarm holds still meanwhile)
+            if watch is not None and not self._await_steady_router(watch):
+                break  # given up: the loops notice the router timeout and exit
             began = time.monotonic()
             found = self._ask(keys, data, tick, p, radius, inner)
-            watch = self.departures.watch if self.departures else None
-            if watch is None or watch.last_down_at < began - 0.2 or self.stop.is_set():
+            if watch is None or watch.steady(began) or self.stop.is_set():
                 break
-            # the router went during the query: some replies may be lost; ask again once
-            # it has been back for a moment (the swarm holds still meanwhile)
+            # the router went during the query: some replies may be lost; ask again
             log.warning("tick %d: router lost during discovery; asking again when back", tick)
-            gave_up = time.monotonic() + self.router_timeout
-            while not self.stop.is_set() and not (watch.last_up_at > watch.last_down_at + 1.0):
-                if time.monotonic() > gave_up:
-                    break
-                time.sleep(0.1)
-            if time.monotonic() > gave_up:
-                break  # the loop will notice the router timeout and exit
         ids = sorted(found)
         rec = m.DiscoveryRecord(sender=self.id, tick=tick, radius=radius, tiles=tiles, found=ids,
                                 positions=[found[k].position for k in ids], stamp_ns=time.time_ns())
         self._send(self.keys.disc(self.id), rec)
         return found
+
+    def _await_steady_router(self, watch: RouterWatch) -> bool:
+        """Wait until the router link has been up for ``STEADY_LINK`` seconds; False if
+        it has been gone for longer than ``router_timeout`` (or we are stopping)."""
+        entered = time.monotonic()
+        while watch.up_for() < STEADY_LINK:
+            if self.stop.is_set() or \
+                    time.monotonic() - max(watch.last_up_at, entered) > self.router_timeout:
+                return False
+            time.sleep(0.05)
+        return True
 
     def _ask(self, keys, data, tick, p, radius, inner) -> dict[int, m.Found]:
         handlers = []
@@ -675,6 +699,8 @@ class AgentDaemon:
                             t, missing, self.tick_timeout)
                 break
             self._settle_departures()
+            if self._router_gone_too_long() or self._world_gone_too_long():
+                return  # the main loop exits; never act on a partial view
             try:
                 ev = self.events.get(timeout=0.1)
             except queue.Empty:
@@ -693,8 +719,6 @@ class AgentDaemon:
             self._handle(ev)
             if self._rejoin_wanted:
                 return  # the run went on without us; its next state comes to the newcomer
-            if self._router_gone_too_long():
-                return
         if self.stop.is_set():
             return  # stopping mid-tick: never act on a partial view
         box = self.inbox.pop(t, {})
@@ -725,6 +749,7 @@ class AgentDaemon:
                     radius = full
                 while True:
                     found = self._discover(t, p, radius, inner)
+                    self.dead -= set(found)  # it answered for this tick: it is alive
                     for k, f in found.items():
                         known[k] = np.asarray(f.position, float)
                         self.know.record(k, f.position, _full(f.listen), self.know.announce)
@@ -866,6 +891,9 @@ class AgentDaemon:
                 pass
             self._settle_departures()
             if self._world_gone_too_long():
+                return EXIT_WORLD_GONE
+            if self._router_gone_too_long():
+                log.error("router unreachable for %.0fs; exiting", self.router_timeout)
                 return EXIT_WORLD_GONE
             now = time.monotonic()
             if p is not None and self.world_alive:

@@ -114,6 +114,54 @@ def test_router_kill9_holds_the_run_and_it_resumes_in_step(tmp_path):
     assert not log.truncated and len(positions_by_tick(log)) == steps + 1
 
 
+def test_a_router_that_never_returns_ends_the_run_after_the_router_timeout(tmp_path):
+    """kill -9 of the router with agents mid-tick (agent 0 is stopped with SIGSTOP, so
+    its neighbours wait for its position) and no new router: after --router-timeout
+    every daemon exits with status 3, none spins or hangs, and the MCAP is finished."""
+    n, timeout = 6, 3.0
+    d, path = swarm(tmp_path, n, 400)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(ep)
+    mcap = tmp_path / "gone.mcap"
+    launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=400, connect=[ep],
+                               router_timeout=timeout), n)
+    killed = threading.Event()
+    try:
+        with launch:
+            def fn(msg):
+                if msg.tick == 20 and not killed.is_set():
+                    os.kill(launch.agents[0].pid, signal.SIGSTOP)
+                    killed.set()
+            on_tick(launch, fn)
+            assert killed.wait(timeout=180)
+            time.sleep(0.5)  # tick 21: the others sent their positions and wait for 0's
+            os.kill(router.pid, signal.SIGKILL)
+            t_kill = time.monotonic()
+            code = launch.wait_world(timeout=timeout + 30)
+            others = {i: p for i, p in launch.agents.items() if i != 0}
+            for p in others.values():
+                try:
+                    p.wait(timeout=max(0.1, t_kill + timeout + 30 - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            t_end = time.monotonic()
+            codes = {i: p.poll() for i, p in others.items()}
+            os.kill(launch.agents[0].pid, signal.SIGCONT)
+            launch.agents[0].wait(timeout=timeout + 30)
+            codes[0] = launch.agents[0].returncode
+        summary = launch.summary()
+    finally:
+        stop(router)
+        launch.cleanup()
+    assert code == 3, code
+    assert codes == {i: 3 for i in range(n)}, codes
+    assert summary["router_gave_up"] and summary["router_outages"] == 1
+    assert 20 <= summary["ticks"] < 400
+    print(f"all daemons gone {t_end - t_kill:.1f}s after the router (timeout {timeout}s)")
+    log = read_run(mcap)
+    assert not log.truncated and len(positions_by_tick(log)) >= 20
+
+
 # -- partition ------------------------------------------------------------------------
 
 def _ip(*args, check=True):

@@ -61,6 +61,7 @@ class RunOptions:
     beams: int = 360
     sensor_range: float | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
+    router_timeout: float | None = None  # None: the daemons' default (300 s)
 
 
 class Launch:
@@ -98,8 +99,12 @@ class Launch:
         return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
-                *self._zenoh_args("agent", i),
+                *self._zenoh_args("agent", i), *self._router_timeout_args(),
                 *o.agent_args.get(i, [])]
+
+    def _router_timeout_args(self) -> list[str]:
+        t = self.opts.router_timeout
+        return [] if t is None else ["--router-timeout", repr(float(t))]
 
     def world_command(self) -> list[str]:
         o = self.opts
@@ -107,7 +112,7 @@ class Launch:
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
                "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
                "--time-scale", str(o.time_scale), "--log-level", o.log_level,
-               *self._zenoh_args("world")]
+               *self._zenoh_args("world"), *self._router_timeout_args()]
         if o.steps is not None:
             cmd += ["--steps", str(o.steps)]
         if o.record:

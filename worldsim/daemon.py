@@ -59,6 +59,7 @@ log = logging.getLogger("worldsim")
 
 EXIT_OK = 0
 EXIT_USAGE = 2
+EXIT_ROUTER_GONE = 3
 EXIT_NO_AGENTS = 4
 
 
@@ -109,6 +110,7 @@ class WorldSim:
         self.dropped = 0
         self.router_timeout = router_timeout
         self.offline_since: float | None = None
+        self.router_gave_up = False  # the run ended after --router-timeout without a router
         self._resend_at: float | None = None
         self._reconcile_at: float | None = None
         self.outages = 0
@@ -172,21 +174,35 @@ class WorldSim:
 
     def _after_outage(self, tick: int, max_step: float, barrier: set[int], cmds) -> None:
         """Resend the open tick and drop agents that did not come back (lockstep)."""
+        self._reconcile()
         now = time.monotonic()
-        if self._reconcile_at is not None and now >= self._reconcile_at:
-            self._reconcile_at = None
-            back = set()
+        if self._resend_at is not None and now >= self._resend_at:
+            self._resend_at = now + 2.0
+            self._publish_states(tick, max_step, only=sorted(barrier & self.alive))
+
+    def _reconcile(self) -> None:
+        """After an outage, drop the agents whose liveliness tokens did not come back.
+
+        Only through a link that stayed up throughout: a query through a broken one
+        returns nobody, at once, and would drop everybody."""
+        if self._reconcile_at is None or time.monotonic() < self._reconcile_at:
+            return
+        watch = self.departures.watch
+        began = time.monotonic()
+        back = set()
+        if watch.up_for() >= 1.0:
             for reply in self.s.liveliness().get(self.keys.alive_agents(), timeout=2.0):
                 if reply.ok is not None:
                     k = self.keys.last_int(str(reply.ok.key_expr))
                     if k is not None:
                         back.add(k)
-            for k in sorted(self.alive - back):
-                log.warning("agent %d did not come back after the outage: dropped", k)
-                self._depart(k)
-        if self._resend_at is not None and now >= self._resend_at:
-            self._resend_at = now + 2.0
-            self._publish_states(tick, max_step, only=sorted(barrier & self.alive))
+        if watch.up_for() < 1.0 or not watch.steady(began):
+            self._reconcile_at = time.monotonic() + 0.5  # ask again once it is steady
+            return
+        self._reconcile_at = None
+        for k in sorted(self.alive - back):
+            log.warning("agent %d did not come back after the outage: dropped", k)
+            self._depart(k)
 
     def _handle(self, ev, cmds: dict[int, m.Command], tick: int | None) -> None:
         kind, key, data = ev
@@ -278,6 +294,7 @@ class WorldSim:
         if self.offline_since is not None and \
                 time.monotonic() - self.offline_since > self.router_timeout:
             log.error("router unreachable for %.0fs: ending the run", self.router_timeout)
+            self.router_gave_up = True
             self.stop.set()
 
     def _wait_for_agents(self) -> bool:
@@ -382,6 +399,7 @@ class WorldSim:
                 if remaining <= 0:
                     break
                 self._pump(cmds, None, remaining)
+            self._reconcile()  # realtime needs no resend: states go out every step
             now = time.monotonic()
             h = (now - last) * self.time_scale  # simulated seconds since the last step
             last = now
@@ -449,7 +467,7 @@ class WorldSim:
             deadline = time.monotonic() + 1.0
             while time.monotonic() < deadline and not self.stop.is_set():
                 self._pump({}, None, 0.05)
-            return EXIT_OK
+            return EXIT_ROUTER_GONE if self.router_gave_up else EXIT_OK
         finally:
             if not self.wall:
                 self.wall = time.monotonic() - t0
@@ -474,6 +492,7 @@ class WorldSim:
                 "violations": self.violations, "unsafe_commands": self.unsafe,
                 "collisions": self.collisions,
                 "dropped_messages": self.dropped, "router_outages": self.outages,
+                "router_gave_up": self.router_gave_up,
                 "live_agents": getattr(self, "final_live", sorted(self.alive)),
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
 
@@ -536,7 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
     ap.add_argument("--router-timeout", type=float, default=300.0,
-                    help="seconds to hold the run without a router before ending it")
+                    help="seconds to hold the run without a router before ending it "
+                         "(exit status 3; the MCAP is finished)")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
