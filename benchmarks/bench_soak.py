@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -113,7 +114,10 @@ def soak(n: int, steps: int, warmup: int, tmp: Path, log_dir: Path) -> dict:
                     series[msg.tick] = row
 
             sub = launch.observer().declare_subscriber(launch.keys.tick(), on_tick)
-            code = launch.wait_world(timeout=None)
+            try:  # ~0.25 s per tick at 64 agents here; 2 s per tick means it is stuck
+                code = launch.wait_world(timeout=120.0 + 2.0 * steps)
+            except subprocess.TimeoutExpired:
+                raise SystemExit(f"bench_soak: the run did not end within {120 + 2 * steps} s") from None
             sub.undeclare()
         summary = launch.summary()
         if code != 0 or summary is None:
@@ -127,6 +131,9 @@ def soak(n: int, steps: int, warmup: int, tmp: Path, log_dir: Path) -> dict:
     counts = _lost_positions(log, summary["ticks"])
     timeouts = sum((log_dir / f"agent{i}.log").read_text().count("going on without")
                    for i in range(n))
+    if warmup not in series or steps - 1 not in series:
+        raise SystemExit(f"bench_soak: no RSS sample at tick {warmup} or {steps - 1} (tick "
+                         "summary not received); run again")
     rss_warm, rss_end = series[warmup], series[steps - 1]
     growth = {i: 100.0 * (rss_end[i] / rss_warm[i] - 1.0) for i in range(n)}
     worst = sorted(growth, key=growth.get)[-3:][::-1]
@@ -178,7 +185,7 @@ def main(argv=None) -> int:
           f"indexes); launcher with the embedded router {r['launcher_rss_mb']} MB; MCAP "
           f"{r['mcap_mb']:.0f} MB")
     c = r["position_msgs"]
-    print(f"  position messages between the {c['agents_compared']} agents whose final counters "
+    print(f"  position messages between the {c['agents_compared']} of {r['agents']} agents whose final counters "
           f"were recorded: {c['sent']} sent, {c['received']} received, {c['lost']} lost; "
           f"{c['dropped']} dropped by agents (duplicates, stale); {r['tick_timeouts']} tick "
           "timeouts")
