@@ -34,6 +34,9 @@ __all__ = ["visibility_polygon", "point_segment_distance", "OutsideFreeSpaceErro
 
 _TWO_PI = 2.0 * math.pi
 _ANGLE_MERGE = 1e-12
+#: An edge whose line passes within tol of p is seen edge-on (blocks nothing) only if it
+#: also spans less than this angle from p (radial edges: ~1e-16 of fp noise).
+_EDGE_ON_SPAN = 1e-9
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -63,20 +66,39 @@ def _wedges_at(env: Environment, p, incident: np.ndarray, tol: float) -> list[tu
             nxt = np.flatnonzero(prev == k)
             vertex_edge = int(nxt[0])
         else:
-            ex, ey = b[k] - a[k]
-            wedges.append((math.atan2(ey, ex), math.pi))
+            # p inside edge k: the half-plane from the direction of b[k] to that of a[k]
+            along = math.atan2(b[k][1] - a[k][1], b[k][0] - a[k][0])
+            wedges.append(_wedge(p, along, along + math.pi, b[k], a[k]))
             continue
         if vertex_edge in seen_vertices:
             continue
         seen_vertices.add(vertex_edge)
-        v = a[vertex_edge]
-        out_dir = b[vertex_edge] - v
-        in_dir = a[prev[vertex_edge]] - v
-        start = math.atan2(out_dir[1], out_dir[0])
-        end = math.atan2(in_dir[1], in_dir[0])
-        sweep = (end - start) % _TWO_PI
-        wedges.append((start, sweep))
+        v, out_end, in_end = a[vertex_edge], b[vertex_edge], a[prev[vertex_edge]]
+        wedges.append(_wedge(p, math.atan2(out_end[1] - v[1], out_end[0] - v[0]),
+                             math.atan2(in_end[1] - v[1], in_end[0] - v[0]), out_end, in_end))
     return wedges
+
+
+def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]:
+    """The wedge of directions entering Q_delta at a boundary point, from ``out_v``
+    counter-clockwise to ``in_v`` (the directions of its sides, from the vertex or along
+    the edge), as (start, sweep).
+
+    The sides are measured from ``p`` to the far endpoints ``out_end``/``in_end`` when
+    that agrees with them: those are the event angles of the next edges, computed the
+    same way, so the wedge's sides coincide with them exactly. Measured from the vertex
+    they differ by ~|p - v| / length (1e-9 rad for p 1e-7 of the way along an edge), and
+    the sliver of an interval in between let a ray slip past the vertex at the end of
+    the wedge into the outside."""
+    out_p = math.atan2(out_end[1] - p[1], out_end[0] - p[0])
+    in_p = math.atan2(in_end[1] - p[1], in_end[0] - p[0])
+    start = out_p if _angle_gap(out_p, out_v) < 1e-6 else out_v
+    end = in_p if _angle_gap(in_p, in_v) < 1e-6 else in_v
+    return start, (end - start) % _TWO_PI
+
+
+def _angle_gap(x: float, y: float) -> float:
+    return abs((x - y + math.pi) % _TWO_PI - math.pi)
 
 
 def _in_wedges(angles: np.ndarray, wedges) -> np.ndarray:
@@ -100,6 +122,10 @@ def _ranges(starts: np.ndarray, stops: np.ndarray):
 
 def _sweep(p, a, b, wedges, far: float):
     """One angular sweep over the front-facing edges [a, b]; returns (vertices, max radius).
+
+    A ray that hits no edge ends at ``far``; pass ``far=0`` when nothing may be missed
+    (no sensing range: from a point of the bounded Q_delta every entering ray hits a
+    wall, so a miss can only be a zero-width sliver of fp noise, and 0 keeps it inside).
 
     Each edge is tested only against the rays of the intervals its angular span covers
     (a searchsorted range), so the work is O((n + P) log n) with P the total depth
@@ -229,13 +255,22 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     # scanned visibility polygon): they block no ray, and their fp-noise "hits" at t ~ 0
     # would collapse whole angular intervals onto p.
     elen = np.hypot(e[:, 0], e[:, 1])
-    front = (e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) > tol * np.maximum(elen, 1e-300)
+    cross = e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]
+    front = cross > tol * np.maximum(elen, 1e-300)
+    # ...unless p lies a hair from the edge's end (not on it): then the edge still spans
+    # a real angle (0.04 rad seen for p 2.5e-7 from a vertex, 1e-8 from the line) and
+    # blocks those rays at t ~ 1e-7; without it they would reach the far radius outside
+    near = np.flatnonzero(~front & (cross > 0) & ~incident)
+    if len(near):
+        ra, rb = env.edge_a[near] - p, env.edge_b[near] - p
+        span = np.arctan2(ra[:, 0] * rb[:, 1] - ra[:, 1] * rb[:, 0], np.einsum("ij,ij->i", ra, rb))
+        front[near[span > _EDGE_ON_SPAN]] = True
     candidates = front & ~incident
     if max_range is not None:
         candidates &= dist <= max_range
         far = 2.0 * max_range
     else:
-        far = 4.0 * env.scale
+        far = 0.0  # every ray meets a wall: a miss is a zero-width sliver (see _sweep)
     sel = np.flatnonzero(candidates)
     pts, _ = _sweep(p, env.edge_a[sel], env.edge_b[sel], wedges, far)
     return _dedupe_ring(pts, tol)

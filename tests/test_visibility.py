@@ -189,3 +189,58 @@ def test_edges_whose_line_passes_through_p():
     star = environment_of_region(Polygon(v))
     out = Polygon(visibility_polygon(star, q))
     assert out.area == pytest.approx(Polygon(v).area, rel=1e-9)
+
+
+def test_a_point_a_hair_from_a_vertex_sees_no_spike():
+    """Regression (hypothesis, 1 in ~1,600 draws): p 1e-7 of the way along an edge of a
+    convex pentagon. The half-plane's side towards the near vertex was measured along the
+    edge, the event angle of that vertex from p; 1e-9 rad apart, the sliver between them
+    let a ray slip past the vertex to the far radius, 30 units outside."""
+    boundary = [(2.4270509831248424, 1.7633557568774194), (-0.927050983124842, 2.853169548885461),
+                (-3.0, 3.6739403974420594e-16), (-0.9270509831248427, -2.8531695488854605),
+                (2.427050983124842, -1.76335575687742)]
+    env = _env(boundary, delta=0.125, q=1)
+    a, b = env.edge_a[0], env.edge_b[0]
+    check_visibility(env, a + 1e-7 * (b - a), n_samples=120)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_points_near_vertices_on_random_polygons(seed):
+    """p on an edge within 1e-12..1e-5 of either end, on random polygons with holes: the
+    regime where the wedge's sides and the next edges' event angles nearly coincide."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 10))
+    ang = 2 * np.pi * (np.arange(n) + 0.5 + rng.uniform(-0.3, 0.3, n)) / n
+    rad = rng.uniform(3, 6, n)
+    boundary = list(zip(rad * np.cos(ang), rad * np.sin(ang)))
+    hole = [(0.5 + 0.6 * math.cos(t), 0.3 + 0.6 * math.sin(t)) for t in (0.3, 2.4, 4.4)]
+    env = _env(boundary, [hole], delta=float(rng.uniform(0.05, 0.3)), q=int(rng.integers(1, 5)))
+    for k in rng.choice(env.n_edges, size=min(6, env.n_edges), replace=False):
+        a, b = env.edge_a[k], env.edge_b[k]
+        for w in (1e-12, 1e-9, 1e-7, 1e-5, 1 - 1e-9, 1 - 1e-7):
+            check_visibility(env, a + w * (b - a), n_samples=40, seed=int(k))
+
+
+@pytest.mark.parametrize("seed", [3, 5, 18, 27])
+def test_range_limited_points_near_vertices_see_only_free_space(seed):
+    """With a sensing range, a ray that meets no edge ends at 2r, so a ray slipping past
+    a vertex showed as a spike of the clipped polygon outside Q_delta (806 of 11,900
+    probes near vertices before the fix, none after). 1e-6: at nearly flat vertices an
+    exact intersection with the next edge's line can sit ~1.6e-7 beyond the vertex."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 10))
+    ang = 2 * np.pi * (np.arange(n) + 0.5 + rng.uniform(-0.3, 0.3, n)) / n
+    rad = rng.uniform(3, 6, n)
+    boundary = list(zip(rad * np.cos(ang), rad * np.sin(ang)))
+    hole = [(0.5 + 0.6 * math.cos(t), 0.3 + 0.6 * math.sin(t)) for t in (0.3, 2.4, 4.4)]
+    env = _env(boundary, [hole], delta=float(rng.uniform(0.05, 0.3)), q=int(rng.integers(1, 5)))
+    fat = env.free.buffer(1e-6)
+    for k in range(env.n_edges):
+        a, b = env.edge_a[k], env.edge_b[k]
+        for w in (0.0, 1e-9, 1e-7, 1e-5, 1 - 1e-7):
+            p = a + w * (b - a)
+            for r in (1.0, 3.0):
+                v = visibility_polygon(env, p, max_range=r)
+                seen = shapely.make_valid(Polygon(v)).intersection(Point(p).buffer(r, quad_segs=64))
+                for q in shapely.get_coordinates(seen):
+                    assert fat.covers(LineString([tuple(p), tuple(q)])), (k, w, r, p, q)
