@@ -120,7 +120,16 @@ def _publish(run, args) -> int:
         raise CliError(f"--speed must be > 0, got {speed}")
 
     def go(session):
-        pubs = {}
+        # declare every topic's publisher first and give them a moment to hear of the
+        # subscribers: a fresh publisher drops puts until it does (measured: 33 of 740
+        # messages lost under load when they were declared on first use)
+        pubs = {topic: session.declare_publisher(
+            topic, congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE) for topic in {r.topic for r in records}}
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and not all(
+                p.matching_status.matching for p in pubs.values()):
+            time.sleep(0.01)
         t0 = records[0].log_time
         start = time.monotonic()
         bar = _bar(len(records), "publishing")
@@ -129,10 +138,7 @@ def _publish(run, args) -> int:
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            pub = pubs.get(r.topic)
-            if pub is None:
-                pub = pubs[r.topic] = session.declare_publisher(r.topic)
-            pub.put(r.data)
+            pubs[r.topic].put(r.data)
             if bar is not None and k % 50 == 0:
                 bar.n = k
                 bar.refresh()
