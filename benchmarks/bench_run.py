@@ -1,9 +1,11 @@
 """Distributed lockstep vs in-process simulation: steps per second, messages, RSS.
 
-``viscover bench run [--agents 4,8,16,32] [--steps 30]`` (or ``make bench-run``) prints,
-for each N: ticks per second of the distributed run (agents as processes over zenoh),
-of the in-process simulation of the same scenario, their ratio, per-agent position
-messages and bytes per tick, and the peak RSS of an agent process. Printed, not asserted.
+``viscover bench run [--agents 4,8,16,32] [--steps 30] [--runs 3]`` (or ``make
+bench-run``) prints, for each N: ticks per second of the distributed run (agents as
+processes over zenoh) and of the in-process simulation of the same scenario (medians
+over the runs), their ratio, per-agent position messages and bytes per tick, and the
+peak RSS and PSS of an agent process (PSS shares the libraries' pages among the agents
+of the host). Then the runtime issue's targets, met or missed. Printed, not asserted.
 """
 
 from __future__ import annotations
@@ -25,35 +27,46 @@ from worldsim.simulate import simulate
 __all__ = ["bench_n", "main"]
 
 
-def _rss_kb(pid: int) -> int:
+def _proc_kb(pid: int, path: str, field: str) -> int:
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+        for line in Path(f"/proc/{pid}/{path}").read_text().splitlines():
+            if line.startswith(field):
                 return int(line.split()[1])
     except OSError:
         pass
     return 0
 
 
-def bench_n(n: int, steps: int, tmp: Path) -> dict:
+def _rss_kb(pid: int) -> int:
+    return _proc_kb(pid, "status", "VmRSS:")
+
+
+def _pss_kb(pid: int) -> int:
+    return _proc_kb(pid, "smaps_rollup", "Pss:")
+
+
+def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1) -> dict:
     d = swarm_scenario(n, seed=3)
     d["tolerance"] = 1e-12  # run all the steps
     path = tmp / f"swarm{n}.json"
     path.write_text(json.dumps(d))
     pb = parse_scenario(d)
-    t0 = time.perf_counter()
-    simulate(pb, steps=steps)
-    inproc = (steps + 1) / (time.perf_counter() - t0)
-    mcap = tmp / f"swarm{n}.mcap"
-    launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=steps), n)
-    rss = []
-    with launch:
-        while launch.world.poll() is None:
-            rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
-            time.sleep(0.25)
-        summary = launch.summary()
-    launch.cleanup()
-    dist = (summary["ticks"] + 1) / summary["wall_time_s"]
+    inproc_runs, dist_runs, rss, pss = [], [], [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        simulate(pb, steps=steps)
+        inproc_runs.append((steps + 1) / (time.perf_counter() - t0))
+        mcap = tmp / f"swarm{n}.mcap"
+        launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=steps), n)
+        with launch:
+            while launch.world.poll() is None:
+                rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
+                pss.append(max(_pss_kb(p.pid) for p in launch.agents.values()))
+                time.sleep(0.25)
+            summary = launch.summary()
+        launch.cleanup()
+        dist_runs.append((summary["ticks"] + 1) / summary["wall_time_s"])
+    inproc, dist = statistics.median(inproc_runs), statistics.median(dist_runs)
     log = read_run(mcap)
     pos = log.by_kind("pos")
     ticks = summary["ticks"] + 1
@@ -63,7 +76,22 @@ def bench_n(n: int, steps: int, tmp: Path) -> dict:
             "pos_bytes_per_agent_tick": sum(len(r.data) for r in pos) / n / ticks,
             "all_msgs_per_agent_tick": statistics.mean(
                 a["sent_msgs"] for a in summary["agents"].values() if a) / ticks,
-            "agent_rss_mb_peak": max(rss, default=0) / 1024}
+            "agent_rss_mb_peak": max(rss, default=0) / 1024,
+            "agent_pss_mb_peak": max(pss, default=0) / 1024, "repeats": repeat}
+
+
+def _targets(rows: list[dict]) -> list[str]:
+    """The runtime issue's targets: N = 16 within 1.5x of in-process, RSS <= 60 MB."""
+    out = []
+    at16 = [r for r in rows if r["agents"] == 16]
+    if at16:
+        x = at16[0]["slowdown"]
+        out.append(f"target: N=16 distributed <= 1.5x in-process: {x:.2f}x, "
+                   f"{'met' if x <= 1.5 else 'MISSED'}")
+    if rows:
+        mb = max(r["agent_rss_mb_peak"] for r in rows)
+        out.append(f"target: agent RSS <= 60 MB: {mb:.0f} MB, {'met' if mb <= 60 else 'MISSED'}")
+    return out
 
 
 def main(args) -> int:
@@ -71,14 +99,17 @@ def main(args) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in ns:
-            r = bench_n(n, args.steps, Path(tmp))
+            r = bench_n(n, args.steps, Path(tmp), repeat=max(1, getattr(args, "runs", 1)))
             rows.append(r)
             print(f"N={n:>3}: distributed {r['distributed_steps_per_s']:6.1f} steps/s, "
                   f"in-process {r['in_process_steps_per_s']:6.1f} steps/s "
                   f"(distributed is {r['slowdown']:.2f}x slower); per agent per tick "
                   f"{r['pos_msgs_per_agent_tick']:.2f} position msgs, "
-                  f"{r['pos_bytes_per_agent_tick']:.0f} B; agent RSS peak "
-                  f"{r['agent_rss_mb_peak']:.0f} MB", flush=True)
+                  f"{r['pos_bytes_per_agent_tick']:.0f} B; agent peak RSS "
+                  f"{r['agent_rss_mb_peak']:.0f} MB, PSS {r['agent_pss_mb_peak']:.0f} MB",
+                  flush=True)
+    for line in _targets(rows):
+        print(line)
     if getattr(args, "json", False):
         print(json.dumps(rows, indent=1))
     return 0

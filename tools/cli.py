@@ -214,10 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "'bench run': distributed vs in-process steps per second.")
     b.add_argument("what", choices=["cells", "run"])
     b.add_argument("scenario", nargs="?", default="scenarios/scene_b.json")
-    b.add_argument("--repeat", type=int, default=20, metavar="N", help="timing repetitions")
+    b.add_argument("--repeat", type=int, default=20, metavar="N", help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
     b.add_argument("--agents", default="4,8,16,32", help="bench run: agent counts")
     b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
+    b.add_argument("--runs", type=int, default=3, metavar="K",
+                   help="bench run: runs per N; speeds are their medians (default 3)")
     b.set_defaults(func=cmd_bench)
 
     from tools import log_cli, paper, run_cli
