@@ -535,6 +535,7 @@ class AgentDaemon:
     def _rejoin(self) -> None:
         """Forget the run's past and start over as a newcomer with this id (worldsim
         dropped us while we were cut off; it adds us back with a new join epoch)."""
+        log.info("rejoining as a newcomer (last closed tick %d)", self.closed_tick)
         self._rejoin_wanted = False
         self._rejoined_at = time.monotonic()
         with self.lock:

@@ -212,7 +212,8 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
     mcap = tmp_path / "p.mcap"
     opts = RunOptions(scenario=str(path), record=str(mcap), steps=steps,
                       connect=[f"tcp/127.0.0.1:{port}"], zenoh_config=str(tmp_path / "client.json5"),
-                      agent_ids=[i for i in range(n) if i != victim])
+                      agent_ids=[i for i in range(n) if i != victim],
+                      log_level="INFO")  # joins, departures, rejoin: the story if it fails
     launch = Launch(opts, n)
     agent = None
     marks = {}

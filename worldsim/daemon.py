@@ -218,6 +218,7 @@ class WorldSim:
                 self.departures.returned(k)
                 if self.running and k not in self.alive:
                     self.joins += 1  # tells agents to distrust their completeness radii
+                    log.info("agent %d joined (epoch %d)", k, self.joins)
                 self.alive.add(k)
             else:
                 self.departures.deleted(k, at)  # a departure once the link is seen up
