@@ -129,8 +129,11 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
         s2 = np.where(real, (-qb + sq) / (2.0 * qa), 1.0)
     s1 = np.clip(s1, 0.0, 1.0)
     s2 = np.clip(s2, s1, 1.0)
-    p1 = a + s1[:, None] * d
-    p2 = a + s2[:, None] * d
+    # an end inside the disc is the vertex itself, not a + 1 * d: that differs from b by
+    # an ulp, and the "outer piece" between them became an arc of 1e-10 rad and radius r
+    # (r = 1e4: 2 % of the area, and rho = r)
+    p1 = np.where((s1 > 0.0)[:, None], a + s1[:, None] * d, a)
+    p2 = np.where((s2 < 1.0)[:, None], a + s2[:, None] * d, b)
     # inner piece [p1, p2]; outer pieces [a, p1] and [p2, b] become arcs
     inner_len = (s2 - s1) * np.sqrt(qa)
     keep = inner_len > 0
@@ -144,7 +147,7 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     outer_u = np.concatenate([a, p2])
     outer_v = np.concatenate([p1, b])
     olen = np.hypot(*(outer_v - outer_u).T)
-    sel = olen > 0
+    sel = (olen > 0) & np.concatenate([s1 > 0.0, s2 < 1.0])
     th1, th2 = arcs(outer_u[sel], outer_v[sel])
     # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre) are no arcs:
     # counted, they would claim the cell reaches r there (rho, radial extent)

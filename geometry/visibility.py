@@ -12,11 +12,17 @@ Algorithm (why it is exact and robust):
    handled explicitly: the edges through ``p`` are removed from the ray cast, and the set
    of directions that enter Q_delta at ``p`` (a half-plane on an edge, a wedge at a
    vertex) is added to the events; intervals outside it see nothing (radius 0).
-3. Only front-facing edges (``p`` on their free-space side) can be the first hit, and
-   each is tested only against the rays of the intervals its angular span covers (found
-   by ``searchsorted``), so the work grows with n log n plus the depth complexity of the
+3. Only edges that do not turn their back on ``p`` can be the first hit, and each is
+   tested only against the rays of the intervals its angular span covers (found by
+   ``searchsorted``), so the work grows with n log n plus the depth complexity of the
    scene rather than with rays x edges. With a sensing range ``r`` edges farther than
    ``r`` are never looked at.
+4. Degenerate views stay inside Q_delta: every hit is clamped to the distances of its
+   edge from ``p`` (a ray nearly parallel to an edge's line cannot land hundreds of units
+   away; fp noise cannot land at ``p``), edges seen edge-on still block the sliver they
+   span, and a sliver no edge covers (the same point's angle computed two ways) sees
+   nothing. Found by a stress search: p 1e-8 from both walls of a corner, at the tip of
+   a 5-degree spike, on nearly flat chains of edges, 1e-11 from a vertex.
 
 The result is a star-shaped polygon, counter-clockwise in angle around ``p``, that may
 contain ``p`` itself as a vertex (when ``p`` is on the boundary).
@@ -34,9 +40,8 @@ __all__ = ["visibility_polygon", "point_segment_distance", "OutsideFreeSpaceErro
 
 _TWO_PI = 2.0 * math.pi
 _ANGLE_MERGE = 1e-12
-#: An edge whose line passes within tol of p is seen edge-on (blocks nothing) only if it
-#: also spans less than this angle from p (radial edges: ~1e-16 of fp noise).
-_EDGE_ON_SPAN = 1e-9
+#: Angular intervals narrower than this that no edge covers are fp noise (see _sweep).
+_SLIVER = 1e-9
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -54,17 +59,26 @@ def point_segment_distance(p, a, b) -> np.ndarray:
 
 
 def _wedges_at(env: Environment, p, incident: np.ndarray, tol: float) -> list[tuple[float, float]]:
-    """Wedges (start angle, sweep) of directions that enter Q_delta from boundary point p."""
+    """Wedges (start angle, sweep) of directions that enter Q_delta from boundary point p.
+
+    The entering directions are the *intersection* of the wedges (see :func:`_in_wedges`):
+    p within tol of two edges that share a vertex is at that vertex (its wedge is right
+    for convex and reflex corners alike); p within tol of two edges that do not (a neck
+    of Q_delta narrower than 2 tol) can leave only between both. (A union let rays from
+    p 1e-8 from both walls of a right-angle corner run through the walls.)"""
     a, b, prev = env.edge_a, env.edge_b, env.edge_prev
+    inc = set(int(k) for k in np.flatnonzero(incident))
+
+    def following(k: int) -> int:
+        return int(np.flatnonzero(prev == k)[0])
+
     wedges: list[tuple[float, float]] = []
     seen_vertices: set[int] = set()
-    for k in np.flatnonzero(incident):
-        if math.dist(p, a[k]) <= tol:
-            vertex_edge = k
-        elif math.dist(p, b[k]) <= tol:
-            # the vertex b[k] is the start of the edge that follows k; find it
-            nxt = np.flatnonzero(prev == k)
-            vertex_edge = int(nxt[0])
+    for k in sorted(inc):
+        if math.dist(p, a[k]) <= tol or int(prev[k]) in inc:
+            vertex_edge = k                 # at a[k]
+        elif math.dist(p, b[k]) <= tol or following(k) in inc:
+            vertex_edge = following(k)      # at b[k], the start of the edge that follows
         else:
             # p inside edge k: the half-plane from the direction of b[k] to that of a[k]
             along = math.atan2(b[k][1] - a[k][1], b[k][0] - a[k][0])
@@ -102,11 +116,10 @@ def _angle_gap(x: float, y: float) -> float:
 
 
 def _in_wedges(angles: np.ndarray, wedges) -> np.ndarray:
-    if not wedges:
-        return np.ones(len(angles), dtype=bool)
-    ok = np.zeros(len(angles), dtype=bool)
+    """Directions in every wedge (their intersection; none given: all directions)."""
+    ok = np.ones(len(angles), dtype=bool)
     for start, sweep in wedges:
-        ok |= ((angles - start) % _TWO_PI) <= sweep
+        ok &= ((angles - start) % _TWO_PI) <= sweep
     return ok
 
 
@@ -152,6 +165,11 @@ def _sweep(p, a, b, wedges, far: float):
     if len(a):
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
+        # a hit on edge k lies between these distances from p; clamping to them keeps a
+        # ray nearly parallel to an edge's line (whose intersection is ill-conditioned)
+        # on the edge instead of hundreds of units away
+        t_min = point_segment_distance(p, a, b)
+        t_max = np.maximum(np.hypot(rel_a[:, 0], rel_a[:, 1]), np.hypot(rel_b[:, 0], rel_b[:, 1]))
         # a front-facing edge subtends less than pi; a tiny negative difference (a
         # micro-edge or a nearly radial one) must give span 0, not 2 pi
         span = np.clip(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0, math.pi)
@@ -170,7 +188,7 @@ def _sweep(p, a, b, wedges, far: float):
             den = dm_x * e[edge, 1] - dm_y * e[edge, 0]
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = cae[edge] / den
-            t = np.where((den != 0) & (t > 0), t, np.inf)
+            t = np.where((den != 0) & (t > 0), np.clip(t, t_min[edge], t_max[edge]), np.inf)
             order = np.lexsort((t, ray))
             ray_s = ray[order]
             first = np.concatenate([[True], ray_s[1:] != ray_s[:-1]])
@@ -184,7 +202,19 @@ def _sweep(p, a, b, wedges, far: float):
                 den_b = np.cos(angles) * eh[:, 1] - np.sin(angles) * eh[:, 0]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     tt = cae[hit_edge] / den_b
-                arr[hit_ray] = np.where(np.isfinite(tt) & (tt >= 0), tt, hit_t[ok])
+                tt = np.clip(tt, t_min[hit_edge], t_max[hit_edge])
+                arr[hit_ray] = np.where(np.isfinite(tt), tt, hit_t[ok])
+    if len(a):
+        missed = np.ones(n_int, dtype=bool)
+        if len(ray):
+            missed[hit_ray] = False
+    else:
+        missed = np.ones(n_int, dtype=bool)
+    # a sliver no edge covers exists only by fp noise (the same point's angle computed
+    # two ways): nothing is seen through it, whatever the range
+    sliver = missed & ((hi - lo) < _SLIVER)
+    t_lo[sliver] = 0.0
+    t_hi[sliver] = 0.0
     infeasible = ~_in_wedges(mid, wedges)
     t_lo[infeasible] = 0.0
     t_hi[infeasible] = 0.0
@@ -246,25 +276,22 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
             raise OutsideFreeSpaceError(
                 f"point {p.tolist()} is outside Q_delta by {float(dist.min()):.3g}")
     wedges = _wedges_at(env, p, incident, tol) if incident.any() else []
-    # Only front-facing edges (free space on the side of p) can be the first hit of a
-    # ray that starts in the free space; back faces and edges through p are skipped.
+    # Only edges with free space on the side of p can be the first hit of a ray that
+    # starts in the free space; back faces and edges through p are skipped.
     e = env.edge_b - env.edge_a
     w = p - env.edge_a
     # cross / |e| is the signed distance from p to the edge's line. Edges whose line
     # passes within tol of p are seen edge-on (radial edges, e.g. the shadow edges of a
     # scanned visibility polygon): they block no ray, and their fp-noise "hits" at t ~ 0
     # would collapse whole angular intervals onto p.
+    # Edges whose line passes within tol of p are seen (nearly) edge-on: a radial wall
+    # (a shadow edge of a scanned polygon), or the next edge of a nearly flat chain.
+    # They stay: they block the thin span they cover, and the sweep clamps every hit to
+    # the edge's own distances from p, so fp noise cannot put a hit at t ~ 0 (that
+    # collapsed whole intervals onto p) nor hundreds of units away.
     elen = np.hypot(e[:, 0], e[:, 1])
     cross = e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]
-    front = cross > tol * np.maximum(elen, 1e-300)
-    # ...unless p lies a hair from the edge's end (not on it): then the edge still spans
-    # a real angle (0.04 rad seen for p 2.5e-7 from a vertex, 1e-8 from the line) and
-    # blocks those rays at t ~ 1e-7; without it they would reach the far radius outside
-    near = np.flatnonzero(~front & (cross > 0) & ~incident)
-    if len(near):
-        ra, rb = env.edge_a[near] - p, env.edge_b[near] - p
-        span = np.arctan2(ra[:, 0] * rb[:, 1] - ra[:, 1] * rb[:, 0], np.einsum("ij,ij->i", ra, rb))
-        front[near[span > _EDGE_ON_SPAN]] = True
+    front = cross > -tol * np.maximum(elen, 1e-300)
     candidates = front & ~incident
     if max_range is not None:
         candidates &= dist <= max_range

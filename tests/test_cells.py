@@ -236,3 +236,99 @@ def test_non_finite_neighbours_are_refused():
     env = build_environment([(0, 0), (4, 0), (4, 4), (0, 4)], delta=0.1)
     with pytest.raises(ValueError, match="finite"):
         compute_cell(env, (1, 1), [(math.nan, 1.0)])
+
+
+# -- degenerate boundary points (found by a stress search against GEOS) ---------------
+
+def _outside(env, cell) -> float:
+    """How far the cell's outline reaches out of Q_delta (GEOS distance)."""
+    xy = shapely.get_coordinates(cell.outline())
+    return float(shapely.distance(shapely.points(xy), env.free).max())
+
+
+@pytest.mark.parametrize("offset", [0.5e-8, 1.0e-8, 1.5e-8])
+@pytest.mark.parametrize("r", [None, 2.0])
+def test_a_point_a_hair_from_both_walls_of_a_corner_sees_no_outside(offset, r):
+    # 1e-8 from both walls of a right-angle corner: within tol of both edges, not of the
+    # corner; the two half-planes were unioned and the walls dropped from the ray cast
+    env = build_environment([(0, 0), (10, 0), (10, 6), (0, 6)], [[(4, 2), (6, 2), (6, 4), (4, 4)]],
+                            delta=0.1)
+    corner = env.edge_a[np.argmin(np.hypot(*env.edge_a.T))]
+    cell = compute_cell(env, corner + offset, [(9.0, 5.0)], sensing_range=r)
+    assert _outside(env, cell) < 1e-9
+    assert cell.outline().difference(env.free).area < 1e-12
+
+
+def test_the_tip_of_a_sharp_spike_and_a_neck_narrower_than_tol():
+    t = math.tan(math.radians(2.5)) * 8.0
+    env = build_environment([(0.0, 0.0), (8.0, -t), (10.0, -3.0), (10.0, 3.0), (8.0, t)], delta=0.05)
+    ext = np.asarray(env.free.exterior.coords)[:-1]
+    tip = ext[np.argmin(ext[:, 0])]
+    ref = compute_cell(env, tip + [1e-6, 0.0], []).area  # well conditioned: 4.4e-8 off the walls
+    for d in (1e-7, 2e-7):                                # d sin(2.5 deg) < tol: on both walls
+        for r in (None, 3.0):
+            cell = compute_cell(env, tip + [d, 0.0], [], sensing_range=r)
+            assert _outside(env, cell) < 1e-9, (d, r)
+            if r is None:
+                assert cell.area == pytest.approx(ref, rel=1e-6)
+    off = 0.1 / math.cos(math.pi / 32)
+    w = 2 * off + 1e-8  # Q_delta's corridor is 1e-8 wide
+    env = build_environment([(0, 0), (3, 0), (3, 1), (7, 1), (7, 0), (10, 0), (10, 3), (7, 3),
+                             (7, 1 + w), (3, 1 + w), (3, 3), (0, 3)], delta=0.1)
+    for r in (None, 2.0):
+        cell = compute_cell(env, (5.0, 1 + w / 2), [], sensing_range=r)
+        assert _outside(env, cell) < 1e-9 and cell.area < 1e-6  # it sees along the neck only
+
+
+def test_nearly_flat_walls_next_to_the_agent_block_what_they_cover():
+    # a wall 1.7e-8 off straight; p on it 1e-7 from the kink: the next edge is nearly
+    # collinear with p, and its bounding-ray intersections were ~200 units away
+    env = build_environment([(0, 0), (10, 0), (10, 5), (5, 5 + 1.7e-08), (0, 5)], [], delta=0.1)
+    p = np.array([5.0000001, 4.899516159762369])
+    cell = compute_cell(env, p, [(5.0, 2.5)])
+    assert _outside(env, cell) < 1e-9 and cell.rho < 6.0
+    # a chain 1.2e-10 off straight with p at its vertex: with a range, the sliver between
+    # the chain's edges saw nothing and reached 2r through the wall
+    env = build_environment([(0, 0), (10, 0), (10, 5), (7, 5 + 1.2318288969547654e-10),
+                             (3, 5 - 1.2517437206742978e-10), (0, 5)], [], delta=0.1)
+    p = env.edge_a[int(np.argmin(np.hypot(*(env.edge_a - [3.0, 4.9]).T)))]
+    full = compute_cell(env, p, [])
+    for r in (3.0, 30.0):
+        cell = compute_cell(env, p, [], sensing_range=r)
+        assert _outside(env, cell) < 1e-9
+    assert cell.area == pytest.approx(full.area, rel=1e-9)  # r = 30 reaches everything
+
+
+def test_a_far_wall_seen_edge_on_still_blocks_its_sliver_with_a_range():
+    B = [[39.35895112452605, -27.16281776035577], [38.29829095274623, -27.60215758857595],
+         [37.237630780966406, -27.16281776035577], [36.79829095274623, -26.10215758857595],
+         [37.237630780966406, -25.04149741679613], [38.29829095274623, -24.60215758857595],
+         [39.358951124526044, -25.04149741679613], [39.729804017335674, -25.93681550026242],
+         [41.18276456503594, -26.04574547003829], [42.73455797440107, -25.0526990645939],
+         [42.52595881155648, -24.5490961365548], [42.965298639776655, -23.48843596477498],
+         [44.02595881155648, -23.0490961365548], [45.086618983336294, -23.48843596477498],
+         [45.52595881155647, -24.5490961365548], [45.086618983336294, -25.60975630833462],
+         [44.02595881155648, -26.049096136554798], [42.965298639776655, -25.60975630833462],
+         [42.94594865853184, -25.56304132118172], [41.32304914605182, -26.601590987354797],
+         [39.64357334623689, -26.47567893254869]]
+    env = build_environment(B, [], delta=0.05970917300054411, arc_segments=3)
+    p = np.array([43.01347485481309, -25.56158009331551])  # 1.3e-11 from a Q_delta vertex
+    full = compute_cell(env, p, [])
+    cell = compute_cell(env, p, [], sensing_range=env.scale)
+    assert _outside(env, cell) < 1e-9
+    assert cell.area == pytest.approx(full.area, rel=1e-9) and cell.rho == pytest.approx(full.rho)
+
+
+@pytest.mark.parametrize("r", [100.0, 1e3, 1e4])
+def test_a_range_far_beyond_the_cell_adds_no_arc(r):
+    # p 5e-8 from the end of a Q_delta edge: a + 1 * d differed from b by an ulp, and the
+    # "outer piece" between them was an arc of radius r (r = 1e4: 2 % of the area)
+    env = build_environment([(0, 0), (10, 0), (10, 6), (0, 6)], [[(4, 2), (6, 2), (6, 4), (4, 4)]],
+                            delta=0.1)
+    p = np.array([0.10048385723763115, 5.899515858247865])
+    cell = compute_cell(env, p, [], sensing_range=r)
+    ring = Polygon(cell.ring)
+    assert len(cell.arc_theta1) == 0
+    assert cell.area == pytest.approx(ring.area, rel=1e-12)
+    assert np.allclose(cell.centroid, [ring.centroid.x, ring.centroid.y], atol=1e-9)
+    assert cell.rho == pytest.approx(np.hypot(*(cell.ring - p).T).max())
