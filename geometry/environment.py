@@ -148,6 +148,15 @@ def edge_arrays(comps):
             np.concatenate(comp_list))
 
 
+def _tolerance(scale: float, bounds) -> float:
+    """1e-9 of the scene, but never below the coordinates' own resolution (a small scene
+    far from the origin). An absolute floor of 1e-9 was 1e-7 of a scene 0.01 wide: points
+    8.7e-10 inside were snapped onto the boundary, and with arc edges shorter than that a
+    point was "on" 11 edges at once and lost 20 % of its cell (found by a stress search)."""
+    magnitude = max((abs(float(c)) for c in bounds if math.isfinite(c)), default=0.0)
+    return max(1e-9 * scale if math.isfinite(scale) else 0.0, 1e-13 * magnitude, 1e-300)
+
+
 def build_environment(boundary, obstacles=(), *, delta: float,
                       arc_segments: int = DEFAULT_ARC_SEGMENTS) -> Environment:
     """Build Q from rings (either orientation) and contract it by ``delta``.
@@ -169,6 +178,6 @@ def build_environment(boundary, obstacles=(), *, delta: float,
     return Environment(
         region=region, delta=float(delta), arc_segments=int(arc_segments), offset=offset,
         free=free, components=comps, edge_a=edge_a, edge_b=edge_b, edge_prev=edge_prev,
-        edge_component=edge_comp, scale=scale, tol=1e-9 * max(1.0, scale),
+        edge_component=edge_comp, scale=scale, tol=_tolerance(scale, region.bounds),
         _region_boundary=boundary_geom,
     )

@@ -31,7 +31,7 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.polygon import orient
 
-from .environment import Environment, _polygons, edge_arrays
+from .environment import Environment, _polygons, _tolerance, edge_arrays
 from .visibility import point_segment_distance, visibility_polygon
 
 __all__ = ["scan_exact", "scan_lidar", "environment_of_region", "local_environment"]
@@ -49,7 +49,8 @@ def environment_of_region(region: Polygon, *, tol_scale: float | None = None) ->
     return Environment(region=free, delta=0.0, arc_segments=0, offset=0.0, free=free,
                        components=comps, edge_a=edge_a, edge_b=edge_b, edge_prev=edge_prev,
                        edge_component=edge_comp,
-                       scale=scale, tol=1e-9 * max(1.0, scale), _region_boundary=free.boundary)
+                       scale=scale, tol=_tolerance(scale, region.bounds),
+                       _region_boundary=free.boundary)
 
 
 def _mark_edges(q_env: Environment, verts: np.ndarray) -> np.ndarray:

@@ -42,6 +42,8 @@ _TWO_PI = 2.0 * math.pi
 _ANGLE_MERGE = 1e-12
 #: Angular intervals narrower than this that no edge covers are fp noise (see _sweep).
 _SLIVER = 1e-9
+#: A wedge side measured from p is used when it narrows the wedge by less than this.
+_SIDE_AGREES = 0.1
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -98,21 +100,29 @@ def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]
     counter-clockwise to ``in_v`` (the directions of its sides, from the vertex or along
     the edge), as (start, sweep).
 
-    The sides are measured from ``p`` to the far endpoints ``out_end``/``in_end`` when
-    that agrees with them: those are the event angles of the next edges, computed the
-    same way, so the wedge's sides coincide with them exactly. Measured from the vertex
-    they differ by ~|p - v| / length (1e-9 rad for p 1e-7 of the way along an edge), and
-    the sliver of an interval in between let a ray slip past the vertex at the end of
-    the wedge into the outside."""
+    Each side is also measured from ``p`` to the far endpoint (``out_end``/``in_end``),
+    the event angle of the next edge, and the *narrower* of the two is taken. Measured
+    only from the vertex, the side differs from that event angle by ~|p - v| / length
+    (1e-9 rad for p 1e-7 along an edge, 3.6e-6 rad next to an edge 1e-5 long), and a ray
+    in the sliver between them, covered by no edge, slipped past the corner into the
+    outside. The narrower side either coincides with the event angle or puts the sliver
+    outside the wedge (seen as nothing)."""
     out_p = math.atan2(out_end[1] - p[1], out_end[0] - p[0])
     in_p = math.atan2(in_end[1] - p[1], in_end[0] - p[0])
-    start = out_p if _angle_gap(out_p, out_v) < 1e-6 else out_v
-    end = in_p if _angle_gap(in_p, in_v) < 1e-6 else in_v
+    d_out = _signed_gap(out_p, out_v)
+    d_in = _signed_gap(in_p, in_v)
+    start = out_p if 0.0 < d_out < _SIDE_AGREES else out_v
+    end = in_p if -_SIDE_AGREES < d_in < 0.0 else in_v
+    if d_out == 0.0 or abs(d_out) < 1e-15:
+        start = out_p  # the same direction: take the event angle's own value
+    if d_in == 0.0 or abs(d_in) < 1e-15:
+        end = in_p
     return start, (end - start) % _TWO_PI
 
 
-def _angle_gap(x: float, y: float) -> float:
-    return abs((x - y + math.pi) % _TWO_PI - math.pi)
+def _signed_gap(x: float, y: float) -> float:
+    """x - y as an angle in [-pi, pi)."""
+    return (x - y + math.pi) % _TWO_PI - math.pi
 
 
 def _in_wedges(angles: np.ndarray, wedges) -> np.ndarray:

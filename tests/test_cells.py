@@ -243,7 +243,7 @@ def test_non_finite_neighbours_are_refused():
 def _outside(env, cell) -> float:
     """How far the cell's outline reaches out of Q_delta (GEOS distance)."""
     xy = shapely.get_coordinates(cell.outline())
-    return float(shapely.distance(shapely.points(xy), env.free).max())
+    return float(shapely.distance(shapely.points(xy), env.free).max(initial=0.0))
 
 
 @pytest.mark.parametrize("offset", [0.5e-8, 1.0e-8, 1.5e-8])
@@ -277,7 +277,7 @@ def test_the_tip_of_a_sharp_spike_and_a_neck_narrower_than_tol():
                              (7, 1 + w), (3, 1 + w), (3, 3), (0, 3)], delta=0.1)
     for r in (None, 2.0):
         cell = compute_cell(env, (5.0, 1 + w / 2), [], sensing_range=r)
-        assert _outside(env, cell) < 1e-9 and cell.area < 1e-6  # it sees along the neck only
+        assert _outside(env, cell) < 1e-9 and cell.area < 1e-6  # along the neck at most
 
 
 def test_nearly_flat_walls_next_to_the_agent_block_what_they_cover():
@@ -332,3 +332,77 @@ def test_a_range_far_beyond_the_cell_adds_no_arc(r):
     assert cell.area == pytest.approx(ring.area, rel=1e-12)
     assert np.allclose(cell.centroid, [ring.centroid.x, ring.centroid.y], atol=1e-9)
     assert cell.rho == pytest.approx(np.hypot(*(cell.ring - p).T).max())
+
+
+def test_a_short_edge_next_to_the_agent_lets_no_ray_past_its_corner():
+    # p 1.1e-10 from a vertex whose edge is 1.08e-5 long: seen from p its far end is
+    # 3.6e-6 rad off the edge's direction, and the sliver between them ran to the far wall
+    B = [[3.075211156132092, 1.255868918341938], [2.7572983569408387, 3.122945493196976],
+         [0.8817166992238901, 5.004687583807867], [-0.5442158494506736, 5.074625224982578],
+         [-3.1977674433552865, 3.030324946126076], [-3.7138592676139526, 0.5435140643718172],
+         [-3.891874865260743, -1.5049228512215909], [-3.274127288712722, -4.098420377922808],
+         [-1.303115236268836, -5.039994097876784], [0.7980732315414892, -5.358610257729984],
+         [2.3239461612317953, -1.9350216402090066], [4.2080551656369005, -1.1089646929573]]
+    H = [[[1.9449644954340064, -0.7404908079911768], [1.8074905819388578, -1.401937156040136],
+          [2.4811426261322196, -1.197250274014554]],
+         [[-1.3328334556473358, 2.3335370545699905], [-1.7012960878996406, 2.500281963674254],
+          [-1.8769676171312515, 2.27805158671905], [-1.758660210641569, 2.0065350651608913],
+          [-1.385846123768225, 2.0525574494056884]]]
+    env = build_environment(B, H, delta=0.19134195610253518, arc_segments=1)
+    p = np.array([1.9595960013824258, -1.7726329575886266])
+    fat = env.free.buffer(1e-9)
+    for nb in ([], [(0.0, 0.0)]):
+        cell = compute_cell(env, p, nb)
+        for w in cell.ring:  # star-shaped inside Q_delta
+            assert fat.covers(shapely.LineString([tuple(p), tuple(w)])), w
+
+
+def _dense_cell_area(env, p, others, n=160_000, seed=0):
+    """Area of {q : [p, q] in Q_delta and p nearest} by Monte Carlo with GEOS."""
+    rng = np.random.default_rng(seed)
+    minx, miny, maxx, maxy = env.free.bounds
+    qs = rng.uniform([minx, miny], [maxx, maxy], (n, 2))
+    qs = qs[shapely.contains_xy(env.free, qs[:, 0], qs[:, 1])]
+    if len(others):
+        qs = qs[nearest_agent(np.vstack([p, others]), qs) == 0]
+    seen = shapely.covers(env.free, shapely.linestrings([[tuple(p), tuple(q)] for q in qs]))
+    return seen.sum() / n * (maxx - minx) * (maxy - miny)
+
+
+def test_small_scenes_use_a_relative_tolerance():
+    # the shipped room at 1e-3: an absolute floor of 1e-9 on tol (1e-7 of the scene) put p,
+    # 8.7e-10 inside, onto a hole's arc vertex, and its cell lost what it sees past it
+    s = 1e-3
+    env = build_environment(np.array([(0, 0), (10, 0), (10, 6), (0, 6)]) * s,
+                            [np.array([(4, 2), (6, 2), (6, 4), (4, 4)]) * s], delta=0.1 * s)
+    assert env.tol <= 1e-9 * env.scale * (1 + 1e-12)
+    p = np.array([0.003961545872658834, 0.004092835631471528])
+    assert env.free.boundary.distance(Point(*p)) > env.tol  # not on the boundary: not snapped
+    poly = Polygon(compute_cell(env, p, []).ring)
+    rng = np.random.default_rng(0)
+    minx, miny, maxx, maxy = env.free.bounds
+    qs = rng.uniform([minx, miny], [maxx, maxy], (100_000, 2))
+    qs = qs[shapely.contains_xy(env.free, qs[:, 0], qs[:, 1]) & ~shapely.contains_xy(poly, qs[:, 0], qs[:, 1])]
+    qs = qs[shapely.distance(shapely.points(qs), poly) > 1e-9 * env.scale]
+    seen = shapely.covers(env.free, shapely.linestrings([[tuple(p), tuple(q)] for q in qs]))
+    assert not seen.any(), qs[seen][:3]  # nothing p sees lies outside its cell
+    # arcs of a tiny delta with chords shorter than the old tolerance: p at an arc vertex
+    # was "on" 11 edges at once, intersected their wedges and lost 20 % of its cell
+    B = [[0.0010606601717798214, -0.0010606601717798212], [0.0, -0.0015],
+         [-0.0010606601717798212, -0.0010606601717798214], [-0.0015, 0.0],
+         [-0.0010606601717798214, 0.0010606601717798212], [0.0, 0.0015],
+         [0.001060660171779821, 0.0010606601717798214], [0.001196405604855522, 0.000732941706218255],
+         [0.0037843489231422617, 0.0018723977565198414], [0.006150896611298999, 0.000949604920153207],
+         [0.006309428252978979, 0.0013323341595622876], [0.0073700884247588005, 0.0017716739877824664],
+         [0.00843074859653862, 0.0013323341595622878], [0.008870088424758801, 0.00027167398778246634],
+         [0.008430748596538622, -0.0007889861839973549], [0.0073700884247588005, -0.0012283260122175337],
+         [0.0063094282529789795, -0.0007889861839973551], [0.005870088424758801, 0.00027167398778246634],
+         [0.006006446948050965, 0.0006008725840595786], [0.0037931236130605236, 0.0014639183313790035],
+         [0.0013408588432443677, 0.00038420073897119014], [0.0015, 0.0]]
+    env = build_environment(B, [], delta=3.3600119108647854e-09, arc_segments=32)
+    p = np.array([0.006150895856531042, 0.000949601644943074])
+    nb = np.array([[-0.0006855886042125831, -0.0010259925782158774],
+                   [-0.0007938767300108038, 9.435861354363485e-05],
+                   [-0.0006260452425124263, -0.0012036793826610925]])
+    cell = compute_cell(env, p, nb)
+    assert cell.area == pytest.approx(_dense_cell_area(env, p, nb), rel=0.03)
