@@ -201,7 +201,7 @@ LEASE_MS = 2000  # the liveliness timeout: how long a silent link lives
 def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
     """Agent 3 runs in its own network namespace; its veth link goes down for 6 s."""
     ns, host_ip, host_if = netns
-    n, steps, victim = 8, 400, 3
+    n, steps, victim = 8, 20_000, 3  # the test ends the run once agent 3 is back
     d, path = swarm(tmp_path, n, steps)
     port = free_port()
     lease = {"transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": 4}}}}
@@ -238,7 +238,17 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
             time.sleep(6.0)
             _ip("link", "set", host_if, "up")
             marks["up"] = (time.monotonic(), None)
-            code = launch.wait_world(timeout=300)
+            # a fixed tick count raced the reconnection on a fast machine (the others
+            # finished 400 ticks 0.3 s before agent 3 was back): run until it has been
+            # back for 30 ticks, then stop worldsim (which finishes the MCAP)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and launch.world.poll() is None:
+                full = [t for w, t, live in lives if w > marks["up"][0] and live == n]
+                if full and full[-1] >= full[0] + 30:
+                    break
+                time.sleep(0.05)
+            launch.world.send_signal(signal.SIGTERM)
+            code = launch.wait_world(timeout=60)
             sub.undeclare()
         summary = launch.summary()
     finally:
@@ -264,8 +274,9 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
     log = read_run(mcap)
     pos = positions_by_tick(log)
     cmds = commands_by_tick(log)
-    gone = [t for t in sorted(pos) if t > tick_down and victim not in cmds.get(t, {})]
-    assert gone
+    missing = [t for t in sorted(pos) if t > tick_down and victim not in cmds.get(t, {})]
+    assert missing
+    gone = [t for k, t in enumerate(missing) if t - k == missing[0]]  # the cut, not the end
     traj = np.array(summary["trajectory"])
     still = traj[gone[0]: gone[-1] + 2, victim]  # no command from gone[0] on: no motion
     assert np.abs(still - still[0]).max() == 0.0, "the partitioned agent moved"
@@ -276,7 +287,8 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
 
     pb = parse_scenario(d)
     checked = 0
-    for t in back[2:8] + back[-3:]:
+    complete = [t for t in back if len(cmds[t]) == n]  # the last tick may be cut short
+    for t in complete[2:8] + complete[-4:-1]:
         ids = sorted(cmds[t])
         allp = np.array([pos[t][i] for i in ids])
         for k, i in enumerate(ids):
