@@ -113,9 +113,9 @@ def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]
     d_in = _signed_gap(in_p, in_v)
     start = out_p if 0.0 < d_out < _SIDE_AGREES else out_v
     end = in_p if -_SIDE_AGREES < d_in < 0.0 else in_v
-    if d_out == 0.0 or abs(d_out) < 1e-15:
+    if abs(d_out) < 1e-15:
         start = out_p  # the same direction: take the event angle's own value
-    if d_in == 0.0 or abs(d_in) < 1e-15:
+    if abs(d_in) < 1e-15:
         end = in_p
     return start, (end - start) % _TWO_PI
 
@@ -143,8 +143,10 @@ def _ranges(starts: np.ndarray, stops: np.ndarray):
     return idx, owner
 
 
-def _sweep(p, a, b, wedges, far: float):
+def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray):
     """One angular sweep over the front-facing edges [a, b]; returns (vertices, max radius).
+
+    ``seg_dist`` holds each edge's distance from ``p`` (the nearest a hit can be).
 
     A ray that hits no edge ends at ``far``; pass ``far=0`` when nothing may be missed
     (no sensing range: from a point of the bounded Q_delta every entering ray hits a
@@ -172,13 +174,14 @@ def _sweep(p, a, b, wedges, far: float):
     n_int = len(lo)
     t_lo = np.full(n_int, far)
     t_hi = np.full(n_int, far)
+    hit_ray = np.zeros(0, dtype=int)  # intervals whose ray met an edge
     if len(a):
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
         # a hit on edge k lies between these distances from p; clamping to them keeps a
         # ray nearly parallel to an edge's line (whose intersection is ill-conditioned)
         # on the edge instead of hundreds of units away
-        t_min = point_segment_distance(p, a, b)
+        t_min = seg_dist
         t_max = np.maximum(np.hypot(rel_a[:, 0], rel_a[:, 1]), np.hypot(rel_b[:, 0], rel_b[:, 1]))
         # a front-facing edge subtends less than pi; a tiny negative difference (a
         # micro-edge or a nearly radial one) must give span 0, not 2 pi
@@ -214,12 +217,8 @@ def _sweep(p, a, b, wedges, far: float):
                     tt = cae[hit_edge] / den_b
                 tt = np.clip(tt, t_min[hit_edge], t_max[hit_edge])
                 arr[hit_ray] = np.where(np.isfinite(tt), tt, hit_t[ok])
-    if len(a):
-        missed = np.ones(n_int, dtype=bool)
-        if len(ray):
-            missed[hit_ray] = False
-    else:
-        missed = np.ones(n_int, dtype=bool)
+    missed = np.ones(n_int, dtype=bool)
+    missed[hit_ray] = False
     # a sliver no edge covers exists only by fp noise (the same point's angle computed
     # two ways): nothing is seen through it, whatever the range
     sliver = missed & ((hi - lo) < _SLIVER)
@@ -290,11 +289,7 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     # starts in the free space; back faces and edges through p are skipped.
     e = env.edge_b - env.edge_a
     w = p - env.edge_a
-    # cross / |e| is the signed distance from p to the edge's line. Edges whose line
-    # passes within tol of p are seen edge-on (radial edges, e.g. the shadow edges of a
-    # scanned visibility polygon): they block no ray, and their fp-noise "hits" at t ~ 0
-    # would collapse whole angular intervals onto p.
-    # Edges whose line passes within tol of p are seen (nearly) edge-on: a radial wall
+    # cross / |e| is the signed distance from p to the edge's line. Edges whose line passes within tol of p are seen (nearly) edge-on: a radial wall
     # (a shadow edge of a scanned polygon), or the next edge of a nearly flat chain.
     # They stay: they block the thin span they cover, and the sweep clamps every hit to
     # the edge's own distances from p, so fp noise cannot put a hit at t ~ 0 (that
@@ -309,5 +304,5 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     else:
         far = 0.0  # every ray meets a wall: a miss is a zero-width sliver (see _sweep)
     sel = np.flatnonzero(candidates)
-    pts, _ = _sweep(p, env.edge_a[sel], env.edge_b[sel], wedges, far)
+    pts, _ = _sweep(p, env.edge_a[sel], env.edge_b[sel], wedges, far, dist[sel])
     return _dedupe_ring(pts, tol)
