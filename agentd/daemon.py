@@ -422,7 +422,8 @@ class AgentDaemon:
         on whoever did not come back."""
         gone = self.departures.confirmed()
         if self._reconcile_at is not None and time.monotonic() >= self._reconcile_at:
-            there = self._who_is_there()
+            there = self.departures.watch.tokens(
+                (self.keys.alive_agents(), self.keys.alive_world()), min_up=STEADY_LINK)
             if there is None:  # the link broke again: ask once it has been steady
                 self._reconcile_at = time.monotonic() + 0.5
             else:
@@ -439,20 +440,6 @@ class AgentDaemon:
                 self.alive.discard(k)
                 self.dead.add(k)
                 self.know.forget(k)
-
-    def _who_is_there(self) -> set[str] | None:
-        """The liveliness tokens of the run, or None if the router link was not steady
-        throughout (a query through a broken link returns nobody, at once)."""
-        watch = self.departures.watch
-        if watch.up_for() < STEADY_LINK:
-            return None
-        began = time.monotonic()
-        there = set()
-        for key in (self.keys.alive_agents(), self.keys.alive_world()):
-            for reply in self.s.liveliness().get(key, timeout=2.0):
-                if reply.ok is not None:
-                    there.add(str(reply.ok.key_expr))
-        return there if watch.steady(began) else None
 
     def _plausible(self, position) -> bool:
         """A position anybody could hold: inside Q for this paper's controller (which

@@ -83,6 +83,20 @@ class RouterWatch(threading.Thread):
         the bus since then (a liveliness query, say) went through one unbroken link."""
         return self.last_down_at < since - settle
 
+    def tokens(self, key_exprs, *, min_up: float, timeout: float = 2.0) -> set[str] | None:
+        """The liveliness tokens under ``key_exprs``, asked through a link that has been
+        up ``min_up`` seconds and stayed unbroken throughout; None otherwise (a query
+        through a broken link answers nobody, at once, which reads as everybody gone)."""
+        if self.up_for() < min_up:
+            return None
+        began = time.monotonic()
+        there = set()
+        for key in key_exprs:
+            for reply in self.session.liveliness().get(key, timeout=timeout):
+                if reply.ok is not None:
+                    there.add(str(reply.ok.key_expr))
+        return there if self.steady(began) else None
+
 
 class Departures:
     """Liveliness DELETEs that become departures once the link is known to be up.

@@ -187,19 +187,12 @@ class WorldSim:
         returns nobody, at once, and would drop everybody."""
         if self._reconcile_at is None or time.monotonic() < self._reconcile_at:
             return
-        watch = self.departures.watch
-        began = time.monotonic()
-        back = set()
-        if watch.up_for() >= 1.0:
-            for reply in self.s.liveliness().get(self.keys.alive_agents(), timeout=2.0):
-                if reply.ok is not None:
-                    k = self.keys.last_int(str(reply.ok.key_expr))
-                    if k is not None:
-                        back.add(k)
-        if watch.up_for() < 1.0 or not watch.steady(began):
+        there = self.departures.watch.tokens((self.keys.alive_agents(),), min_up=1.0)
+        if there is None:
             self._reconcile_at = time.monotonic() + 0.5  # ask again once it is steady
             return
         self._reconcile_at = None
+        back = {self.keys.last_int(key) for key in there}
         for k in sorted(self.alive - back):
             log.warning("agent %d did not come back after the outage: dropped", k)
             self._depart(k)
