@@ -1,6 +1,7 @@
 """bus.link: the router link as polled by RouterWatch, and DELETEs judged by Departures
 (a fake session stands in for zenoh: no network)."""
 
+import contextlib
 import threading
 import time
 
@@ -27,17 +28,22 @@ def _wait(cond, timeout=5.0):
         time.sleep(0.005)
 
 
+@contextlib.contextmanager
 def _watch(session, changes):
+    """A running RouterWatch polling every 10 ms; stopped and joined on exit."""
     stop = threading.Event()
     w = RouterWatch(session, changes.append, stop, period=0.01)
     w.start()
-    return w, stop
+    try:
+        yield w
+    finally:
+        stop.set()
+        w.join(timeout=2)
 
 
 def test_a_router_restarted_between_two_polls_counts_as_an_outage():
     s, changes = _Session(), []
-    w, stop = _watch(s, changes)
-    try:
+    with _watch(s, changes) as w:
         deps = Departures(w, settle=0.02)
         _wait(lambda: w.last_up_at > 0)
         t = time.monotonic()
@@ -49,15 +55,11 @@ def test_a_router_restarted_between_two_polls_counts_as_an_outage():
         assert deps.confirmed() == []   # not a departure: the router went around then
         assert not deps.pending
         assert not w.steady(t)
-    finally:
-        stop.set()
-        w.join(timeout=2)
 
 
 def test_a_delete_with_the_link_up_throughout_is_a_departure():
     s, changes = _Session(), []
-    w, stop = _watch(s, changes)
-    try:
+    with _watch(s, changes) as w:
         deps = Departures(w, settle=0.02)
         t = time.monotonic()
         deps.deleted(3, t)
@@ -66,15 +68,11 @@ def test_a_delete_with_the_link_up_throughout_is_a_departure():
         assert w.steady(t)
         assert w.up_for() > 0.05
         assert changes == []
-    finally:
-        stop.set()
-        w.join(timeout=2)
 
 
 def test_up_for_is_zero_while_down_and_counts_from_the_return():
     s, changes = _Session(), []
-    w, stop = _watch(s, changes)
-    try:
+    with _watch(s, changes) as w:
         s.info.zids = []
         _wait(lambda: changes == [None])
         _wait(lambda: w.last_down_at > w.last_up_at)
@@ -83,6 +81,3 @@ def test_up_for_is_zero_while_down_and_counts_from_the_return():
         _wait(lambda: changes == [None, "A"])
         _wait(lambda: w.last_up_at > w.last_down_at)
         assert 0.0 < w.up_for() < 1.0
-    finally:
-        stop.set()
-        w.join(timeout=2)

@@ -204,10 +204,8 @@ def test_a_point_a_hair_from_a_vertex_sees_no_spike():
     check_visibility(env, a + 1e-7 * (b - a), n_samples=120)
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_points_near_vertices_on_random_polygons(seed):
-    """p on an edge within 1e-12..1e-5 of either end, on random polygons with holes: the
-    regime where the wedge's sides and the next edges' event angles nearly coincide."""
+def _random_room(seed):
+    """A random star-shaped room with a triangular hole (and the rng, for more draws)."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(5, 10))
     ang = 2 * np.pi * (np.arange(n) + 0.5 + rng.uniform(-0.3, 0.3, n)) / n
@@ -215,6 +213,14 @@ def test_points_near_vertices_on_random_polygons(seed):
     boundary = list(zip(rad * np.cos(ang), rad * np.sin(ang)))
     hole = [(0.5 + 0.6 * math.cos(t), 0.3 + 0.6 * math.sin(t)) for t in (0.3, 2.4, 4.4)]
     env = _env(boundary, [hole], delta=float(rng.uniform(0.05, 0.3)), q=int(rng.integers(1, 5)))
+    return rng, env
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_points_near_vertices_on_random_polygons(seed):
+    """p on an edge within 1e-12..1e-5 of either end, on random polygons with holes: the
+    regime where the wedge's sides and the next edges' event angles nearly coincide."""
+    rng, env = _random_room(seed)
     for k in rng.choice(env.n_edges, size=min(6, env.n_edges), replace=False):
         a, b = env.edge_a[k], env.edge_b[k]
         for w in (1e-12, 1e-9, 1e-7, 1e-5, 1 - 1e-9, 1 - 1e-7):
@@ -227,13 +233,7 @@ def test_range_limited_points_near_vertices_see_only_free_space(seed):
     a vertex showed as a spike of the clipped polygon outside Q_delta (806 of 11,900
     probes near vertices before the fix, none after). 1e-6: at nearly flat vertices an
     exact intersection with the next edge's line can sit ~1.6e-7 beyond the vertex."""
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(5, 10))
-    ang = 2 * np.pi * (np.arange(n) + 0.5 + rng.uniform(-0.3, 0.3, n)) / n
-    rad = rng.uniform(3, 6, n)
-    boundary = list(zip(rad * np.cos(ang), rad * np.sin(ang)))
-    hole = [(0.5 + 0.6 * math.cos(t), 0.3 + 0.6 * math.sin(t)) for t in (0.3, 2.4, 4.4)]
-    env = _env(boundary, [hole], delta=float(rng.uniform(0.05, 0.3)), q=int(rng.integers(1, 5)))
+    rng, env = _random_room(seed)
     fat = env.free.buffer(1e-6)
     for k in range(env.n_edges):
         a, b = env.edge_a[k], env.edge_b[k]
