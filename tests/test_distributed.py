@@ -178,6 +178,19 @@ def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
     cmds = commands_by_tick(log)[last]
     for k, i in enumerate(survivors):
         assert np.abs(np.array(cmds[i]["centroid"]) - final[k].centroid).max() <= 1e-9
+    # against a run that started without that agent (in-process): the same coverage
+    from geometry.objective import coverage_cost, free_space_mass
+    from worldsim.simulate import simulate
+
+    d3 = dict(d, agents=[a for i, a in enumerate(d["agents"]) if i != 1])
+    pb3 = parse_scenario(d3)
+    fresh = simulate(pb3, steps=400)
+    h_killed = coverage_cost(final, penalty=pb.penalty, total_mass=free_space_mass(pb.env, pb.density))
+    assert fresh.converged
+    assert h_killed == pytest.approx(fresh.H_vis[-1], rel=0.01)
+    print(f"agent 1 killed at tick 20: the others converged again after {last - 20} ticks; "
+          f"H_vis {h_killed:.2f} vs {fresh.H_vis[-1]:.2f} for a run started without it "
+          f"({fresh.steps} ticks)")
 
 
 def _children_of_run(run_id):
