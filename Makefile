@@ -24,13 +24,13 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 bench: $(VENV)/.installed
-	$(PY) -m benchmarks.bench_cells
+	$(PY) -m viscover.benchmarks.bench_cells
 
 bench-run: $(VENV)/.installed
 	$(VENV)/bin/viscover bench run
 
 bench-soak: $(VENV)/.installed
-	$(PY) -m benchmarks.bench_soak --agents 64 --steps 1000
+	$(PY) -m viscover.benchmarks.bench_soak --agents 64 --steps 1000
 
 simulate-all: $(VENV)/.installed
 	@mkdir -p $(OUT)

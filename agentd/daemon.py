@@ -41,16 +41,17 @@ import numpy as np
 import shapely
 import zenoh
 
-from agentd.controller import control
-from agentd.knowledge import Knowledge
-from bus import client_config
-from bus.config import add_zenoh_arguments, connect_endpoints
-from bus.link import Departures, RouterWatch
-from bus.publishers import PublisherCache
-from geometry import OutsideFreeSpaceError, sector_support
-from protocol import messages as m
-from protocol.keys import RunKeys
-from tools.scenario_io import Problem, ScenarioError, load_scenario
+from viscover.control.law import control
+from viscover.control.options import OptionError, density_from_spec
+from viscover.agentd.knowledge import Knowledge
+from viscover.bus import client_config
+from viscover.bus.config import add_zenoh_arguments, connect_endpoints
+from viscover.bus.link import Departures, RouterWatch
+from viscover.bus.publishers import PublisherCache
+from viscover.geometry import OutsideFreeSpaceError, sector_support
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
+from viscover.control.problem import Problem, ScenarioError, load_scenario
 
 __all__ = ["AgentDaemon", "main", "TileGrid"]
 
@@ -411,8 +412,8 @@ class AgentDaemon:
         elif kind == "density":
             try:
                 msg = m.decode(ev[2], m.DensityUpdate)
-                self.density = _density_from_spec(msg.density)
-            except (m.DecodeError, ValueError):
+                self.density = density_from_spec(msg.density)
+            except (m.DecodeError, OptionError):
                 self.counters.drop()
         elif kind == "state":
             pass  # handled by the loops
@@ -654,7 +655,7 @@ class AgentDaemon:
             contacts = self.know.begin_tick(t, p, st.max_step)
         if st.density is not None:
             try:
-                self.density = _density_from_spec(st.density)
+                self.density = density_from_spec(st.density)
             except ValueError:
                 self.counters.drop()
         if self.map_mode == "sensed":
@@ -766,7 +767,7 @@ class AgentDaemon:
 
     def _sense(self, st: m.State) -> None:
         """Build this tick's own Q_delta from the scan alone (geometry.sensing)."""
-        from geometry.sensing import local_environment
+        from viscover.geometry.sensing import local_environment
 
         if st.scan is None:
             log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
@@ -867,7 +868,7 @@ class AgentDaemon:
                             max_step = st.max_step
                             if st.density is not None:
                                 try:
-                                    self.density = _density_from_spec(st.density)
+                                    self.density = density_from_spec(st.density)
                                 except ValueError:
                                     self.counters.drop()
                             if self.map_mode == "sensed":
@@ -995,23 +996,6 @@ def _full(listen) -> np.ndarray:
     return np.full(8, float(v.max())) if v.size != 8 else v
 
 
-def _density_from_spec(spec: dict):
-    from geometry import Density
-    from protocol.scenario import GaussianMixtureDensity, UniformDensity
-    from pydantic import TypeAdapter, ValidationError
-
-    from protocol.scenario import DensitySpec
-
-    try:
-        d = TypeAdapter(DensitySpec).validate_python(spec)
-    except ValidationError as exc:
-        raise ValueError(str(exc.errors()[0]["msg"])) from None
-    if isinstance(d, UniformDensity):
-        return Density.uniform()
-    assert isinstance(d, GaussianMixtureDensity)
-    return Density.gaussian_mixture(d.base, [(c.mean, c.variance, c.peak) for c in d.components])
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="agentd",
@@ -1019,6 +1003,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "positions with the agents that need them, and commands its velocity "
                     "toward the centroid of its visibility-limited Voronoi cell.")
     ap.add_argument("--id", type=int, required=True, help="agent id (index in the scenario)")
+    from viscover import __version__
+
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("--scenario", required=True, help="scenario JSON (the known map)")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     add_zenoh_arguments(ap)
@@ -1027,7 +1014,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
     ap.add_argument("--hz", type=float, default=20.0, help="realtime control rate")
     ap.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
-                    help="vlvc: this paper; lloyd, projected: baselines (see agentd.controller)")
+                    help="vlvc: this paper; lloyd, projected: baselines (see viscover.control.law)")
     ap.add_argument("--map", choices=["known", "sensed"], default="known", dest="map_mode",
                     help="known: the scenario's map; sensed: only worldsim's scans (uniform phi)")
     ap.add_argument("--delay-ms", type=float, default=0.0,

@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from geometry import build_environment, compute_cell
-from geometry.checks import check_region
-from tools.scenario_io import Problem, load_scenario
+from viscover.geometry import build_environment, compute_cell
+from viscover.geometry.checks import check_region
+from viscover.control.problem import Problem, load_scenario
 
 __all__ = ["bench_scenario", "format_report", "generated_map", "main"]
 
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=10)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    from geometry import Density
+    from viscover.geometry import Density
 
     report = {"scenes": [], "generated": [], "arc_resolution": [], "range": []}
     for path in sorted(glob.glob("scenarios/*.json")):
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     base_ms = None
     for q in (1, 2, 4, 8, 16, 32):
         data = pb.scenario.model_copy(update={"arc_segments": q})
-        from tools.scenario_io import prepare
+        from viscover.control.problem import prepare
 
         pq = prepare(data)
         rep = bench_scenario(pq, repeat=args.repeat)

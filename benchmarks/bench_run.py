@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.launcher import Launch, RunOptions
-from tools.mcap_io import read_run
-from tools.scenario_io import parse_scenario
-from tools.scenegen import swarm_scenario
-from worldsim.simulate import simulate
+from viscover.tools.launcher import Launch, RunOptions
+from viscover.tools.mcap_io import read_run
+from viscover.control.problem import parse_scenario
+from viscover.tools.scenegen import swarm_scenario
+from viscover.worldsim.simulate import simulate
 
 __all__ = ["bench_n", "main"]
 

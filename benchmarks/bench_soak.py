@@ -27,10 +27,10 @@ import threading
 import time
 from pathlib import Path
 
-from protocol import messages as m
-from tools.launcher import Launch, RunOptions
-from tools.mcap_io import read_run
-from tools.scenegen import swarm_scenario
+from viscover.protocol import messages as m
+from viscover.tools.launcher import Launch, RunOptions
+from viscover.tools.mcap_io import read_run
+from viscover.tools.scenegen import swarm_scenario
 
 __all__ = ["main", "soak"]
 

@@ -3,7 +3,7 @@
 This module checks everything that can be checked without geometry: types, unknown
 fields (typos), finiteness, signs, ring sizes, coincident agents. The geometric checks
 (self-intersections, obstacles outside or overlapping, agents outside Q_delta) need
-shapely and live in :mod:`geometry.checks`; :func:`tools.scenario_io.load_scenario` runs
+shapely and live in :mod:`geometry.checks`; :func:`viscover.control.problem.load_scenario` runs
 both and turns the first failure into one line naming the field.
 
 Example::

@@ -1,12 +1,10 @@
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-sys.path.insert(0, str(ROOT))
 
 
 def scenario_dict(name: str) -> dict:

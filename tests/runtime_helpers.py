@@ -6,8 +6,8 @@ from collections import defaultdict
 
 import numpy as np
 
-from tools.launcher import RunOptions, run_distributed
-from tools.mcap_io import read_run
+from viscover.tools.launcher import RunOptions, run_distributed
+from viscover.tools.mcap_io import read_run
 
 
 def run(tmp_path, scenario, *, name="run", timeout=300, **opts):  # noqa: D401

@@ -1,6 +1,6 @@
 """The distributed benchmark's bookkeeping (its speeds are printed, never asserted)."""
 
-from benchmarks.bench_run import _targets, bench_n
+from viscover.benchmarks.bench_run import _targets, bench_n
 
 
 def test_targets_say_met_or_missed_from_the_measured_numbers():

@@ -2,7 +2,7 @@
 
 import json
 
-from bus.config import RECONNECT, client_config, router_config
+from viscover.bus.config import RECONNECT, client_config, router_config
 
 
 def test_shared_memory_is_off_unless_a_config_file_asks_for_it(tmp_path):

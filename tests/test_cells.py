@@ -10,10 +10,10 @@ from scipy.special import erf, erfc
 from shapely.geometry import MultiPoint, Point, Polygon, box
 
 from conftest import scenario_dict
-from geometry import Density, build_environment, compute_cell, radial_extent, region_moments
-from geometry.objective import coverage_cost, free_space_mass
+from viscover.geometry import Density, build_environment, compute_cell, radial_extent, region_moments
+from viscover.geometry.objective import coverage_cost, free_space_mass
 from geometry_reference import grid, nearest_agent, visible_true_delta
-from tools.scenario_io import parse_scenario
+from viscover.control.problem import parse_scenario
 
 
 def _problem(name, **changes):
@@ -57,7 +57,7 @@ def test_nonconvex_cells_match_dense_sampling(name, r):
     env = pb.env
     agents = np.asarray(pb.scenario.agents, dtype=float)
     # spread the agents out a little with a few control steps to get generic cells
-    from worldsim.simulate import simulate
+    from viscover.worldsim.simulate import simulate
 
     agents = simulate(pb, steps=15).positions[-1]
     qs = grid(env.region.bounds, 90, 60, jitter_seed=1)
@@ -196,7 +196,7 @@ def test_radial_extent_keeps_step_inside():
 
 def test_step_from_a_reflex_arc_vertex_with_range_stays_in_free_space():
     """Review finding: with a range, a direction covered by no arc got extent r."""
-    from agentd.controller import control
+    from viscover.control.law import control
 
     env = build_environment([(-10, -10), (10, -10), (10, 10), (-10, 10)],
                             [[(0, 0), (1, 0), (1, 1), (0, 1)]], delta=0.1)

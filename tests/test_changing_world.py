@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from geometry import compute_cell, Density
+from viscover.geometry import compute_cell, Density
 from runtime_helpers import commands_by_tick, positions_by_tick
-from tools.launcher import RunOptions, run_distributed
-from tools.mcap_io import read_run
-from tools.scenario_io import parse_scenario
-from tools.scenegen import swarm_scenario
+from viscover.tools.launcher import RunOptions, run_distributed
+from viscover.tools.mcap_io import read_run
+from viscover.control.problem import parse_scenario
+from viscover.tools.scenegen import swarm_scenario
 
 
 def _run(tmp_path, d, **kw):
@@ -56,7 +56,7 @@ def test_spawn_and_retire_keep_local_cells_exact_and_reconverge(tmp_path):
     # the newcomer was found by a spatially scoped query, not by a broadcast
     discs = [r.json() for r in log.by_kind("disc") if r.json()["sender"] == 12]
     first = min(discs, key=lambda x: x["tick"])
-    from agentd.daemon import TileGrid, tile_size_for
+    from viscover.agentd.daemon import TileGrid, tile_size_for
 
     grid = TileGrid(pb.env.region.bounds, tile_size_for(pb))
     assert first["tick"] == joined and first["found"]

@@ -7,7 +7,7 @@ from importlib.metadata import version
 import yaml
 
 from conftest import ROOT, scenario_dict
-from tools.compose import compose_yaml
+from viscover.tools.compose import compose_yaml
 
 
 def _load():
@@ -50,8 +50,8 @@ def test_compose_services_images_commands_env():
 
 
 def test_commands_parse_with_the_real_parsers():
-    from agentd.daemon import build_parser as agent_parser
-    from worldsim.daemon import build_parser as world_parser
+    from viscover.agentd.daemon import build_parser as agent_parser
+    from viscover.worldsim.daemon import build_parser as world_parser
 
     doc = _load()
     for name, svc in doc["services"].items():
@@ -65,14 +65,15 @@ def test_commands_parse_with_the_real_parsers():
 def test_dockerfile_installs_the_project_with_console_scripts():
     text = (ROOT / "Dockerfile").read_text()
     lines = [l.strip() for l in text.splitlines() if l.strip() and not l.startswith("#")]
-    assert lines[0].startswith("FROM python:3.")
+    assert lines[0].startswith("FROM python:3.") or lines[0].startswith("ARG BASE")
     assert any(l.startswith("RUN pip install") and l.endswith(".") for l in lines)
     copied = {shlex.split(l)[1] for l in lines if l.startswith("COPY")}
     import tomllib
 
-    pkgs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    for p in pkgs:
-        assert f"./{p}" in {f"./{c}" for c in copied} or p in copied, p
+    # every folder a viscover.* package is mapped from is copied into the image
+    dirs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    for pkg, folder in dirs.items():
+        assert folder in copied, (pkg, folder)
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert {"agentd", "worldsim", "viscover"} <= set(scripts)
 
@@ -82,7 +83,7 @@ def test_secure_compose_mounts_configs_and_uses_tls():
     router = doc["services"]["router"]
     assert router["command"][:2] == ["-c", "/secure/router.json5"]
     assert "tls/0.0.0.0:7447" in router["command"] and "./secure:/secure:ro" in router["volumes"]
-    from agentd.daemon import build_parser as agent_parser
+    from viscover.agentd.daemon import build_parser as agent_parser
 
     for name, svc in doc["services"].items():
         if name == "router":
@@ -97,7 +98,7 @@ def test_secure_compose_mounts_configs_and_uses_tls():
 def test_daemons_fill_the_config_template_with_their_identity(tmp_path):
     import json
 
-    from bus import client_config
+    from viscover.bus import client_config
 
     tpl = tmp_path / "client.json5"
     tpl.write_text(json.dumps({"transport": {"auth": {"usrpwd": {

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, scenario_dict
-from geometry import compute_cell
+from viscover.geometry import compute_cell
 from runtime_helpers import (commands_by_tick, interior_load, load_per_tick,
                              load_per_tick_window, position_traffic, positions_by_tick, run)
-from tools.launcher import Launch, RunOptions
-from tools.mcap_io import read_run
-from tools.scenario_io import load_scenario, parse_scenario
-from tools.scenegen import swarm_scenario
-from worldsim.simulate import simulate
+from viscover.tools.launcher import Launch, RunOptions
+from viscover.tools.mcap_io import read_run
+from viscover.control.problem import load_scenario, parse_scenario
+from viscover.tools.scenegen import swarm_scenario
+from viscover.worldsim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +146,7 @@ def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
     with launch:
         import zenoh
 
-        from protocol import messages as m
+        from viscover.protocol import messages as m
 
         def cb(sample):
             msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
@@ -179,8 +179,8 @@ def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
     for k, i in enumerate(survivors):
         assert np.abs(np.array(cmds[i]["centroid"]) - final[k].centroid).max() <= 1e-9
     # against a run that started without that agent (in-process): the same coverage
-    from geometry.objective import coverage_cost, free_space_mass
-    from worldsim.simulate import simulate
+    from viscover.geometry.objective import coverage_cost, free_space_mass
+    from viscover.worldsim.simulate import simulate
 
     d3 = dict(d, agents=[a for i, a in enumerate(d["agents"]) if i != 1])
     pb3 = parse_scenario(d3)
@@ -201,7 +201,7 @@ def _children_of_run(run_id):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupting_viscover_run_leaves_nothing_behind(tmp_path, sig):
     mcap = tmp_path / "i.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run",
+    proc = subprocess.Popen([sys.executable, "-m", "viscover", "run",
                              str(ROOT / "scenarios" / "forest.json"), "--record", str(mcap),
                              "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)

@@ -8,8 +8,8 @@ import shapely
 from shapely.geometry import Polygon
 
 from conftest import scenario_dict
-from geometry import build_environment, contract
-from tools.scenario_io import parse_scenario
+from viscover.geometry import build_environment, contract
+from viscover.control.problem import parse_scenario
 
 
 @pytest.mark.parametrize("name", ["scene_a", "scene_b", "scene_c", "office", "forest"])

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from agentd.knowledge import SECTORS, Knowledge, sector_of
+from viscover.agentd.knowledge import SECTORS, Knowledge, sector_of
 
 
 def _supports(P: np.ndarray, i: int, cap: float) -> np.ndarray:

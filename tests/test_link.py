@@ -5,7 +5,7 @@ import contextlib
 import threading
 import time
 
-from bus.link import Departures, RouterWatch
+from viscover.bus.link import Departures, RouterWatch
 
 
 class _Info:

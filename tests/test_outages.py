@@ -17,18 +17,18 @@ import uuid
 import numpy as np
 import pytest
 
-from bus.config import free_port
+from viscover.bus.config import free_port
 from conftest import ROOT
-from protocol import messages as m
+from viscover.protocol import messages as m
 from runtime_helpers import commands_by_tick, positions_by_tick
-from tools.launcher import Launch, RunOptions
-from tools.mcap_io import read_run
-from tools.scenario_io import parse_scenario
-from tools.scenegen import swarm_scenario
+from viscover.tools.launcher import Launch, RunOptions
+from viscover.tools.mcap_io import read_run
+from viscover.control.problem import parse_scenario
+from viscover.tools.scenegen import swarm_scenario
 
 
 def start_router(*endpoints, config=None, netns_exec=()):
-    cmd = [*netns_exec, sys.executable, "-m", "tools.cli", "router"]
+    cmd = [*netns_exec, sys.executable, "-m", "viscover", "router"]
     for ep in endpoints:
         cmd += ["--listen", ep]
     if config:
@@ -67,7 +67,7 @@ def test_router_kill9_holds_the_run_and_it_resumes_in_step(tmp_path):
     """kill -9 of the router at tick 30, a new one on the same port 2 s later: everybody
     holds still meanwhile, reconnects, and the run goes on exactly as if nothing happened
     (lockstep trajectory == in-process simulation)."""
-    from worldsim.simulate import simulate
+    from viscover.worldsim.simulate import simulate
 
     n, steps = 8, 90
     d, path = swarm(tmp_path, n, steps)
@@ -283,7 +283,7 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
     # it rejoined: all n live again, and it answers with certified cells equal to central
     back = [t for t in sorted(cmds) if t > gone[-1] and victim in cmds[t]]
     assert back and summary["live_agents"] == list(range(n)), summary["live_agents"]
-    from geometry import compute_cell
+    from viscover.geometry import compute_cell
 
     pb = parse_scenario(d)
     checked = 0

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from tools.paper import run_paper
-from tools.scenario_io import load_scenario
-from worldsim.simulate import simulate
+from viscover.tools.paper import run_paper
+from viscover.control.problem import load_scenario
+from viscover.worldsim.simulate import simulate
 
 
 @pytest.mark.parametrize("controller", ["vlvc", "lloyd", "projected"])

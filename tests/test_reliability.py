@@ -15,13 +15,13 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus import client_config
+from viscover.bus import client_config
 from conftest import ROOT, scenario_dict
-from protocol import messages as m
+from viscover.protocol import messages as m
 from runtime_helpers import commands_by_tick, positions_by_tick
-from tools.cli import main
-from tools.launcher import Launch, RunOptions
-from tools.mcap_io import read_run
+from viscover.cli import main
+from viscover.tools.launcher import Launch, RunOptions
+from viscover.tools.mcap_io import read_run
 
 # -- decoders -------------------------------------------------------------------------
 
@@ -121,7 +121,7 @@ def test_corrupt_mcaps_never_traceback(small_mcap, tmp_path):
             bad = bad[: int(rng.integers(8, len(bad)))]
         path = tmp_path / f"c{k}.mcap"
         path.write_bytes(bytes(bad))
-        proc = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(path)], cwd=ROOT,
+        proc = subprocess.run([sys.executable, "-m", "viscover", "replay", str(path)], cwd=ROOT,
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode in (0, 2), proc.stderr
         assert "Traceback" not in proc.stderr
@@ -241,8 +241,8 @@ def test_restarted_agent_rejoins_and_is_certified(tmp_path):
     pos = positions_by_tick(log)
     back = [t for t in sorted(cmds) if t > 25 and 2 in cmds[t]]
     assert back, "agent 2 never answered again"
-    from tools.scenario_io import parse_scenario
-    from geometry import compute_cell
+    from viscover.control.problem import parse_scenario
+    from viscover.geometry import compute_cell
 
     pb = parse_scenario(d)
     for t in back[:5] + back[-3:]:
@@ -256,8 +256,8 @@ def test_restarted_agent_rejoins_and_is_certified(tmp_path):
 
 
 def test_slow_agent_slows_lockstep_but_never_desynchronises(tmp_path):
-    from worldsim.simulate import simulate
-    from tools.scenario_io import parse_scenario
+    from viscover.worldsim.simulate import simulate
+    from viscover.control.problem import parse_scenario
 
     launch, mcap, d = _launch(tmp_path, steps=12)
     launch.opts.agent_args = {1: ["--delay-ms", "200"]}

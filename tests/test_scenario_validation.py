@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from conftest import ROOT, scenario_dict
-from tools.cli import main
+from viscover.cli import main
 
 BASE = scenario_dict("scene_b")
 
@@ -76,7 +76,7 @@ def test_agent_error_names_agent_and_distance(write_scenario, capsys):
 
 def test_no_traceback_from_console_script(write_scenario):
     path = write_scenario(_with(delta=-1))
-    proc = subprocess.run([sys.executable, "-m", "tools.cli", "validate", str(path)],
+    proc = subprocess.run([sys.executable, "-m", "viscover", "validate", str(path)],
                           capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr

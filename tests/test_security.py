@@ -10,7 +10,7 @@ import time
 import pytest
 import zenoh
 
-from bus import free_port, open_router
+from viscover.bus import free_port, open_router
 from conftest import ROOT, scenario_dict
 from runtime_helpers import run
 
@@ -81,7 +81,7 @@ def secure(tmp_path_factory):
 
 
 def _client(d, user, password, endpoint):
-    from bus import client_config
+    from viscover.bus import client_config
 
     conf = client_config([endpoint], config_file=str(d / "client.json5"))
     conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))

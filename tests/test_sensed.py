@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, scenario_dict
-from geometry import compute_cell
-from geometry.sensing import environment_of_region, local_environment, scan_exact, scan_lidar
+from viscover.geometry import compute_cell
+from viscover.geometry.sensing import environment_of_region, local_environment, scan_exact, scan_lidar
 from runtime_helpers import commands_by_tick, positions_by_tick, run
-from tools.cli import main
-from tools.scenario_io import load_scenario
-from worldsim.simulate import simulate
+from viscover.cli import main
+from viscover.control.problem import load_scenario
+from viscover.worldsim.simulate import simulate
 
 UNIFORM = ["scene_a_convex", "scene_a", "scene_b", "scene_c", "office", "forest"]
 

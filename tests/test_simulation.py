@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, scenario_dict
-from geometry import compute_cell
-from tools.cli import main
-from tools.scenario_io import load_scenario, parse_scenario
-from worldsim.simulate import simulate
+from viscover.geometry import compute_cell
+from viscover.cli import main
+from viscover.control.problem import load_scenario, parse_scenario
+from viscover.worldsim.simulate import simulate
 
 SCENES = ["scene_a_convex", "scene_a", "scene_b", "scene_b_range", "scene_c", "office", "forest"]
 
@@ -49,7 +49,7 @@ def test_h_vis_decreases_on_scene_a(runs, name):
 
 def test_violations_are_counted_not_clamped(monkeypatch):
     """A configuration closer than delta to a wall is counted, and left where it is."""
-    import worldsim.simulate as sim
+    import viscover.worldsim.simulate as sim
 
     pb = load_scenario(ROOT / "scenarios" / "scene_b.json")
     real = sim.integrate

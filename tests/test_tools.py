@@ -12,12 +12,12 @@ import pytest
 import zenoh
 from PIL import Image
 
-from bus import client_config, open_router
+from viscover.bus import client_config, open_router
 from conftest import ROOT, scenario_dict
-from protocol.foxglove import SCENE_UPDATE_SCHEMA
+from viscover.protocol.foxglove import SCENE_UPDATE_SCHEMA
 from runtime_helpers import run
-from tools.cli import main
-from tools.mcap_io import read_run
+from viscover.cli import main
+from viscover.tools.mcap_io import read_run
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +163,7 @@ def test_publish_replays_traffic_with_timing(recorded):
         with zenoh.open(client_config([endpoint])) as s:
             sub = s.declare_subscriber(f"viscover/{log.run_id}/**", lambda smp: got.append(
                 time.monotonic()))
-            proc = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(path),
+            proc = subprocess.run([sys.executable, "-m", "viscover", "replay", str(path),
                                    "--publish", "--speed", "4", "--connect", endpoint],
                                   cwd=ROOT, capture_output=True, text=True, timeout=120)
             deadline = time.monotonic() + 10

@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon
 
-from geometry import OutsideFreeSpaceError, build_environment, visibility_polygon
-from geometry.checks import InputError, check_region
+from viscover.geometry import OutsideFreeSpaceError, build_environment, visibility_polygon
+from viscover.geometry.checks import InputError, check_region
 from geometry_reference import segment_in
 
 TOL = 1e-7
@@ -164,7 +164,7 @@ def test_edges_whose_line_passes_through_p():
     """Regression: an edge seen exactly edge-on (its line through p) hit at t ~ 1e-17 by
     fp noise and collapsed whole intervals onto p (found with scanned polygons, whose
     shadow edges are radial)."""
-    from geometry.sensing import environment_of_region
+    from viscover.geometry.sensing import environment_of_region
 
     p = np.array([1.0, 1.0]) * (1 / 3) * 3  # exactly (1, 1)
     for tri in ([(3, 3), (4, 4), (4, 3)], [(0.5 + 2.5 * 0.1, 0.5 + 2.5 * 0.1 + 2), (2, 4), (1, 4)]):
@@ -180,7 +180,7 @@ def test_edges_whose_line_passes_through_p():
         env = environment_of_region(Polygon(case["exterior"], case["holes"]))
         check_visibility(env, np.array(case["p"]), n_samples=400)
     # radial edges of a scanned star polygon
-    from geometry.sensing import scan_exact
+    from viscover.geometry.sensing import scan_exact
 
     region = Polygon([(0, 0), (10, 0), (10, 6), (0, 6)], [[(4, 2), (6, 2), (6, 4), (4, 4)]])
     q_env = environment_of_region(region)

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import messages as m
-from tools.mcap_io import RunLog, read_run
-from tools.scenario_io import Problem, parse_scenario
+from viscover.protocol import messages as m
+from viscover.tools.mcap_io import RunLog, read_run
+from viscover.control.problem import Problem, parse_scenario
 
 __all__ = ["Run", "load_run", "summary", "commload", "verify", "H_series"]
 
@@ -57,7 +57,7 @@ def load_run(path) -> Run:
     log = read_run(path)
     scn = log.scenario_json
     if scn is None:
-        from tools.mcap_io import NotAnMcap
+        from viscover.tools.mcap_io import NotAnMcap
 
         raise NotAnMcap(f"{path}: no scenario metadata (not recorded by worldsim)")
     run = Run(log=log, problem=parse_scenario(scn, source=f"{path} (scenario metadata)"))
@@ -93,8 +93,8 @@ def load_run(path) -> Run:
 
 def H_series(run: Run, ticks) -> list[float]:
     """H_vis at the given ticks, computed centrally from the recorded positions."""
-    from geometry.objective import coverage_cost, free_space_mass
-    from worldsim.simulate import step_all
+    from viscover.geometry.objective import coverage_cost, free_space_mass
+    from viscover.worldsim.simulate import step_all
 
     pb = run.problem
     total = free_space_mass(pb.env, pb.density)
@@ -192,7 +192,7 @@ def commload(run: Run) -> dict:
 
 def verify(run: Run) -> dict:
     """Recompute each agent's cell from what *it* received (as recorded); compare centroids."""
-    from agentd.controller import control
+    from viscover.control.law import control
 
     pb = run.problem
     scn = pb.scenario

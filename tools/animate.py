@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 
-from tools.plot import _COLORS, _poly_path, _polys, draw_environment  # noqa: E402
+from viscover.tools.plot import _COLORS, _poly_path, _polys, draw_environment  # noqa: E402
 
 __all__ = ["animate_run", "animate_mcap"]
 
@@ -81,8 +81,8 @@ def _aspect(run) -> float:
 
 
 def animate_mcap(mcap_path, out_path, **kw) -> None:
-    from tools.analysis import load_run
-    from tools.fileio import atomic_output
+    from viscover.tools.analysis import load_run
+    from viscover.tools.fileio import atomic_output
 
     run = load_run(mcap_path)
     atomic_output(out_path, lambda tmp: animate_run(run, tmp, **kw))

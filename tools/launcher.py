@@ -24,9 +24,9 @@ from pathlib import Path
 
 import zenoh
 
-from bus import client_config, open_router
-from protocol import messages as m
-from protocol.keys import RunKeys
+from viscover.bus import client_config, open_router
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
 
 __all__ = ["RunOptions", "Launch", "run_distributed"]
 
@@ -82,7 +82,7 @@ class Launch:
 
     # -- processes ------------------------------------------------------------------
     def _zenoh_args(self, role: str = "agent", ident: int | None = None) -> list[str]:
-        from bus.config import render_template
+        from viscover.bus.config import render_template
 
         out = []
         for ep in ([self.endpoint] if self.endpoint else []):
@@ -96,7 +96,7 @@ class Launch:
 
     def agent_command(self, i: int) -> list[str]:
         o = self.opts
-        return [sys.executable, "-m", "agentd.daemon", "--id", str(i), "--scenario", o.scenario,
+        return [sys.executable, "-m", "viscover.agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
                 *self._zenoh_args("agent", i), *self._router_timeout_args(),
@@ -108,7 +108,7 @@ class Launch:
 
     def world_command(self) -> list[str]:
         o = self.opts
-        cmd = [sys.executable, "-m", "worldsim.daemon", "--scenario", o.scenario,
+        cmd = [sys.executable, "-m", "viscover.worldsim.daemon", "--scenario", o.scenario,
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
                "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
                "--time-scale", str(o.time_scale), "--log-level", o.log_level,
@@ -121,8 +121,8 @@ class Launch:
             cmd.append("--no-foxglove")
         if o.controller != "vlvc":
             cmd.append("--no-safety")  # baselines' collisions are measured, not prevented
-        for k, (_, x, y) in enumerate(o.spawn):
-            cmd += ["--spawn", f"{self.n + k}:{x!r},{y!r}"]
+        for tick, x, y in o.spawn:
+            cmd += ["--spawn", f"{tick}:{x!r},{y!r}"]
         if o.density_schedule:
             cmd += ["--density-schedule", o.density_schedule]
         if o.map_mode == "sensed":
@@ -216,7 +216,7 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
 
     Raises KeyboardInterrupt after a clean shutdown if interrupted.
     """
-    from tools.scenario_io import load_scenario
+    from viscover.control.problem import load_scenario
 
     pb = load_scenario(opts.scenario)
     n = n_agents or len(pb.scenario.agents)

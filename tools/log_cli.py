@@ -10,9 +10,9 @@ __all__ = ["add_commands"]
 
 
 def _load(path):
-    from tools.analysis import load_run
-    from tools.fileio import CliError
-    from tools.mcap_io import NotAnMcap
+    from viscover.tools.analysis import load_run
+    from viscover.tools.fileio import CliError
+    from viscover.tools.mcap_io import NotAnMcap
 
     try:
         run = load_run(path)
@@ -34,8 +34,8 @@ def _bar(total, desc):
 
 
 def cmd_replay(args) -> int:
-    from tools import analysis
-    from tools.fileio import atomic_output
+    from viscover.tools import analysis
+    from viscover.tools.fileio import atomic_output
 
     run = _load(args.mcap)
     if args.publish:
@@ -48,8 +48,8 @@ def cmd_replay(args) -> int:
     else:
         _print_summary(rep)
     if args.plot:
-        from tools.plot import plot_run
-        from worldsim.simulate import step_all
+        from viscover.tools.plot import plot_run
+        from viscover.worldsim.simulate import step_all
         import numpy as np
 
         ticks = run.ticks
@@ -67,7 +67,7 @@ def cmd_replay(args) -> int:
             sensing_range=run.problem.scenario.sensing_range))
         print(f"wrote {args.plot}")
     if args.animate:
-        from tools.animate import animate_run
+        from viscover.tools.animate import animate_run
 
         bar = _bar(60, "animating")
 
@@ -108,14 +108,14 @@ def _publish(run, args) -> int:
     """Re-publish the recorded traffic with its original relative timing."""
     import zenoh
 
-    from bus import client_config, open_router
+    from viscover.bus import client_config, open_router
 
     records = sorted(run.log.records, key=lambda r: r.log_time)
     if not records:
         return 0
     speed = args.speed
     if not speed > 0:
-        from tools.fileio import CliError
+        from viscover.tools.fileio import CliError
 
         raise CliError(f"--speed must be > 0, got {speed}")
 
@@ -160,8 +160,8 @@ def _publish(run, args) -> int:
 
 
 def cmd_commload(args) -> int:
-    from tools import analysis
-    from tools.fileio import atomic_output
+    from viscover.tools import analysis
+    from viscover.tools.fileio import atomic_output
 
     run = _load(args.mcap)
     rep = analysis.commload(run)

@@ -39,7 +39,7 @@ def _seen_fraction(pb, positions) -> float:
     import shapely
     from shapely.geometry import Point, Polygon
 
-    from geometry import visibility_polygon
+    from viscover.geometry import visibility_polygon
 
     r = pb.scenario.sensing_range
     polys = []
@@ -58,7 +58,7 @@ def _seen_fraction(pb, positions) -> float:
 
 
 def _compute_ms(pb, positions, controller: str, repeat: int = 3) -> float:
-    from agentd.controller import control
+    from viscover.control.law import control
 
     scn = pb.scenario
     times = []
@@ -78,9 +78,9 @@ def _compute_ms(pb, positions, controller: str, repeat: int = 3) -> float:
 
 def measure_run(mcap: Path, worldsim_summary: dict, controller: str, png: Path | None) -> dict:
     """All the report's numbers for one recorded run."""
-    from tools import analysis
-    from tools.plot import plot_run
-    from worldsim.simulate import step_all
+    from viscover.tools import analysis
+    from viscover.tools.plot import plot_run
+    from viscover.worldsim.simulate import step_all
 
     run = analysis.load_run(mcap)
     pb = run.problem
@@ -125,7 +125,7 @@ def measure_run(mcap: Path, worldsim_summary: dict, controller: str, png: Path |
 
 def run_paper(out: Path, *, scenes=None, controllers=None, steps: int | None = None,
               progress=None) -> Path:
-    from tools.launcher import RunOptions, run_distributed
+    from viscover.tools.launcher import RunOptions, run_distributed
 
     root = Path(__file__).resolve().parents[1]
     scenes = scenes or SCENES
@@ -226,7 +226,7 @@ def _render(rows, scenes, controllers, steps) -> str:
 
 
 def cmd_paper(args) -> int:
-    from tools.fileio import CliError
+    from viscover.tools.fileio import CliError
 
     scenes = args.scenes.split(",") if args.scenes else None
     for s in scenes or []:

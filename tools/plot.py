@@ -16,7 +16,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import PathPatch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 
-from geometry import Cell, Environment  # noqa: E402
+from viscover.geometry import Cell, Environment  # noqa: E402
 
 __all__ = ["draw_environment", "draw_cells", "plot_run"]
 

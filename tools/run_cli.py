@@ -12,17 +12,17 @@ __all__ = ["add_commands"]
 
 
 def _final_cells(pb, positions):
-    from worldsim.simulate import step_all
+    from viscover.worldsim.simulate import step_all
 
     pos = np.asarray(positions, float)
     return [c.cell for c in step_all(pb, pos, hold_outside=True) if c is not None]
 
 
 def _plot(pb, summary, path):
-    from geometry.objective import coverage_cost, free_space_mass
-    from tools.fileio import atomic_output
-    from tools.plot import plot_run
-    from worldsim.simulate import step_all
+    from viscover.geometry.objective import coverage_cost, free_space_mass
+    from viscover.tools.fileio import atomic_output
+    from viscover.tools.plot import plot_run
+    from viscover.worldsim.simulate import step_all
 
     traj = summary["trajectory"]
     total = free_space_mass(pb.env, pb.density)
@@ -45,7 +45,7 @@ def _plot(pb, summary, path):
 def _path(p):
     if not p:
         return None
-    from tools.fileio import CliError
+    from viscover.tools.fileio import CliError
 
     if not Path(p).is_file():
         raise CliError(f"{p}: no such file")
@@ -53,54 +53,46 @@ def _path(p):
 
 
 def _spawns(items, pb):
-    from geometry.checks import InputError, check_agents
-    from tools.fileio import CliError
+    from viscover.control.options import OptionError, check_spawns, parse_spawns
+    from viscover.tools.fileio import CliError
 
-    out = []
-    for item in items or []:
-        try:
-            tick, xy = item.split(":")
-            x, y = (float(v) for v in xy.split(","))
-            out.append((int(tick), x, y))
-        except ValueError:
-            raise CliError(f"--spawn: expected TICK:X,Y, got {item!r}") from None
-        try:
-            check_agents(pb.env, [(x, y)])
-        except InputError as exc:
-            raise CliError(f"--spawn {item}: {exc.reason}") from None
-    return out
+    try:
+        spawns = parse_spawns(items)
+        check_spawns(pb.env, spawns)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
+    return [(s.tick, *s.position) for s in spawns]
 
 
-def _retires(items, pb):
-    from tools.fileio import CliError
+def _retires(items, pb, n_spawned: int):
+    from viscover.control.options import OptionError, check_retires, parse_retires
+    from viscover.tools.fileio import CliError
 
-    out = []
-    for item in items or []:
-        try:
-            tick, ident = (int(v) for v in item.split(":"))
-        except ValueError:
-            raise CliError(f"--retire: expected TICK:ID, got {item!r}") from None
-        out.append((tick, ident))
-    return out
+    try:
+        retires = parse_retires(items)
+        check_retires(retires, len(pb.scenario.agents) + n_spawned)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
+    return [(r.tick, r.agent) for r in retires]
 
 
 def _schedule(path):
     if not path:
         return None
-    from worldsim.daemon import _load_schedule
-    from tools.fileio import CliError
+    from viscover.control.options import OptionError, load_density_schedule
+    from viscover.tools.fileio import CliError
 
     try:
-        _load_schedule(path)
-    except ValueError as exc:
+        load_density_schedule(path)
+    except OptionError as exc:
         raise CliError(str(exc)) from None
     return str(Path(path).resolve())
 
 
 def cmd_run(args) -> int:
-    from tools.fileio import CliError, atomic_write_json
-    from tools.launcher import RunOptions, run_distributed
-    from tools.scenario_io import load_scenario
+    from viscover.tools.fileio import CliError, atomic_write_json
+    from viscover.tools.launcher import RunOptions, run_distributed
+    from viscover.control.problem import load_scenario
 
     pb = load_scenario(args.scenario)  # validate before starting anything
     if args.record and not Path(args.record).resolve().parent.exists():
@@ -110,13 +102,16 @@ def cmd_run(args) -> int:
                        "cannot integrate phi over regions it has not seen)")
     if args.beams < 3:
         raise CliError(f"--beams must be >= 3, got {args.beams}")
-    opts = RunOptions(scenario=str(Path(args.scenario).resolve()), steps=args.steps,
+    spawns = _spawns(args.spawn, pb)
+    from viscover.scenarios import resolve
+
+    opts = RunOptions(scenario=str(resolve(args.scenario).resolve()), steps=args.steps,
                       record=str(Path(args.record).resolve()) if args.record else None,
                       mode=args.mode, comm=args.comm, connect=args.connect or [], hz=args.hz,
                       time_scale=args.time_scale, zenoh_config=_path(args.zenoh_config),
                       router_config=_path(args.router_config), listen_scheme=args.listen,
                       log_level=args.agent_log_level, controller=args.controller,
-                      spawn=_spawns(args.spawn, pb), retire=_retires(args.retire, pb),
+                      spawn=spawns, retire=_retires(args.retire, pb, len(spawns)),
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range)
     show = sys.stderr.isatty() and not args.quiet
@@ -146,13 +141,15 @@ def cmd_run(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from tools.fileio import CliError
-    from tools.launcher import RunOptions, run_distributed
-    from tools.scenario_io import load_scenario
+    from viscover.tools.fileio import CliError
+    from viscover.tools.launcher import RunOptions, run_distributed
+    from viscover.control.problem import load_scenario
 
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = Path(args.scenario)
+    from viscover.scenarios import resolve
+
+    scenario = resolve(args.scenario)
     if not scenario.exists():
         raise CliError(f"{scenario}: no such scenario")
     pb = load_scenario(scenario)
@@ -171,7 +168,7 @@ def cmd_demo(args) -> int:
     _plot(pb, summary, png)
     made = [mcap, png, out / "SUMMARY.json"]
     try:
-        from tools.animate import animate_mcap
+        from viscover.tools.animate import animate_mcap
 
         animate_mcap(mcap, gif)
         made.append(gif)
@@ -190,8 +187,8 @@ def cmd_demo(args) -> int:
 
 
 def cmd_compose(args) -> int:
-    from tools.compose import compose_yaml
-    from tools.scenario_io import load_scenario
+    from viscover.tools.compose import compose_yaml
+    from viscover.control.problem import load_scenario
 
     pb = load_scenario(args.scenario)
     print(compose_yaml(args.scenario, len(pb.scenario.agents), run_id=args.run,
@@ -206,7 +203,7 @@ def cmd_router(args) -> int:
 
     import zenoh
 
-    from bus.config import router_config
+    from viscover.bus.config import router_config
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -298,7 +295,7 @@ def add_commands(sub) -> None:
     d = sub.add_parser("demo", help="the README demo: scene_b over zenoh -> MCAP, PNG, GIF",
                        description="Run scene_b distributed over zenoh on loopback and write "
                                    "RUN.mcap, RUN.png and RUN.gif to --out-dir.")
-    d.add_argument("--scenario", default="scenarios/scene_b.json")
+    d.add_argument("--scenario", default="scene_b")
     d.add_argument("--out-dir", default="out")
     d.add_argument("--steps", type=int, default=None)
     d.set_defaults(func=cmd_demo)

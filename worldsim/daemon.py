@@ -41,13 +41,15 @@ import time
 import numpy as np
 import zenoh
 
-from bus import client_config
-from bus.config import add_zenoh_arguments, connect_endpoints
-from bus.link import Departures, RouterWatch
-from bus.publishers import PublisherCache
-from protocol import messages as m
-from protocol.keys import RunKeys
-from tools.scenario_io import Problem, ScenarioError, load_scenario
+from viscover.bus import client_config
+from viscover.bus.config import add_zenoh_arguments, connect_endpoints
+from viscover.bus.link import Departures, RouterWatch
+from viscover.bus.publishers import PublisherCache
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
+from viscover.control.options import (OptionError, check_spawns, load_density_schedule,
+                                      parse_spawns)
+from viscover.control.problem import Problem, ScenarioError, load_scenario
 
 from .dynamics import integrate
 from .recorder import Recorder
@@ -95,7 +97,7 @@ class WorldSim:
         self.beams = beams
         self.sensor_range = sensor_range
         if sensor is not None:
-            from geometry.sensing import environment_of_region
+            from viscover.geometry.sensing import environment_of_region
 
             self._q_env = environment_of_region(problem.env.region)
         self.events: queue.Queue = queue.Queue()
@@ -320,7 +322,7 @@ class WorldSim:
         """The sensor: visibility polygon of Q from p (exact, or a lidar approximation)."""
         if self.sensor is None:
             return None
-        from geometry.sensing import scan_exact, scan_lidar
+        from viscover.geometry.sensing import scan_exact, scan_lidar
 
         if self.sensor == "exact":
             v, flags = scan_exact(self._q_env, p, max_range=self.sensor_range)
@@ -491,39 +493,15 @@ class WorldSim:
                 "wall_time_s": self.wall, "agents": agents, "trajectory": self.trajectory}
 
 
-def _parse_spawns(items) -> dict[int, tuple[float, float]]:
-    out = {}
-    for item in items:
-        try:
-            i, xy = item.split(":")
-            x, y = xy.split(",")
-            out[int(i)] = (float(x), float(y))
-        except ValueError:
-            raise ValueError(f"--spawn: expected ID:X,Y, got {item!r}") from None
-    return out
-
-
-def _load_schedule(path):
-    from pydantic import ValidationError
-
-    from protocol.scenario import DensitySchedule
-
-    try:
-        return DensitySchedule.model_validate_json(open(path, "rb").read())
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read: {exc.strerror}") from None
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(x) for x in err["loc"])
-        raise ValueError(f"{path}: {loc}: {err['msg']}") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="worldsim",
         description="The viscover simulator process: integrates the robots' motion from "
                     "the agents' commands, tells each agent its position, and records all "
                     "traffic of the run to MCAP.")
+    from viscover import __version__
+
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     add_zenoh_arguments(ap)
@@ -537,8 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="realtime: simulated seconds per wall-clock second")
     ap.add_argument("--no-foxglove", action="store_true", help="do not publish SceneUpdates")
-    ap.add_argument("--spawn", action="append", default=[], metavar="ID:X,Y",
-                    help="an agent that may join later (ids continue after the scenario's)")
+    ap.add_argument("--spawn", action="append", default=[], metavar="TICK:X,Y",
+                    help="an agent that may join at TICK at (X, Y); ids continue after the "
+                         "scenario's, in the order given")
     ap.add_argument("--density-schedule", metavar="FILE",
                     help='JSON {"changes": [{"tick": T, "density": {...}}, ...]}')
     ap.add_argument("--sensor", choices=["exact", "lidar"],
@@ -566,9 +545,11 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     connect = connect_endpoints(args)
     try:
-        spawns = _parse_spawns(args.spawn)
-        schedule = _load_schedule(args.density_schedule) if args.density_schedule else None
-    except ValueError as exc:
+        spawn_list = parse_spawns(args.spawn)
+        check_spawns(pb.env, spawn_list)
+        spawns = {len(pb.scenario.agents) + k: s.position for k, s in enumerate(spawn_list)}
+        schedule = load_density_schedule(args.density_schedule) if args.density_schedule else None
+    except OptionError as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     conf = client_config(connect, config_file=args.zenoh_config, role="world", ident=None)
@@ -576,7 +557,7 @@ def main(argv=None) -> int:
         scene = None
         if not args.no_foxglove:
             try:
-                from worldsim.foxglove import ScenePublisher
+                from viscover.worldsim.foxglove import ScenePublisher
 
                 scene = ScenePublisher(session, keys, pb)
             except ImportError:
@@ -595,7 +576,7 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGINT, _stop)
         code = sim.run()
         if args.summary:
-            from tools.fileio import atomic_write_json
+            from viscover.tools.fileio import atomic_write_json
 
             atomic_write_json(args.summary, sim.summary())
         return code

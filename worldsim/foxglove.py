@@ -12,8 +12,8 @@ import time
 import numpy as np
 import zenoh
 
-from protocol import foxglove as fx
-from protocol.keys import RunKeys
+from viscover.protocol import foxglove as fx
+from viscover.protocol.keys import RunKeys
 
 __all__ = ["ScenePublisher"]
 

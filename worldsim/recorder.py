@@ -22,8 +22,8 @@ import time
 
 from mcap.writer import CompressionType, Writer
 
-from protocol import messages as m
-from protocol.keys import RunKeys
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
 
 __all__ = ["Recorder", "SCHEMA_FOR_KIND"]
 

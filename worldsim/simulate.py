@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agentd.controller import Command, control
-from geometry import OutsideFreeSpaceError
-from geometry.objective import coverage_cost, free_space_mass
-from tools.scenario_io import Problem
+from viscover.control.law import Command, control
+from viscover.geometry import OutsideFreeSpaceError
+from viscover.geometry.objective import coverage_cost, free_space_mass
+from viscover.control.problem import Problem
 
 from .dynamics import integrate
 

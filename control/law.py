@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
+from viscover.geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
                       compute_voronoi_cell, radial_extent)
 
 __all__ = ["Command", "control", "CONTROLLERS"]

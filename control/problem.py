@@ -12,9 +12,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from geometry import Density, Environment, build_environment
-from geometry.checks import InputError, check_agents, check_region
-from protocol.scenario import Scenario
+from viscover.geometry import Density, Environment, build_environment
+
+from .options import density_of
+from viscover.geometry.checks import InputError, check_agents, check_region
+from viscover.protocol.scenario import Scenario
 
 __all__ = ["ScenarioError", "Problem", "load_scenario", "parse_scenario", "prepare"]
 
@@ -77,15 +79,14 @@ def prepare(scn: Scenario, *, source: str = "scenario") -> Problem:
         check_agents(env, scn.agents)
     except InputError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
-    base, comps = scn.density_components()
-    density = Density.uniform() if not comps and base == 1.0 and \
-        scn.density.kind == "uniform" else Density.gaussian_mixture(base, comps)
-    return Problem(scenario=scn, env=env, density=density)
+    return Problem(scenario=scn, env=env, density=density_of(scn.density))
 
 
 def load_scenario(path) -> Problem:
-    """Read, validate and prepare a scenario file."""
-    path = Path(path)
+    """Read, validate and prepare a scenario file (or a shipped scenario by name)."""
+    from viscover.scenarios import resolve
+
+    path = resolve(str(path))
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:

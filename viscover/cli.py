@@ -20,14 +20,14 @@ log = logging.getLogger("viscover")
 
 
 def _load(path):
-    from tools.scenario_io import load_scenario
+    from viscover.control.problem import load_scenario
 
     return load_scenario(path)
 
 
 def _positions(path, problem):
-    from geometry.checks import InputError, check_agents
-    from tools.fileio import CliError
+    from viscover.geometry.checks import InputError, check_agents
+    from viscover.tools.fileio import CliError
 
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -73,8 +73,8 @@ def cmd_validate(args) -> int:
 
 
 def cells_report(pb, pos) -> dict:
-    from geometry.objective import coverage_cost, free_space_mass
-    from worldsim.simulate import step_all
+    from viscover.geometry.objective import coverage_cost, free_space_mass
+    from viscover.worldsim.simulate import step_all
 
     cmds = step_all(pb, pos)
     agents = []
@@ -127,8 +127,8 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def cmd_simulate(args) -> int:
-    from tools.fileio import atomic_output, atomic_write_json
-    from worldsim.simulate import simulate
+    from viscover.tools.fileio import atomic_output, atomic_write_json
+    from viscover.worldsim.simulate import simulate
 
     pb = _load(args.scenario)
     steps = args.steps if args.steps is not None else pb.scenario.max_steps
@@ -143,7 +143,7 @@ def cmd_simulate(args) -> int:
     if args.out:
         atomic_write_json(args.out, out)
     if args.plot:
-        from tools.plot import plot_run
+        from viscover.tools.plot import plot_run
 
         atomic_output(args.plot, lambda tmp: plot_run(
             pb.env, res.positions, [c.cell for c in res.final_commands], res.H_vis, tmp,
@@ -158,7 +158,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from benchmarks import bench_cells
+    from viscover.benchmarks import bench_cells
 
     if args.what == "cells":
         rep = bench_cells.bench_scenario(_load(args.scenario), repeat=args.repeat)
@@ -168,9 +168,15 @@ def cmd_bench(args) -> int:
         else:
             print(bench_cells.format_report(rep))
         return 0
-    from benchmarks import bench_run
+    from viscover.benchmarks import bench_run
 
     return bench_run.main(args)
+
+
+def _version() -> str:
+    from viscover import __version__
+
+    return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -178,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="viscover",
         description="Distributed coverage control on visibility-limited Voronoi cells "
                     "(Voronoi cell ∩ visibility polygon in the delta-contracted environment).")
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     p.add_argument("--log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging verbosity")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -213,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="'bench cells SCENARIO': time per agent-cell. "
                                    "'bench run': distributed vs in-process steps per second.")
     b.add_argument("what", choices=["cells", "run"])
-    b.add_argument("scenario", nargs="?", default="scenarios/scene_b.json")
+    b.add_argument("scenario", nargs="?", default="scene_b")
     b.add_argument("--repeat", type=int, default=20, metavar="N", help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
     b.add_argument("--agents", default="4,8,16,32", help="bench run: agent counts")
@@ -222,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench run: runs per N; speeds are their medians (default 3)")
     b.set_defaults(func=cmd_bench)
 
-    from tools import log_cli, paper, run_cli
+    from viscover.tools import log_cli, paper, run_cli
 
     run_cli.add_commands(sub)
     log_cli.add_commands(sub)
@@ -231,8 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from tools.fileio import CliError
-    from tools.scenario_io import ScenarioError
+    from viscover.tools.fileio import CliError
+    from viscover.control.problem import ScenarioError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,0 +1,9 @@
+"""What the agents and the world share about the control problem, below both daemons.
+
+* :mod:`.problem`: a scenario file -> a validated, prepared :class:`Problem`;
+* :mod:`.options`: run options parsed one way for everyone (spawn, retire, density
+  schedule, density specs);
+* :mod:`.law`: the control laws (this paper's and the baselines), pure functions.
+
+Imports protocol and geometry only.
+"""

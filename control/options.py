@@ -1,0 +1,144 @@
+"""Run options that both daemons, the launcher and the in-memory transport parse the same way.
+
+One format per option, parsed once, here:
+
+* ``--spawn TICK:X,Y``: an agent that joins at tick TICK at (X, Y). Spawned agents get the
+  ids after the scenario's, in the order given.
+* ``--retire TICK:ID``: agent ID leaves cleanly at tick TICK.
+* ``--density-schedule FILE``: ``{"changes": [{"tick": T, "density": {...}}, ...]}``.
+* a density in the scenario format becomes a :class:`geometry.Density` through
+  :func:`density_from_spec` only.
+
+Every parser raises :class:`OptionError` (a ``ValueError``) whose message is one line
+naming the option and the problem; the CLIs print it and exit with status 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import TypeAdapter, ValidationError
+
+from viscover.geometry import Density
+from viscover.protocol.scenario import (DensitySchedule, DensitySpec, GaussianMixtureDensity,
+                                        UniformDensity)
+
+__all__ = ["OptionError", "Spawn", "Retire", "parse_spawn", "parse_retire", "parse_spawns",
+           "parse_retires", "load_density_schedule", "density_from_spec", "density_of",
+           "check_spawns", "check_retires"]
+
+
+class OptionError(ValueError):
+    """A command-line option that cannot be used; ``str()`` is one line."""
+
+
+@dataclass(frozen=True)
+class Spawn:
+    """An agent that joins at ``tick`` at ``position``."""
+
+    tick: int
+    position: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Retire:
+    """Agent ``agent`` leaves at ``tick``."""
+
+    tick: int
+    agent: int
+
+
+def _finite(x: float) -> bool:
+    return x == x and abs(x) != float("inf")
+
+
+def parse_spawn(text: str) -> Spawn:
+    """``TICK:X,Y`` -> Spawn."""
+    try:
+        tick_s, xy = text.split(":")
+        x_s, y_s = xy.split(",")
+        tick, x, y = int(tick_s), float(x_s), float(y_s)
+    except ValueError:
+        raise OptionError(f"--spawn: expected TICK:X,Y, got {text!r}") from None
+    if tick < 0:
+        raise OptionError(f"--spawn {text}: TICK must be >= 0")
+    if not (_finite(x) and _finite(y)):
+        raise OptionError(f"--spawn {text}: X and Y must be finite numbers")
+    return Spawn(tick, (x, y))
+
+
+def parse_retire(text: str) -> Retire:
+    """``TICK:ID`` -> Retire."""
+    try:
+        tick_s, ident_s = text.split(":")
+        tick, ident = int(tick_s), int(ident_s)
+    except ValueError:
+        raise OptionError(f"--retire: expected TICK:ID, got {text!r}") from None
+    if tick < 0 or ident < 0:
+        raise OptionError(f"--retire {text}: TICK and ID must be >= 0")
+    return Retire(tick, ident)
+
+
+def parse_spawns(items) -> list[Spawn]:
+    return [parse_spawn(s) for s in items or []]
+
+
+def parse_retires(items) -> list[Retire]:
+    return [parse_retire(s) for s in items or []]
+
+
+def check_spawns(env, spawns: list[Spawn]) -> None:
+    """Every spawn position inside Q_delta (named, with its distance)."""
+    from viscover.geometry.checks import InputError, check_agents
+
+    for s in spawns:
+        try:
+            check_agents(env, [s.position])
+        except InputError as exc:
+            raise OptionError(f"--spawn {s.tick}:{s.position[0]!r},{s.position[1]!r}: "
+                              f"{exc.reason}") from None
+
+
+def check_retires(retires: list[Retire], n_agents: int) -> None:
+    """Every retired id is an agent of the run (the scenario's or a spawned one)."""
+    for r in retires:
+        if r.agent >= n_agents:
+            raise OptionError(f"--retire {r.tick}:{r.agent}: no agent {r.agent} in this run "
+                              f"(ids 0..{n_agents - 1})")
+
+
+def load_density_schedule(path) -> DensitySchedule:
+    """Read and validate a density schedule file."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise OptionError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return DensitySchedule.model_validate_json(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"]) or "schedule"
+        raise OptionError(f"{path}: {loc}: {err['msg']}") from None
+
+
+_SPEC = TypeAdapter(DensitySpec)
+
+
+def density_of(spec: UniformDensity | GaussianMixtureDensity) -> Density:
+    """The geometry core's Density for a validated density spec."""
+    if isinstance(spec, UniformDensity):
+        return Density.uniform()
+    return Density.gaussian_mixture(spec.base, [(c.mean, c.variance, c.peak)
+                                                for c in spec.components])
+
+
+def density_from_spec(spec: dict) -> Density:
+    """A density in the scenario format (a dict, e.g. from the wire) -> Density.
+
+    Raises OptionError with the first validation problem."""
+    try:
+        d = _SPEC.validate_python(spec)
+    except ValidationError as exc:
+        raise OptionError(str(exc.errors()[0]["msg"])) from None
+    return density_of(d)
