@@ -1,9 +1,20 @@
-"""Zenoh plumbing shared by agentd, worldsim and the launcher (config, router, counting).
+"""The bus: what carries a run's messages, and the pure rules around it.
 
-Config stays at the edge: daemons receive a finished ``zenoh.Config`` built here from
-the command line (``--connect``, ``--zenoh-config FILE``).
+* :mod:`.events`, :mod:`.outage`: the vocabulary between cores and drivers, and the
+  router-outage rules (pure: no zenoh);
+* :mod:`.memory`: an in-memory bus with zenoh's semantics (pure);
+* :mod:`.driver`, :mod:`.config`, :mod:`.link`, :mod:`.publishers`: zenoh sessions,
+  configuration, the embedded router and the shell that runs a core over zenoh.
+
+Importing this package imports no zenoh; the zenoh helpers load on first use.
 """
 
-from .config import client_config, free_port, open_router, router_config
-
 __all__ = ["client_config", "router_config", "open_router", "free_port"]
+
+
+def __getattr__(name):
+    if name in __all__:
+        from . import config
+
+        return getattr(config, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -25,6 +25,7 @@ nearest point of Q_delta (it cannot see from inside a wall), but moves from wher
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,9 +33,18 @@ import numpy as np
 from viscover.geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
                       compute_voronoi_cell, radial_extent)
 
-__all__ = ["Command", "control", "CONTROLLERS"]
+__all__ = ["Command", "Controller", "control", "CONTROLLERS"]
 
-CONTROLLERS = ("vlvc", "lloyd", "projected")
+
+class Controller(str, enum.Enum):
+    """The control laws: this paper's and the baselines of Table I."""
+
+    VLVC = "vlvc"
+    LLOYD = "lloyd"
+    PROJECTED = "projected"
+
+
+CONTROLLERS = tuple(c.value for c in Controller)
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,12 +75,16 @@ def control(env: Environment, position, neighbors, *, density: Density, gain: fl
             dt: float, sensing_range: float | None = None, controller: str = "vlvc") -> Command:
     """Velocity command of one agent from its own position and known neighbours."""
     p = np.asarray(position, dtype=float)
-    if controller == "lloyd":
+    try:
+        controller = Controller(controller)
+    except ValueError:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}") from None
+    if controller is Controller.LLOYD:
         cell = compute_voronoi_cell(env, p, neighbors, density=density,
                                     sensing_range=sensing_range)
         c = cell.centroid
         return Command(cell=cell, centroid=c, velocity=gain * (c - p), clipped=False)
-    if controller == "projected":
+    if controller is Controller.PROJECTED:
         try:
             cell = compute_cell(env, p, neighbors, density=density, sensing_range=sensing_range)
         except OutsideFreeSpaceError:
@@ -78,8 +92,6 @@ def control(env: Environment, position, neighbors, *, density: Density, gain: fl
                                 sensing_range=sensing_range)
         target = _nearest_free(env, cell.centroid)
         return Command(cell=cell, centroid=target, velocity=gain * (target - p), clipped=False)
-    if controller != "vlvc":
-        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     cell = compute_cell(env, p, neighbors, density=density, sensing_range=sensing_range)
     c = cell.centroid
     step = gain * dt * (c - p)

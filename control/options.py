@@ -15,6 +15,7 @@ naming the option and the problem; the CLIs print it and exit with status 2.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,13 +25,37 @@ from viscover.geometry import Density
 from viscover.protocol.scenario import (DensitySchedule, DensitySpec, GaussianMixtureDensity,
                                         UniformDensity)
 
-__all__ = ["OptionError", "Spawn", "Retire", "parse_spawn", "parse_retire", "parse_spawns",
+__all__ = ["Mode", "Comm", "MapMode", "OptionError", "Spawn", "Retire", "parse_spawn", "parse_retire", "parse_spawns",
            "parse_retires", "load_density_schedule", "density_from_spec", "density_of",
            "check_spawns", "check_retires"]
 
 
 class OptionError(ValueError):
     """A command-line option that cannot be used; ``str()`` is one line."""
+
+
+class Mode(str, enum.Enum):
+    """How a run advances: ``lockstep`` (a tick barrier, deterministic) or ``realtime``
+    (free-running loops in wall-clock time)."""
+
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class Comm(str, enum.Enum):
+    """Whom an agent tells its position: ``neighbors`` (only who needs it, the paper's
+    point) or ``broadcast`` (everyone: the baseline)."""
+
+    NEIGHBORS = "neighbors"
+    BROADCAST = "broadcast"
+
+
+class MapMode(str, enum.Enum):
+    """``known``: agents load the scenario's map; ``sensed``: they see only the scans
+    worldsim sends them (map-free, uniform density only)."""
+
+    KNOWN = "known"
+    SENSED = "sensed"
 
 
 @dataclass(frozen=True)

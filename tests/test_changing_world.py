@@ -56,7 +56,7 @@ def test_spawn_and_retire_keep_local_cells_exact_and_reconverge(tmp_path):
     # the newcomer was found by a spatially scoped query, not by a broadcast
     discs = [r.json() for r in log.by_kind("disc") if r.json()["sender"] == 12]
     first = min(discs, key=lambda x: x["tick"])
-    from viscover.agentd.daemon import TileGrid, tile_size_for
+    from viscover.agentd.tiles import TileGrid, tile_size_for
 
     grid = TileGrid(pb.env.region.bounds, tile_size_for(pb))
     assert first["tick"] == joined and first["found"]

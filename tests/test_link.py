@@ -1,83 +1,55 @@
-"""bus.link: the router link as polled by RouterWatch, and DELETEs judged by Departures
-(a fake session stands in for zenoh: no network)."""
+"""bus.outage: the router link as a series of polls, and DELETEs judged by Departures.
 
-import contextlib
-import threading
-import time
+Pure bookkeeping with time as an input: no network, no threads, no sleeping."""
 
-from viscover.bus.link import Departures, RouterWatch
+import math
 
-
-class _Info:
-    def __init__(self):
-        self.zids = ["A"]
-
-    def routers_zid(self):
-        return list(self.zids)
-
-
-class _Session:
-    def __init__(self):
-        self.info = _Info()
-
-
-def _wait(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, "timed out"
-        time.sleep(0.005)
-
-
-@contextlib.contextmanager
-def _watch(session, changes):
-    """A running RouterWatch polling every 10 ms; stopped and joined on exit."""
-    stop = threading.Event()
-    w = RouterWatch(session, changes.append, stop, period=0.01)
-    w.start()
-    try:
-        yield w
-    finally:
-        stop.set()
-        w.join(timeout=2)
+from viscover.bus.outage import SETTLE, Departures, LinkChange, LinkTracker
 
 
 def test_a_router_restarted_between_two_polls_counts_as_an_outage():
-    s, changes = _Session(), []
-    with _watch(s, changes) as w:
-        deps = Departures(w, settle=0.02)
-        _wait(lambda: w.last_up_at > 0)
-        t = time.monotonic()
-        deps.deleted(7, t)          # the link's DELETE of agent 7's token...
-        s.info.zids = ["B"]         # ...and the router is a new one at the next poll
-        _wait(lambda: changes[-1:] == ["B"])
-        assert changes == [None, "B"]
-        _wait(lambda: w.last_up_at > t + 0.05)
-        assert deps.confirmed() == []   # not a departure: the router went around then
-        assert not deps.pending
-        assert not w.steady(t)
+    link = LinkTracker("A", 0.0)
+    deps = Departures(link)
+    deps.deleted(7, 1.0)                       # the link's DELETE of agent 7's token...
+    assert link.poll("B", 1.05) is LinkChange.RESTARTED   # ...and a new router next poll
+    assert link.poll("B", 1.0 + 3 * SETTLE) is None
+    assert deps.confirmed() == []              # not a departure: the router went around then
+    assert not deps.pending
+    assert not link.steady(1.0)
 
 
 def test_a_delete_with_the_link_up_throughout_is_a_departure():
-    s, changes = _Session(), []
-    with _watch(s, changes) as w:
-        deps = Departures(w, settle=0.02)
-        t = time.monotonic()
-        deps.deleted(3, t)
-        _wait(lambda: w.last_up_at > t + 0.05)
-        assert deps.confirmed() == [3]
-        assert w.steady(t)
-        assert w.up_for() > 0.05
-        assert changes == []
+    link = LinkTracker("A", 0.0)
+    deps = Departures(link)
+    deps.deleted(3, 1.0)
+    link.poll("A", 1.0 + SETTLE / 2)
+    assert deps.confirmed() == []              # no poll after t + settle yet: not judged
+    assert deps.next_check() > 1.0 + SETTLE
+    link.poll("A", 1.0 + 2 * SETTLE)
+    assert deps.confirmed() == [3]
+    assert link.steady(1.0) and link.up_for(2.0) == math.inf
+
+
+def test_a_delete_then_the_router_going_is_the_links():
+    link = LinkTracker("A", 0.0)
+    deps = Departures(link)
+    deps.deleted(3, 1.0)
+    assert link.poll(None, 1.04) is LinkChange.DOWN
+    assert link.poll("A", 2.0) is LinkChange.RETURNED   # the same router: we were cut off
+    assert deps.confirmed() == []
 
 
 def test_up_for_is_zero_while_down_and_counts_from_the_return():
-    s, changes = _Session(), []
-    with _watch(s, changes) as w:
-        s.info.zids = []
-        _wait(lambda: changes == [None])
-        _wait(lambda: w.last_down_at > w.last_up_at)
-        assert w.up_for() == 0.0
-        s.info.zids = ["A"]
-        _wait(lambda: changes == [None, "A"])
-        _wait(lambda: w.last_up_at > w.last_down_at)
-        assert 0.0 < w.up_for() < 1.0
+    link = LinkTracker("A", 0.0)
+    assert link.poll(None, 1.0) is LinkChange.DOWN
+    assert link.up_for(1.5) == 0.0 and link.offline_for(1.5) == 0.5
+    assert link.poll("A", 2.0) is LinkChange.RETURNED
+    assert link.up_for(2.5) == 1.5 and link.offline_for(2.5) == 0.0
+
+
+def test_routerless_links_are_always_up_and_deletes_are_departures_at_once():
+    link = LinkTracker(None, 0.0, routerless=True)
+    deps = Departures(link)
+    assert link.up and link.up_for(0.0) == math.inf and link.poll(None, 1.0) is None
+    deps.deleted(5, 0.0)
+    assert deps.confirmed() == [5]

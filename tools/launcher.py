@@ -62,6 +62,8 @@ class RunOptions:
     sensor_range: float | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
     router_timeout: float | None = None  # None: the daemons' default (300 s)
+    transport: str = "zenoh"             # "memory": the same cores in this process
+    workers: int | None = None           # memory transport: cell jobs on this many cores
 
 
 class Launch:
@@ -225,9 +227,25 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=steps, desc=f"{pb.scenario.name} [{opts.mode}, {opts.comm}]",
+        bar = tqdm(total=steps, desc=f"{pb.scenario.name} [{opts.mode}, {opts.comm}, "
+                                     f"{opts.transport}]",
                    unit="tick", file=sys.stderr, leave=False)
     lock = threading.Lock()
+    if opts.transport == "memory":
+        from viscover.tools.inmemory import run_in_memory
+
+        def _show(msg):
+            if bar is not None:
+                bar.n = msg.tick
+                bar.set_postfix_str(f"max|c-p|={msg.max_error:.2e} live={msg.live}", refresh=False)
+                bar.refresh()
+            if on_tick is not None:
+                on_tick(msg)
+        try:
+            return run_in_memory(opts, workers=opts.workers, progress=_show)
+        finally:
+            if bar is not None:
+                bar.close()
 
     def _tick(sample: zenoh.Sample):
         try:
@@ -285,6 +303,7 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
         summary["worldsim_exit"] = code
         summary["agent_exits"] = {str(i): p.returncode for i, p in launch.agents.items()}
         summary["run_id"] = launch.run_id
+        summary["transport"] = "zenoh"
         return summary
     finally:
         if bar is not None:

@@ -76,6 +76,17 @@ def _retires(items, pb, n_spawned: int):
     return [(r.tick, r.agent) for r in retires]
 
 
+def _workers(text):
+    import argparse
+
+    from viscover.control.pool import check_workers
+
+    try:
+        return check_workers(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _schedule(path):
     if not path:
         return None
@@ -102,6 +113,11 @@ def cmd_run(args) -> int:
                        "cannot integrate phi over regions it has not seen)")
     if args.beams < 3:
         raise CliError(f"--beams must be >= 3, got {args.beams}")
+    if args.transport == "memory" and args.mode != "lockstep":
+        raise CliError("--transport memory runs lockstep only (realtime is wall-clock "
+                       "behaviour: use --transport zenoh)")
+    if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
+        raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
     spawns = _spawns(args.spawn, pb)
     from viscover.scenarios import resolve
 
@@ -113,7 +129,8 @@ def cmd_run(args) -> int:
                       log_level=args.agent_log_level, controller=args.controller,
                       spawn=spawns, retire=_retires(args.retire, pb, len(spawns)),
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
-                      sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range)
+                      sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
+                      transport=args.transport, workers=args.workers)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -131,7 +148,7 @@ def cmd_run(args) -> int:
     per = summary.get("agents", {})
     msgs = [a["sent_msgs"] for a in per.values() if a]
     status = "converged" if summary["converged"] else "did not converge"
-    print(f"{pb.scenario.name} over zenoh ({args.mode}, {args.comm}): {status} after "
+    print(f"{pb.scenario.name} over {args.transport} ({args.mode}, {args.comm}): {status} after "
           f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
           f"{summary['violations']}; messages sent per agent "
           f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
@@ -255,6 +272,13 @@ def add_commands(sub) -> None:
     r.add_argument("--json-out", metavar="SUMMARY.json",
                    help="final_positions, ticks, converged, violations, per-agent counts")
     r.add_argument("--plot", metavar="RUN.png", help="trajectories, final cells, H_vis")
+    r.add_argument("--transport", choices=["zenoh", "memory"], default="zenoh",
+                   help="zenoh: a router, worldsim and one process per agent (default); "
+                        "memory: the same agent and world cores in this process over an "
+                        "in-memory bus, deterministic, for scale studies (lockstep only)")
+    r.add_argument("--workers", type=_workers, default=None, metavar="W",
+                   help="--transport memory: compute cells on W processes (default: the "
+                        "machine's cores)")
     r.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: tick barrier, deterministic; realtime: free-running loops")
     r.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",

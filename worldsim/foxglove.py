@@ -10,8 +10,6 @@ import json
 import time
 
 import numpy as np
-import zenoh
-
 from viscover.protocol import foxglove as fx
 from viscover.protocol.keys import RunKeys
 
@@ -23,18 +21,20 @@ _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.1
 
 
 class ScenePublisher:
-    def __init__(self, session: zenoh.Session, keys: RunKeys, problem):
+    """Draws the scene; ``put(key, payload)`` carries it (a zenoh publisher's put in
+    worldsim, the in-memory bus in ``tools.inmemory``)."""
+
+    def __init__(self, put, keys: RunKeys, problem):
         self.keys = keys
         self.pb = problem
-        self._pub = session.declare_publisher(keys.foxglove_scene(),
-                                              congestion_control=zenoh.CongestionControl.DROP)
+        self._send = put
 
     @staticmethod
     def schemas() -> dict:
         return {"foxglove": (fx.SCHEMA_NAME, fx.SCENE_UPDATE_SCHEMA)}
 
     def _put(self, update: dict) -> None:
-        self._pub.put(json.dumps(update).encode())
+        self._send(self.keys.foxglove_scene(), json.dumps(update).encode())
 
     def static_update(self, ns: int) -> dict:
         env = self.pb.env
@@ -48,8 +48,8 @@ class ScenePublisher:
                                 fx.entity("q_delta", ns, lines=qd,
                                           metadata={"delta": self.pb.scenario.delta})])
 
-    def publish_static(self) -> None:
-        self._put(self.static_update(time.time_ns()))
+    def publish_static(self, stamp_ns: int | None = None) -> None:
+        self._put(self.static_update(time.time_ns() if stamp_ns is None else stamp_ns))
 
     def dynamic_update(self, tick: int, positions, cmds, alive, ns: int) -> dict:
         ents = []
@@ -71,5 +71,6 @@ class ScenePublisher:
                 for i in range(len(positions)) if i not in alive]
         return fx.scene_update(ents, gone)
 
-    def publish(self, tick: int, positions, cmds, alive) -> None:
-        self._put(self.dynamic_update(tick, positions, cmds, alive, time.time_ns()))
+    def publish(self, tick: int, positions, cmds, alive, stamp_ns: int | None = None) -> None:
+        self._put(self.dynamic_update(tick, positions, cmds, alive,
+                                      time.time_ns() if stamp_ns is None else stamp_ns))

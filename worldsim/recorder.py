@@ -25,7 +25,7 @@ from mcap.writer import CompressionType, Writer
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 
-__all__ = ["Recorder", "SCHEMA_FOR_KIND"]
+__all__ = ["Recorder", "SCHEMA_FOR_KIND", "run_metadata"]
 
 log = logging.getLogger("worldsim.recorder")
 
@@ -34,6 +34,15 @@ SCHEMA_FOR_KIND = {
     "disc": m.DiscoveryRecord, "world": m.World, "tick": m.TickSummary,
     "density": m.DensityUpdate,
 }
+
+
+def run_metadata(scenario, keys: RunKeys, *, mode: str, steps: int,
+                 extra: dict | None = None) -> dict[str, dict[str, str]]:
+    """The MCAP metadata of a run, the same for every transport: the scenario (its JSON)
+    and the run's parameters."""
+    run = {k: str(v) for k, v in (extra or {}).items()}
+    run.update({"run_id": keys.run, "mode": mode, "steps": str(steps)})
+    return {"scenario": {"json": scenario.model_dump_json()}, "run": run}
 
 
 class Recorder:

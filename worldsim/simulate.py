@@ -17,9 +17,9 @@ from viscover.geometry import OutsideFreeSpaceError
 from viscover.geometry.objective import coverage_cost, free_space_mass
 from viscover.control.problem import Problem
 
-from .dynamics import integrate
+from .dynamics import count_collisions, integrate
 
-__all__ = ["SimResult", "step_all", "simulate"]
+__all__ = ["SimResult", "step_all", "simulate", "count_collisions"]
 
 
 @dataclass
@@ -74,17 +74,6 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
                 raise
             cmds.append(None)
     return cmds
-
-
-def count_collisions(region, before: np.ndarray, after: np.ndarray) -> list[int]:
-    """Agents whose straight move left Q (crossed an obstacle or the boundary)."""
-    import shapely
-
-    moved = np.flatnonzero(np.any(before != after, axis=1))
-    if not len(moved):
-        return []
-    segs = shapely.linestrings(np.stack([before[moved], after[moved]], axis=1))
-    return [int(i) for i in moved[~shapely.covers(region, segs)]]
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,

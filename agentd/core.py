@@ -1,0 +1,1019 @@
+"""The agent's decisions as a sans-I/O state machine.
+
+:class:`AgentCore` is the whole agent without its I/O: feed it what arrived with the
+current time (``handle(event, now)``, events from :mod:`bus.events`), carry out the
+actions it returns (publish these bytes on this key, query these tiles, answer this
+query, compute this cell), and wake it at ``deadline()``. It imports no zenoh, never
+sleeps and never reads a clock: time is an input. The zenoh daemon (``agentd.daemon``)
+and the in-memory transport (``tools.inmemory``) are two drivers of it.
+
+A lockstep tick, in phases (:class:`Phase`)::
+
+    IDLE --state(t)--> EXCHANGE --all contacts heard--> COMPUTE --cell certified--> IDLE
+                                                          |  ^
+                                           not certified  v  | found
+                                                        DISCOVER
+
+* IDLE: waiting for worldsim's ``state/<I>`` of the next tick.
+* EXCHANGE: this tick's position went to the contacts ``agentd.knowledge`` names; the
+  core waits for theirs (or their departure; or ``tick_timeout``, never while the router
+  is gone: without a router nobody can send, so the agent holds still).
+* COMPUTE: a :class:`bus.events.Compute` job (``agentd.compute``) is out.
+* DISCOVER: the cell was not certified by what the agent knows; a spatially scoped query
+  asks the tiles meeting the certificate disc who is there (after an outage only once the
+  link has been steady, ``bus.outage.STEADY_LINK``), then the cell is computed again.
+  The search widens (inner radius, outer radius) until the cell is certified.
+
+Then the command goes to worldsim and the core is IDLE again. Realtime mode runs the
+same steps from a period timer at ``hz`` with the newest positions heard.
+
+Departures (liveliness DELETEs) are judged against the router link
+(:class:`bus.outage.Departures`); a router that restarted means everybody was cut off
+(worldsim resends the open tick, the agents resend their positions and command); the
+same router coming back means this agent alone was cut off and dropped: it forgets the
+run and rejoins as a newcomer with its id.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+
+from viscover.bus import outage
+from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Liveliness,
+                                 LivelinessGet, LinkPoll, Message, Put, QueryArrived,
+                                 QueryDone, QueryReply, Reply, SetQueryables, Stop, Timer)
+from viscover.control.law import Controller
+from viscover.control.options import Comm, MapMode, Mode, OptionError, density_from_spec
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
+
+from .compute import CellJob, CellResult
+from .counters import Counters
+from .knowledge import SECTORS, Knowledge
+from .tiles import TileGrid, tile_size_for
+
+__all__ = ["AgentConfig", "AgentCore", "Phase", "EXIT_OK", "EXIT_GONE"]
+
+log = logging.getLogger("agentd")
+
+EXIT_OK = 0
+EXIT_GONE = 3  # worldsim or the router gone for longer than allowed
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    EXCHANGE = "exchange"
+    COMPUTE = "compute"
+    DISCOVER = "discover"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """How an agent runs (validated by the CLI before anything starts)."""
+
+    mode: Mode = Mode.LOCKSTEP
+    comm: Comm = Comm.NEIGHBORS
+    map_mode: MapMode = MapMode.KNOWN
+    controller: Controller = Controller.VLVC
+    hz: float = 20.0
+    tick_timeout: float = 30.0
+    world_timeout: float = 10.0
+    query_timeout: float = 5.0
+    router_timeout: float = 300.0
+    stats_every: int = 10
+
+
+@dataclass
+class _Tick:
+    """The open lockstep tick."""
+
+    t: int
+    p: np.ndarray
+    max_step: float
+    contacts: list[int]
+    ann: np.ndarray
+    scan: object | None
+    opened_at: float
+    ask_unplaced: bool = False
+    known: dict[int, np.ndarray] = field(default_factory=dict)
+    result: CellResult | None = None
+    certified: bool = True
+    deadline: float | None = None        # tick timeout (None while the router is gone)
+    # discovery: the expanding search
+    full: float = 0.0
+    inner: float = 0.0
+    radius: float = 0.0
+    searched: bool = False
+    query: "_Query | None" = None
+
+
+@dataclass
+class _Query:
+    """A discovery query: its request id, what it asked, what came back."""
+
+    request: int
+    tick: int
+    p: np.ndarray
+    radius: float
+    inner: float
+    tiles: list
+    keys: tuple
+    payload: bytes
+    began: float | None = None           # None: waiting for a steady link
+    found: dict = field(default_factory=dict)
+
+
+def _full(listen) -> np.ndarray:
+    v = np.asarray(listen, dtype=float)
+    return np.full(SECTORS, float(v.max())) if v.size != SECTORS else v
+
+
+class AgentCore:
+    """One agent: knowledge, certificate, whom to tell and wait for, discovery, control.
+
+    Parameters
+    ----------
+    problem : control.problem.Problem, the shared scenario (the map, for ``known`` mode).
+    agent_id : int
+    keys : RunKeys of the run.
+    config : AgentConfig, keyword-only.
+    now : float, keyword-only. The driver's clock at construction (seconds).
+    routerless : bool, keyword-only. True on a bus without a router (in-memory): the
+        link is always up and liveliness DELETEs are departures at once.
+    router_zid : str or None, keyword-only. The router the session is linked to.
+    wall_ns : int, keyword-only. Wall-clock ns since the epoch at ``now`` (message
+        stamps are ``wall_ns + (t - now) * 1e9``).
+    """
+
+    def __init__(self, problem, agent_id: int, keys: RunKeys, *, config: AgentConfig = AgentConfig(),
+                 now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
+                 wall_ns: int = 0):
+        if config.map_mode is MapMode.SENSED and not problem.density.is_uniform:
+            raise ValueError("--map sensed needs a uniform density: an agent without a map "
+                             "cannot integrate phi over regions it has not seen")
+        self.pb = problem
+        self.id = int(agent_id)
+        self.keys = keys
+        self.cfg = config
+        self._wall0 = int(wall_ns) - int(now * 1e9)
+        self.r = problem.scenario.sensing_range
+        self.know = Knowledge(sensing_range=self.r)
+        self.tiles = TileGrid(problem.env.region.bounds, tile_size_for(problem))
+        self.counters = Counters()
+        self.density = problem.density
+        self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
+        self.departures = outage.Departures(self.link)
+        self.alive: set[int] = set()
+        self.dead: set[int] = set()
+        self.world_alive = False
+        self.world_gone_since: float | None = None
+        self.phase = Phase.IDLE
+        self.open: _Tick | None = None
+        self.closed_tick = -1
+        self.latest_tick = -1
+        self.epoch = 0
+        self.inbox: dict[int, dict[int, m.Position]] = {}
+        self.snap: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.pending: list[tuple[object, str, m.Discover]] = []
+        self.last_sent: tuple[int, bytes, list[int]] | None = None
+        self.last_cmd: tuple[int, bytes] | None = None
+        self.stashed: m.State | None = None
+        self.rejoin_wanted = False
+        self.rejoined_at = -math.inf
+        self.reconcile_at: float | None = None
+        self.reconcile_request: int | None = None
+        self.placed_tick: int | None = None
+        self.unplaced = True
+        self.tile_keys: frozenset[str] = frozenset()
+        self._queryables: frozenset[str] | None = None
+        self._requests = 0
+        self._computing: int | None = None
+        self.exit_code: int | None = None
+        self.uncertified = 0   # commands sent from a cell the agent could not certify
+        # realtime
+        self.rt_seen: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.rt_state: m.State | None = None
+        self.rt_next = now
+        self.rt_n = 0
+        self.rt_busy = False
+        self.rt_last_query = -math.inf
+        self.rt_query_radius = 0.0
+        self.rt_known: dict[int, np.ndarray] = {}
+        self.rt_queried = False
+        self.rt_query: _Query | None = None
+        self._now = now
+        self._out: list = []
+
+    # -- the driver's interface ---------------------------------------------------------
+    def start(self, now: float) -> list:
+        """Actions before anything arrives: the queryables to declare."""
+        self._now = now
+        if self.id < len(self.pb.scenario.agents):
+            self.tile_keys = frozenset({self._tile_key(self.pb.scenario.agents[self.id])})
+        self._sync_queryables()
+        return self._take()
+
+    def handle(self, event, now: float) -> list:
+        """Feed one event; returns the actions to carry out, in order."""
+        self._now = now
+        if self.phase is Phase.STOPPED:
+            if isinstance(event, QueryArrived):
+                self._out.append(Finalize(event.handle))
+            return self._take()
+        match event:
+            case Message(key=key, payload=payload):
+                self._on_message(key, payload, now)
+            case QueryArrived(handle=h, key=key, payload=payload):
+                self._on_query(h, key, payload, now)
+            case QueryReply(request=req, key=key, payload=payload):
+                self._on_reply(req, key, payload)
+            case QueryDone(request=req, keys=found):
+                self._on_query_done(req, found, now)
+            case Computed(request=req, result=result):
+                self._on_computed(req, result, now)
+            case Liveliness(key=key, alive=up):
+                self._on_liveliness(key, up, now)
+            case LinkPoll(zid=zid):
+                self._on_link(zid, now)
+            case Timer():
+                self._on_timer(now)
+            case Stop():
+                self._finish(EXIT_OK, "stopped", now)
+        self._settle_departures(now)
+        return self._take()
+
+    def deadline(self) -> float | None:
+        """When the core must next be woken with :class:`bus.events.Timer`."""
+        times = [self.departures.next_check(), self.reconcile_at]
+        if self.world_gone_since is not None:
+            times.append(self.world_gone_since + self.cfg.world_timeout)
+        if self.link.offline_since is not None:
+            times.append(self.link.offline_since + self.cfg.router_timeout)
+        tk = self.open
+        if tk is not None and self.phase is Phase.EXCHANGE:
+            times.append(tk.deadline)
+        if tk is not None and tk.query is not None and tk.query.began is None:
+            times.append(self._steady_at())
+        if self.cfg.mode is Mode.REALTIME and self.rt_state is not None:
+            times.append(self.rt_next)
+        times = [t for t in times if t is not None]
+        return min(times) if times else None
+
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.STOPPED
+
+    # -- helpers -------------------------------------------------------------------------
+    def _take(self) -> list:
+        out, self._out = self._out, []
+        return out
+
+    def _stamp(self, now: float) -> int:
+        return self._wall0 + int(now * 1e9)
+
+    def _put(self, key: str, payload: bytes, peer: int | None = None, count: bool = True) -> None:
+        self._out.append(Put(key, payload))
+        if count:
+            self.counters.sent(peer, len(payload))
+
+    def _request(self) -> int:
+        self._requests += 1
+        return self._requests
+
+    def _tile_key(self, p) -> str:
+        ix, iy = self.tiles.index(p)
+        return self.keys.tile(ix, iy, self.id)
+
+    def _sync_queryables(self) -> None:
+        want = set(self.tile_keys)
+        if self.unplaced:
+            want.add(self.keys.tile_unplaced(self.id))
+        want = frozenset(want)
+        if want != self._queryables:
+            self._queryables = want
+            self._out.append(SetQueryables(want))
+
+    def _plausible(self, position) -> bool:
+        """A position anybody could hold: inside Q for this paper's controller (which
+        keeps everyone in Q_delta), inside Q's bounding box for the baselines."""
+        x, y = position
+        minx, miny, maxx, maxy = self.pb.env.region.bounds
+        if not (minx <= x <= maxx and miny <= y <= maxy):
+            return False
+        if self.cfg.controller is Controller.VLVC and self.cfg.map_mode is MapMode.KNOWN:
+            return bool(shapely.intersects_xy(self.pb.env.region, x, y))
+        return True
+
+    def _offline(self) -> bool:
+        """No router, or back on the same one after being cut off (about to rejoin)."""
+        return not self.link.up or self.rejoin_wanted
+
+    def _finish(self, code: int, reason: str, now: float) -> None:
+        if self.phase is Phase.STOPPED:
+            return
+        self._send_stats(max(self.latest_tick, 0), now)
+        for handle, _, _ in self.pending:
+            self._out.append(Finalize(handle))
+        self.pending = []
+        self.phase = Phase.STOPPED
+        self.exit_code = code
+        self._out.append(Exit(code, reason))
+
+    def _send_stats(self, tick: int, now: float) -> None:
+        snap = self.counters.snapshot(self.id, tick, self._stamp(now))
+        self._put(self.keys.stats(self.id), m.encode(snap), count=False)
+
+    # -- messages --------------------------------------------------------------------------
+    def _on_message(self, key: str, payload: bytes, now: float) -> None:
+        kind = self.keys.kind(key)
+        if kind == "state":
+            self._on_state(payload, now)
+        elif kind == "pos":
+            self._on_position(key, payload)
+        elif kind == "world":
+            self._on_world(payload, now)
+        elif kind == "density":
+            try:
+                msg = m.decode(payload, m.DensityUpdate)
+                self.density = density_from_spec(msg.density)
+            except (m.DecodeError, OptionError):
+                self.counters.drop()
+        else:
+            self.counters.drop()
+
+    def _on_world(self, payload: bytes, now: float) -> None:
+        try:
+            msg = m.decode(payload, m.World)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if msg.status == "done":
+            self._finish(EXIT_OK, "run done", now)
+        elif msg.status == "running":
+            # worldsim's view of who is up: makes broadcast mode agree from tick 0
+            self.alive |= set(msg.live) - {self.id}
+
+    def _on_position(self, key: str, payload: bytes) -> None:
+        sender = self.keys.last_int(key)
+        try:
+            msg = m.decode(payload, m.Position)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if sender is None or msg.sender != sender or sender == self.id:
+            self.counters.drop()  # spoofed or misaddressed
+            return
+        lockstep = self.cfg.mode is Mode.LOCKSTEP
+        if lockstep and self.latest_tick >= 0 and \
+                not (self.latest_tick - 2 <= msg.tick <= self.latest_tick + 2):
+            self.counters.drop()
+            return
+        if not self._plausible(msg.position):
+            self.counters.drop()  # outside the environment: nobody can be there
+            return
+        if lockstep and sender in self.inbox.get(msg.tick, {}):
+            self.counters.drop()  # a second position for the same tick: keep the first
+            return
+        self.counters.received(sender, len(payload))
+        if lockstep:
+            self.inbox.setdefault(msg.tick, {})[sender] = msg
+            if self.phase is Phase.EXCHANGE and msg.tick == self.open.t:
+                self._exchange_progress()
+        else:
+            self.rt_seen[sender] = (np.asarray(msg.position, float), _full(msg.listen),
+                                    self._now)
+
+    def _on_state(self, payload: bytes, now: float) -> None:
+        try:
+            st = m.decode(payload, m.State)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if st.agent != self.id or not self._plausible(st.position):
+            self.counters.drop()
+            return
+        if self.cfg.mode is Mode.REALTIME:
+            self._rt_on_state(st, now)
+            return
+        if not self.world_alive and self.world_gone_since is not None:
+            return  # a stale state from a dead world
+        if st.tick <= self.closed_tick:
+            if not (st.tick == self.closed_tick and self._resend(st.tick)):
+                self.counters.drop()  # a replayed or spoofed old tick
+            return
+        if self.phase is not Phase.IDLE:
+            if st.tick == self.open.t:
+                self._resend(st.tick)  # worldsim resends a tick after the router came back
+                return
+            # the run went on without us (we were cut off and dropped): rejoin it
+            log.warning("tick %d abandoned: worldsim is at tick %d", self.open.t, st.tick)
+            self.stashed = st
+            self._rejoin(now)
+            self._run_stashed(now)
+            return
+        if self.closed_tick >= 0 and st.tick > self.closed_tick + 1:
+            log.warning("worldsim skipped from tick %d to %d: rejoining", self.closed_tick, st.tick)
+            self.stashed = st
+            self._rejoin(now)
+            self._run_stashed(now)
+            return
+        self._open_tick(st, now)
+
+    def _run_stashed(self, now: float) -> None:
+        if self.stashed is not None and self.phase is Phase.IDLE:
+            st, self.stashed = self.stashed, None
+            self._open_tick(st, now)
+
+    def _resend(self, tick: int) -> bool:
+        """Send this tick's position messages (and command) again: after a router
+        restart some were lost in between; receivers keep the first copy of each."""
+        done = False
+        log.info("resending tick %d", tick)
+        if self.last_sent is not None and self.last_sent[0] == tick:
+            _, data, contacts = self.last_sent
+            for k in contacts:
+                self._put(self.keys.pos(k, self.id), data, peer=k)
+            done = True
+        if self.last_cmd is not None and self.last_cmd[0] == tick:
+            self._put(self.keys.cmd(self.id), self.last_cmd[1])
+            done = True
+        return done
+
+    # -- lockstep ------------------------------------------------------------------------
+    def _open_tick(self, st: m.State, now: float) -> None:
+        t = st.tick
+        p = np.asarray(st.position, dtype=float)
+        if self.cfg.comm is Comm.BROADCAST:
+            self.know.begin_tick(t, p, st.max_step)
+            # everyone of the scenario (worldsim waited for all of them) plus joiners,
+            # minus the departed: independent of when each liveliness PUT arrived here
+            everyone = set(range(len(self.pb.scenario.agents))) | self.alive
+            contacts = sorted(everyone - self.dead - {self.id})
+        else:
+            contacts = self.know.begin_tick(t, p, st.max_step)
+        if st.density is not None:
+            try:
+                self.density = density_from_spec(st.density)
+            except OptionError:
+                self.counters.drop()
+        ask_unplaced = False
+        if st.epoch != self.epoch:
+            # an agent (re)joined somewhere: it may sit inside our completeness radius
+            self.epoch = st.epoch
+            self.know.reset()
+            ask_unplaced = True
+        self.latest_tick = t
+        self.snap[t] = (p, self.know.announce.copy())
+        for old in [k for k in self.snap if k < t - 2]:
+            del self.snap[old]
+        keep = []
+        for handle, key, msg in self.pending:
+            if msg.tick == t:
+                self._answer(handle, key, msg, self.snap[t])
+            elif msg.tick > t:
+                keep.append((handle, key, msg))
+            else:
+                self._out.append(Finalize(handle))
+        self.pending = keep
+        self.tile_keys = frozenset({self._tile_key(p)})
+        # keep the unplaced queryable through the first tick: neighbours may still ask
+        # it for that tick while the new tile queryable is on its way to the router
+        if self.unplaced:
+            if self.placed_tick is None:
+                self.placed_tick = t
+            elif t > self.placed_tick:
+                self.unplaced = False
+        self._sync_queryables()
+        tk = _Tick(t=t, p=p, max_step=float(st.max_step), contacts=contacts,
+                   ann=self.know.announce.copy(), scan=st.scan, opened_at=now,
+                   ask_unplaced=ask_unplaced)
+        tk.deadline = now + self.cfg.tick_timeout if self.link.up else None
+        self.open = tk
+        msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
+                         listen=[float(a) for a in tk.ann], stamp_ns=self._stamp(now))
+        data = m.encode(msg)  # the same bytes go to every contact
+        for k in contacts:
+            self._put(self.keys.pos(k, self.id), data, peer=k)
+        self.last_sent = (t, data, list(contacts))
+        if self.cfg.map_mode is MapMode.SENSED and st.scan is None:
+            log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
+        self.phase = Phase.EXCHANGE
+        self._exchange_progress()
+
+    def _missing(self) -> list[int]:
+        tk = self.open
+        box = self.inbox.get(tk.t, {})
+        return [k for k in tk.contacts if k not in box and k not in self.dead]
+
+    def _exchange_progress(self) -> None:
+        if self.phase is Phase.EXCHANGE and not self._missing():
+            self._exchange_done()
+
+    def _exchange_done(self) -> None:
+        tk = self.open
+        box = self.inbox.pop(tk.t, {})
+        for old in [k for k in self.inbox if k < tk.t]:
+            del self.inbox[old]
+        for k, pm in box.items():
+            # a position from a non-contact is still that agent's true position now
+            tk.known[k] = np.asarray(pm.position, float)
+            self.know.record(k, pm.position, _full(pm.listen), tk.ann)
+        self.know.settle()  # contacts not heard from (timed out) are unknown now
+        self._compute(tk)
+
+    def _job(self, p, known: dict[int, np.ndarray], scan) -> CellJob:
+        nb = tuple((k, float(known[k][0]), float(known[k][1])) for k in sorted(known))
+        if self.cfg.map_mode is MapMode.SENSED and scan is None:
+            scan = _NO_SCAN
+        return CellJob(position=(float(p[0]), float(p[1])), neighbors=nb, density=self.density,
+                       controller=self.cfg.controller.value,
+                       scan=scan if self.cfg.map_mode is MapMode.SENSED else None)
+
+    def _compute(self, tk: _Tick) -> None:
+        self.phase = Phase.COMPUTE
+        job = self._job(tk.p, tk.known, tk.scan)
+        if job.scan is _NO_SCAN:
+            self._on_computed_tick(tk, CellResult(ok=False, error="no scan"), self._now)
+            return
+        self._computing = self._request()
+        self._out.append(Compute(self._computing, job))
+
+    def _on_computed(self, request: int, result: CellResult, now: float) -> None:
+        if request != self._computing:
+            return  # from a tick abandoned meanwhile
+        self._computing = None
+        if self.cfg.mode is Mode.REALTIME:
+            self._rt_computed(result, now)
+            return
+        tk = self.open
+        if tk is None or self.phase is not Phase.COMPUTE:
+            return
+        if not result.ok:
+            log.error("own position outside Q_delta (%s); holding still", result.error)
+        self._on_computed_tick(tk, result, now)
+
+    def _on_computed_tick(self, tk: _Tick, result: CellResult, now: float) -> None:
+        tk.result = result
+        if not result.ok:
+            tk.certified = False
+            self._close_tick(now)
+            return
+        if self.cfg.comm is Comm.BROADCAST:
+            tk.certified = True
+            self._close_tick(now)
+            return
+        support = np.asarray(result.support)
+        tk.certified = self.know.certified(support)
+        if tk.certified or (tk.searched and tk.radius >= tk.full):
+            self._close_tick(now)
+            return
+        if not tk.searched:
+            # expanding search: start at the radius we can already vouch for (or two
+            # tiles) and widen only while the cell, shrunk by who was found, needs it
+            tk.full = self.know.query_radius(support, tk.max_step)
+            tk.inner = 0.0
+            tk.radius = min(tk.full, max(2.0 * self.tiles.size,
+                                         float(self.know.completeness.min())))
+            if tk.known:
+                # with partners the cell is near its true size: one query with the
+                # slack of query_radius keeps the certificate for many ticks
+                tk.radius = tk.full
+            tk.searched = True
+        else:
+            tk.inner, tk.radius = tk.radius, min(tk.full, max(
+                2.0 * tk.radius, self.know.query_radius(support, tk.max_step)))
+        self._discover(tk, now)
+
+    def _discover(self, tk: _Tick, now: float) -> None:
+        """Ask the tiles meeting the annulus inner < d <= radius who is there."""
+        self.phase = Phase.DISCOVER
+        tiles = [t for t in self.tiles.meeting_disc(tk.p, tk.radius)
+                 if self.tiles.farthest(t, tk.p) > tk.inner]
+        keys = [self.keys.tile_query(ix, iy) for ix, iy in tiles]
+        if tk.ask_unplaced:
+            keys.append(self.keys.tile_unplaced_query())  # newcomers of this tick
+        q = m.Discover(sender=self.id, tick=tk.t, position=(float(tk.p[0]), float(tk.p[1])),
+                       radius=tk.radius, inner=tk.inner,
+                       listen=[float(a) for a in self.know.announce], stamp_ns=self._stamp(now))
+        tk.query = _Query(request=self._request(), tick=tk.t, p=tk.p, radius=tk.radius,
+                          inner=tk.inner, tiles=tiles, keys=tuple(keys), payload=m.encode(q))
+        self._ask(tk.query, now)
+
+    def _steady_at(self) -> float:
+        """When the link will have been up for STEADY_LINK (inf while it is down)."""
+        if not self.link.up:
+            return math.inf
+        return self.link.last_down_at + outage.STEADY_LINK + 1e-6
+
+    def _ask(self, q: _Query, now: float) -> None:
+        # right after an outage others may still be reconnecting (their queryables are
+        # not back yet): a query then would miss them, so wait until the link has been
+        # steady for a while (the swarm holds still meanwhile)
+        if self.link.up_for(now) < outage.STEADY_LINK:
+            q.began = None
+            return
+        q.began = now
+        q.found = {}
+        self.counters.queries += len(q.keys)
+        self.counters.sent(None, len(q.payload), count=len(q.keys))
+        self._out.append(Get(q.request, q.keys, q.payload, self.cfg.query_timeout))
+
+    def _query_of(self, request: int) -> _Query | None:
+        if self.cfg.mode is Mode.REALTIME:
+            q = self.rt_query
+            return q if q is not None and q.request == request else None
+        tk = self.open
+        if tk is not None and tk.query is not None and tk.query.request == request:
+            return tk.query
+        return None
+
+    def _on_reply(self, request: int, key: str, payload: bytes) -> None:
+        q = self._query_of(request)
+        if q is None:
+            return
+        try:
+            f = m.decode(payload, m.Found)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        key_sender = self.keys.last_int(key)
+        d = math.hypot(f.position[0] - q.p[0], f.position[1] - q.p[1])
+        if f.sender == self.id or key_sender != f.sender or f.tick != q.tick or \
+                d > q.radius or d <= q.inner:
+            self.counters.drop()
+            return
+        self.counters.received(None, len(payload))
+        q.found[f.sender] = f
+
+    def _on_query_done(self, request: int, found_keys: frozenset, now: float) -> None:
+        if request == self.reconcile_request:
+            self._reconciled(found_keys, now)
+            return
+        q = self._query_of(request)
+        if q is None:
+            return
+        if not self.link.steady(q.began):
+            # the router went during the query: some replies may be lost; ask again
+            log.warning("tick %d: router lost during discovery; asking again when back", q.tick)
+            q.request = self._request()
+            self._ask(q, now)
+            return
+        ids = sorted(q.found)
+        rec = m.DiscoveryRecord(sender=self.id, tick=q.tick, radius=q.radius, tiles=q.tiles,
+                                found=ids, positions=[q.found[k].position for k in ids],
+                                stamp_ns=self._stamp(now))
+        self._put(self.keys.disc(self.id), m.encode(rec), count=True)
+        if self.cfg.mode is Mode.REALTIME:
+            self._rt_found(q, now)
+            return
+        tk = self.open
+        tk.query = None
+        self.dead -= set(q.found)  # it answered for this tick: it is alive
+        for k, f in q.found.items():
+            tk.known[k] = np.asarray(f.position, float)
+            self.know.record(k, f.position, _full(f.listen), self.know.announce)
+        self.know.after_query(q.radius)
+        self._compute(tk)
+
+    def _close_tick(self, now: float) -> None:
+        tk = self.open
+        res = tk.result
+        if res is not None and res.ok:
+            nxt = tk.p + self.pb.scenario.dt * np.asarray(res.velocity)
+            # declare the tile of the next position (known exactly: worldsim integrates
+            # p + dt u) before the command, so the agent is reachable there when the next
+            # tick starts; the old tile is dropped at the start of that tick
+            self.tile_keys = frozenset({self._tile_key(tk.p), self._tile_key(nxt)})
+            self._sync_queryables()
+        if not tk.certified and self.cfg.comm is Comm.NEIGHBORS:
+            self.uncertified += 1
+        data = self._command(tk.t, tk.p, res, tk.known, tk.certified, now)
+        self.last_cmd = (tk.t, data)
+        self._put(self.keys.cmd(self.id), data)
+        support = np.asarray(res.support) if res is not None and res.ok else np.zeros(SECTORS)
+        step = res.step * self.pb.scenario.dt if res is not None and res.ok else 0.0
+        # the announcement's slack must cover the motion of others too: an unknown agent
+        # comes closer by up to 2 max_step per tick
+        self.know.end_tick(support, max(step, tk.max_step))
+        self.closed_tick = tk.t
+        if tk.t % self.cfg.stats_every == 0:  # cumulative; the last ones go out on exit
+            self._send_stats(tk.t, now)
+        self.open = None
+        self.phase = Phase.IDLE
+        if self.rejoin_wanted:
+            self._rejoin(now)
+        self._run_stashed(now)
+
+    def _command(self, t: int, p, res: CellResult | None, known, certified: bool,
+                 now: float) -> bytes:
+        ids = sorted(known)
+        if res is None or not res.ok:
+            out = m.Command(sender=self.id, tick=t, velocity=(0.0, 0.0),
+                            centroid=(float(p[0]), float(p[1])),
+                            position=(float(p[0]), float(p[1])), mass=0.0, rho=0.0,
+                            certified=False, known=ids, stamp_ns=self._stamp(now))
+        else:
+            out = m.Command(sender=self.id, tick=t, velocity=res.velocity, centroid=res.centroid,
+                            position=(float(p[0]), float(p[1])), mass=res.mass, rho=res.rho,
+                            certified=bool(certified), known=ids, neighbors=list(res.neighbors),
+                            cell=list(res.outline), stamp_ns=self._stamp(now))
+        return m.encode(out)
+
+    # -- discovery queries from others ---------------------------------------------------------
+    def _on_query(self, handle, key: str, payload: bytes, now: float) -> None:
+        try:
+            msg = m.decode(payload, m.Discover)
+        except m.DecodeError:
+            self.counters.drop()
+            self._out.append(Finalize(handle))
+            return
+        if msg.sender == self.id:
+            self._out.append(Finalize(handle))
+            return
+        if self.cfg.mode is Mode.REALTIME:
+            # no common tick: answer with the newest position we have
+            if self.latest_tick >= 0:
+                self._answer(handle, key, msg, self.snap[self.latest_tick])
+            else:
+                self._out.append(Finalize(handle))
+            return
+        snap = self.snap.get(msg.tick)
+        if snap is not None:
+            self._answer(handle, key, msg, snap)
+            return
+        unplaced = "/tile/u/u/" in key
+        if self._offline() and msg.tick > self.latest_tick and len(self.pending) < 256:
+            # back from a partition, before we noticed: we rejoin at that tick; answer
+            # when its state comes
+            self.pending.append((handle, key, msg))
+        elif (self.latest_tick >= 0 and msg.tick == self.latest_tick + 1) or \
+                (self.latest_tick < 0 and (msg.tick == 0 or unplaced)):
+            # the querier is one tick ahead: we get that tick's state as soon as worldsim
+            # closes ours; answer then
+            self.pending.append((handle, key, msg))
+        else:
+            # we are not in that tick (a newcomer before its first state, say): finalize
+            # at once so the querier does not wait for us
+            self._out.append(Finalize(handle))
+
+    def _answer(self, handle, key: str, msg: m.Discover, snap) -> None:
+        p, ann = snap
+        d = math.hypot(p[0] - msg.position[0], p[1] - msg.position[1])
+        if msg.inner < d <= msg.radius or (msg.inner == 0 and d == 0):
+            found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
+                            listen=[float(a) for a in ann], stamp_ns=0)
+            data = m.encode(found)
+            # the querier is our partner at that tick from now on
+            if msg.tick in (self.closed_tick, self.know.tick):
+                self.know.record(msg.sender, msg.position, _full(msg.listen), ann, tick=msg.tick)
+            if self.cfg.mode is Mode.REALTIME:
+                self.rt_seen[msg.sender] = (np.asarray(msg.position, float), _full(msg.listen),
+                                            self._now)
+            # reply on the tile that was asked (the query's key), under our own id
+            self._out.append(Reply(handle, key.rsplit("/", 1)[0] + f"/{self.id}", data))
+            self.counters.sent(None, len(data))  # per-peer counts are position messages
+            self.counters.query_replies += 1
+        self._out.append(Finalize(handle))
+
+    # -- liveliness, departures, the router link ---------------------------------------------
+    def _on_liveliness(self, key: str, up: bool, now: float) -> None:
+        if key == self.keys.alive_world():
+            if up:
+                self.departures.returned("world")
+                self.world_alive = True
+                self.world_gone_since = None
+            else:
+                self.departures.deleted("world", now)
+            return
+        k = self.keys.last_int(key)
+        if k is None or k == self.id:
+            return
+        if up:
+            self.departures.returned(k)
+            self.alive.add(k)
+            self.dead.discard(k)
+        else:
+            self.departures.deleted(k, now)  # a departure once the link is seen up
+
+    def _settle_departures(self, now: float) -> None:
+        gone = self.departures.confirmed()
+        for k in gone:
+            self._depart(k, now)
+
+    def _depart(self, k, now: float) -> None:
+        if k == "world":
+            self.world_alive = False
+            self.world_gone_since = now
+            return
+        self.alive.discard(k)
+        self.dead.add(k)
+        self.know.forget(k)
+        self._exchange_progress()
+
+    def _on_link(self, zid: str | None, now: float) -> None:
+        change = self.link.poll(zid, now)
+        tk = self.open
+        if change is outage.LinkChange.DOWN:
+            log.warning("router unreachable: holding still until it is back")
+            self.world_gone_since = None  # worldsim's silence is the link's, not its death
+            if tk is not None:
+                tk.deadline = None  # no router: hold, no timeout
+        elif change is not None:
+            if change is outage.LinkChange.RETURNED:
+                # the same router, still running: it expired our session, so worldsim
+                # dropped us; come back as a newcomer (like a restart with this id)
+                log.warning("link back: rejoining")
+                self.rejoin_wanted = True
+                if self.phase is Phase.EXCHANGE or self.phase is Phase.IDLE:
+                    self._rejoin(now)
+            else:
+                log.warning("router back (restarted): resuming")
+            # whoever died meanwhile sends no DELETE now: ask who is there
+            self.reconcile_at = now + outage.RECONCILE_AFTER
+            self.world_alive = True  # the token returns shortly; do not time out meanwhile
+            if tk is not None and self.open is tk:
+                tk.deadline = now + self.cfg.tick_timeout
+
+    def _on_timer(self, now: float) -> None:
+        if self.world_gone_since is not None and \
+                now - self.world_gone_since >= self.cfg.world_timeout:
+            log.error("worldsim gone for %.0fs; exiting", self.cfg.world_timeout)
+            self._finish(EXIT_GONE, "worldsim gone", now)
+            return
+        if self.link.offline_for(now) >= self.cfg.router_timeout:
+            log.error("router unreachable for %.0fs; exiting", self.cfg.router_timeout)
+            self._finish(EXIT_GONE, "router gone", now)
+            return
+        if self.reconcile_at is not None and now >= self.reconcile_at:
+            self._reconcile(now)
+        tk = self.open
+        if tk is not None and self.phase is Phase.EXCHANGE and tk.deadline is not None \
+                and now >= tk.deadline:
+            log.warning("tick %d: no position from %s after %.0fs; going on without",
+                        tk.t, self._missing(), self.cfg.tick_timeout)
+            self._exchange_done()
+        if tk is not None and tk.query is not None and tk.query.began is None and \
+                self.link.up_for(now) >= outage.STEADY_LINK:
+            self._ask(tk.query, now)
+        if self.cfg.mode is Mode.REALTIME:
+            self._rt_timer(now)
+
+    def _reconcile(self, now: float) -> None:
+        """After an outage: ask which tokens exist, through a link that is steady."""
+        if self.link.up_for(now) < outage.STEADY_LINK:
+            self.reconcile_at = now + outage.RETRY_EVERY
+            return
+        self.reconcile_at = None
+        self.reconcile_request = self._request()
+        self._reconcile_began = now
+        self._out.append(LivelinessGet(self.reconcile_request,
+                                       (self.keys.alive_agents(), self.keys.alive_world())))
+
+    def _reconciled(self, there: frozenset, now: float) -> None:
+        self.reconcile_request = None
+        if not self.link.steady(self._reconcile_began):
+            self.reconcile_at = now + outage.RETRY_EVERY  # the link broke again: ask later
+            return
+        if self.keys.alive_world() not in there:
+            self._depart("world", now)
+        ids = {self.keys.last_int(k) for k in there}
+        for k in sorted(self.alive):
+            if k not in ids:
+                self._depart(k, now)
+
+    def _rejoin(self, now: float) -> None:
+        """Forget the run's past and start over as a newcomer with this id (worldsim
+        dropped us while we were cut off; it adds us back with a new join epoch)."""
+        log.info("rejoining as a newcomer (last closed tick %d)", self.closed_tick)
+        self.rejoin_wanted = False
+        self.rejoined_at = now
+        self.latest_tick = -1
+        self.snap.clear()
+        # queries held while offline are for ticks to come: answered when they open
+        self.closed_tick = -1
+        self.inbox.clear()
+        self.know = Knowledge(sensing_range=self.r)
+        self.epoch = -1
+        self.placed_tick = None
+        self.last_sent = self.last_cmd = None
+        self.open = None
+        self._computing = None
+        self.phase = Phase.IDLE
+        self.unplaced = True
+        self._sync_queryables()
+
+    # -- realtime ---------------------------------------------------------------------------
+
+    def _rt_on_state(self, st: m.State, now: float) -> None:
+        """Keep the newest own state; the period timer does the rest."""
+        first = self.rt_state is None
+        self.rt_state = st
+        if st.density is not None:
+            try:
+                self.density = density_from_spec(st.density)
+            except OptionError:
+                self.counters.drop()
+        p = np.asarray(st.position, float)
+        self.latest_tick = st.tick
+        self.snap[st.tick] = (p, self.know.announce.copy())
+        for old in [k for k in self.snap if k < st.tick - 2]:
+            del self.snap[old]
+        self.tile_keys = frozenset({self._tile_key(p)})
+        if self.unplaced:
+            if self.placed_tick is None:
+                self.placed_tick = st.tick
+            elif st.tick > self.placed_tick:
+                self.unplaced = False
+        self._sync_queryables()
+        if first:
+            self.rt_next = now
+
+    def _rt_timer(self, now: float) -> None:
+        period = 1.0 / self.cfg.hz
+        if self.rt_state is None or now < self.rt_next:
+            return
+        self.rt_next = max(self.rt_next + period, now) if now - self.rt_next < period \
+            else now + period
+        if self.rt_busy or not self.world_alive:
+            return
+        self._now = now
+        st = self.rt_state
+        p = np.asarray(st.position, float)
+        stale = max(1.0, 5 * period)
+        fresh = {k: v for k, v in self.rt_seen.items() if now - v[2] < stale and k in self.alive}
+        ann = self.know.announce
+        msg = m.Position(sender=self.id, tick=self.rt_n, position=(float(p[0]), float(p[1])),
+                         listen=[float(a) for a in ann], stamp_ns=self._stamp(now))
+        if self.cfg.comm is Comm.BROADCAST:
+            targets = sorted(self.alive - {self.id})
+        else:
+            cap = 2 * self.r if self.r else math.inf
+            targets = sorted(k for k, (q, a, _) in fresh.items()
+                             if np.hypot(*(q - p)) <= min(self.know.pair_radius(p, q, ann, a)
+                                                          + 4 * st.max_step, cap))
+        data = m.encode(msg)
+        for k in targets:
+            self._put(self.keys.pos(k, self.id), data, peer=k)
+        self.rt_known = {k: v[0] for k, v in fresh.items()}
+        self.rt_p = p
+        self.rt_busy = True
+        self.rt_queried = False
+        self._rt_compute()
+
+    def _rt_compute(self) -> None:
+        job = self._job(self.rt_p, self.rt_known, self.rt_state.scan)
+        if job.scan is _NO_SCAN:
+            self._rt_computed(CellResult(ok=False, error="no scan"), self._now)
+            return
+        self._computing = self._request()
+        self._out.append(Compute(self._computing, job))
+
+    def _rt_computed(self, result: CellResult, now: float) -> None:
+        st = self.rt_state
+        if result.ok and self.cfg.comm is Comm.NEIGHBORS and not self.rt_queried:
+            drift = 4 * st.max_step * (now - self.rt_last_query) * self.cfg.hz
+            support = np.asarray(result.support)
+            if 2 * support.max() > self.rt_query_radius - drift or now - self.rt_last_query > 2.0:
+                self.rt_query_radius = self.know.query_radius(support, st.max_step)
+                self.rt_queried = True
+                self.rt_last_query = now
+                tiles = self.tiles.meeting_disc(self.rt_p, self.rt_query_radius)
+                keys = tuple(self.keys.tile_query(ix, iy) for ix, iy in tiles)
+                q = m.Discover(sender=self.id, tick=self.rt_n,
+                               position=(float(self.rt_p[0]), float(self.rt_p[1])),
+                               radius=self.rt_query_radius, inner=0.0,
+                               listen=[float(a) for a in self.know.announce],
+                               stamp_ns=self._stamp(now))
+                self.rt_query = _Query(request=self._request(), tick=self.rt_n, p=self.rt_p,
+                                       radius=self.rt_query_radius, inner=0.0, tiles=tiles,
+                                       keys=keys, payload=m.encode(q))
+                self._ask(self.rt_query, now)
+                if self.rt_query.began is not None:
+                    return  # the command goes out when the answers are in
+                self.rt_query = None  # no steady link: go on with what is known
+        data = self._command(self.rt_n, self.rt_p, result, self.rt_known, True, now)
+        self._put(self.keys.cmd(self.id), data)
+        if result.ok:
+            self.know.announce = np.minimum(2 * np.asarray(result.support) * 1.15 + 4 * st.max_step,
+                                            2 * self.r if self.r else math.inf)
+        if self.rt_n % self.cfg.stats_every == 0:
+            self._send_stats(self.rt_n, now)
+        self.rt_n += 1
+        self.rt_busy = False
+
+    def _rt_found(self, q: _Query, now: float) -> None:
+        for k, f in q.found.items():
+            self.rt_seen[k] = (np.asarray(f.position, float), _full(f.listen), now)
+            self.rt_known[k] = np.asarray(f.position, float)
+        self.rt_query = None
+        self._rt_compute()
+
+
+_NO_SCAN = object()

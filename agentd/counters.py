@@ -1,0 +1,55 @@
+"""An agent's traffic counters: what it sent and received, per peer, as it reports them.
+
+Position messages are counted per peer (sent and received, messages and bytes);
+discovery queries, their replies and dropped messages in totals. The counters are
+cumulative and go out as ``protocol.messages.Stats`` every ten ticks and on exit, so
+they land in the MCAP, where ``viscover commload`` checks them against the raw traffic.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+from viscover.protocol import messages as m
+
+__all__ = ["Counters"]
+
+
+@dataclass
+class Counters:
+    per_peer: dict = field(default_factory=lambda: defaultdict(lambda: [0, 0, 0, 0]))
+    sent_msgs: int = 0
+    sent_bytes: int = 0
+    recv_msgs: int = 0
+    recv_bytes: int = 0
+    queries: int = 0
+    query_replies: int = 0
+    dropped: int = 0
+
+    def sent(self, peer: int | None, nbytes: int, count: int = 1) -> None:
+        self.sent_msgs += count
+        self.sent_bytes += nbytes * count
+        if peer is not None:
+            c = self.per_peer[peer]
+            c[0] += count
+            c[1] += nbytes * count
+
+    def received(self, peer: int | None, nbytes: int) -> None:
+        self.recv_msgs += 1
+        self.recv_bytes += nbytes
+        if peer is not None:
+            c = self.per_peer[peer]
+            c[2] += 1
+            c[3] += nbytes
+
+    def drop(self) -> None:
+        self.dropped += 1
+
+    def snapshot(self, sender: int, tick: int, stamp_ns: int) -> m.Stats:
+        return m.Stats(
+            sender=sender, tick=tick, stamp_ns=stamp_ns, sent_msgs=self.sent_msgs,
+            sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
+            queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,
+            per_peer={str(k): m.PeerCount(sent_msgs=v[0], sent_bytes=v[1], recv_msgs=v[2],
+                                          recv_bytes=v[3]) for k, v in sorted(self.per_peer.items())})

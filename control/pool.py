@@ -1,0 +1,94 @@
+"""Both cores in one process tree: a pool of forked workers that share one Problem.
+
+``viscover simulate --workers W``, the in-memory transport (``tools.inmemory``) and the
+sweep run their expensive pure functions (one agent's cell and command, one start of a
+sweep) through :class:`WorkerPool`. The workers are forked after the problem is built,
+so they inherit the prepared environment (shapely geometries, edge arrays, spatial
+index) without pickling it, and each holds the parent's pages copy-on-write: a worker
+costs the memory it writes, not a second copy of the map.
+
+Results are bit-identical to ``workers=1``: the same function runs on the same inputs
+with the same code; only where it runs changes, and results come back in input order.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+
+__all__ = ["WorkerPool", "default_workers", "check_workers"]
+
+_STATE: dict = {}
+
+
+def default_workers() -> int:
+    """The machine's cores (as this process may use them)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def check_workers(value) -> int:
+    """A --workers value as an int >= 1, or ValueError naming the problem."""
+    try:
+        n = int(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"--workers must be an integer >= 1, got {value!r}") from None
+    if n < 1:
+        raise ValueError(f"--workers must be >= 1, got {n}")
+    return n
+
+
+def _init(key):
+    _STATE["context"] = _STATE.pop(("pending", key))
+
+
+def _call(args):
+    fn, item = args
+    return fn(_STATE["context"], item)
+
+
+class WorkerPool:
+    """``map(fn, items)`` = ``[fn(context, item) for item in items]``, on ``workers``
+    forked processes. ``fn`` must be a module-level function (it is pickled by name);
+    ``context`` (e.g. the Problem) is inherited by the workers, never pickled.
+
+    With ``workers=1`` (or few items) everything runs inline in this process. Use as a
+    context manager, or call :meth:`close`."""
+
+    _count = 0
+
+    def __init__(self, context, workers: int | None = None, *, min_batch: int = 4):
+        self.context = context
+        self.workers = default_workers() if workers is None else check_workers(workers)
+        self.min_batch = min_batch
+        self._pool = None
+        if self.workers > 1:
+            WorkerPool._count += 1
+            key = (os.getpid(), WorkerPool._count)
+            _STATE[("pending", key)] = context
+            ctx = multiprocessing.get_context("fork")
+            self._pool = ctx.Pool(self.workers, initializer=_init, initargs=(key,))
+            _STATE.pop(("pending", key), None)
+
+    def map(self, fn: Callable, items: Sequence) -> list:
+        items = list(items)
+        if self._pool is None or len(items) < self.min_batch:
+            return [fn(self.context, it) for it in items]
+        chunk = max(1, len(items) // (self.workers * 4))
+        return self._pool.map(_call, [(fn, it) for it in items], chunksize=chunk)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -1,0 +1,536 @@
+"""The world's decisions as a sans-I/O state machine: barrier, integration, safety, scene.
+
+:class:`WorldCore` is worldsim without its I/O. Fed the agents' commands and counters,
+their liveliness and the router link (``handle(event, now)``, :mod:`bus.events`), it
+returns what to publish (states, run status, tick summaries, density changes) and when
+to draw the scene, and says when it next needs to be woken (``deadline()``). It never
+computes an agent's control, never sleeps and never reads a clock. The zenoh daemon
+(``worldsim.daemon``) and the in-memory transport (``tools.inmemory``) drive it.
+
+Phases: WAITING (for every scenario agent's liveliness token, up to ``start_timeout``),
+RUNNING (lockstep: tick t+1 starts only when every live agent answered tick t, and an
+agent whose token disappears leaves the barrier at once; realtime: a fixed-rate
+integrator with the latest command of each agent), FINISHING (``world: done`` sent; the
+agents' last counters are collected for a second), DONE.
+
+Router outage: with no router nothing moves (lockstep: the barrier waits; realtime:
+nobody is integrated). When a router is back, the open tick's states are resent
+(``bus.outage.RESEND_AFTER``, then every ``RESEND_EVERY`` until the tick completes), and
+agents whose tokens did not come back are dropped (``RECONCILE_AFTER``).
+
+Safety: a command that would put an agent closer than delta to a wall (Theorem 1 says
+the control law never does) is refused and counted (``unsafe_commands``); violations of
+Q_delta in the trajectory are counted too, never clamped silently.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from viscover.bus import outage
+from viscover.bus.events import (Exit, Liveliness, LivelinessGet, LinkPoll, Message, Put,
+                                 QueryDone, Stop, Timer)
+from viscover.control.options import Mode
+from viscover.protocol import messages as m
+from viscover.protocol.keys import RunKeys
+
+from .dynamics import count_collisions, integrate
+
+__all__ = ["WorldConfig", "WorldCore", "WorldPhase", "Scene", "EXIT_OK", "EXIT_ROUTER_GONE",
+           "EXIT_NO_AGENTS"]
+
+log = logging.getLogger("worldsim")
+
+EXIT_OK = 0
+EXIT_ROUTER_GONE = 3
+EXIT_NO_AGENTS = 4
+
+
+class WorldPhase(enum.Enum):
+    WAITING = "waiting"
+    RUNNING = "running"
+    FINISHING = "finishing"
+    DONE = "done"
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    mode: Mode = Mode.LOCKSTEP
+    steps: int | None = None          # None: the scenario's max_steps
+    start_timeout: float = 60.0
+    hz: float = 50.0                  # realtime integration rate
+    time_scale: float = 1.0           # realtime: simulated seconds per wall-clock second
+    safety: bool = True
+    sensor: str | None = None         # "exact" | "lidar": scans in the states (map-free)
+    beams: int = 360
+    sensor_range: float | None = None
+    router_timeout: float = 300.0
+    scene_every: int = 5              # the 3D view needs no more (~25 % of a tick at N=16)
+    collect_for: float = 1.0          # seconds to collect the last counters after "done"
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Draw the scene (the driver's Foxglove publisher): positions, commands, who is up."""
+
+    tick: int
+    positions: np.ndarray
+    commands: dict
+    alive: frozenset
+    static: bool = False
+
+
+class WorldCore:
+    """The simulator of a run: physics, sensors and the lockstep barrier.
+
+    Parameters
+    ----------
+    problem : control.problem.Problem
+    keys : RunKeys
+    config : WorldConfig, keyword-only
+    spawns : {id: (x, y)}, keyword-only: agents that may join later (ids after the
+        scenario's, consecutive).
+    schedule : protocol.scenario.DensitySchedule or None, keyword-only.
+    now, routerless, router_zid, wall_ns : as for :class:`agentd.core.AgentCore`.
+    """
+
+    def __init__(self, problem, keys: RunKeys, *, config: WorldConfig = WorldConfig(),
+                 spawns: dict[int, tuple[float, float]] | None = None, schedule=None,
+                 now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
+                 wall_ns: int = 0):
+        self.pb = problem
+        self.keys = keys
+        self.cfg = config
+        scn = problem.scenario
+        self.steps = scn.max_steps if config.steps is None else config.steps
+        self.n0 = len(scn.agents)
+        self.spawns = dict(sorted((spawns or {}).items()))
+        if self.spawns and list(self.spawns) != list(range(self.n0, self.n0 + len(self.spawns))):
+            raise ValueError(f"spawned agents must have ids {self.n0}..; got {list(self.spawns)}")
+        self.n = self.n0 + len(self.spawns)
+        self.pos = np.asarray(list(scn.agents) + list(self.spawns.values()),
+                              dtype=float).reshape(-1, 2)
+        self.schedule = {c.tick: c.density.model_dump() for c in
+                         (schedule.changes if schedule else [])}
+        self.density_version = 0
+        self.density_spec = None
+        self._density_sent: dict[int, int] = {}
+        self._q_env = None
+        if config.sensor is not None:
+            from viscover.geometry.sensing import environment_of_region
+
+            self._q_env = environment_of_region(problem.env.region)
+        self._wall0 = int(wall_ns) - int(now * 1e9)
+        self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
+        self.departures = outage.Departures(self.link)
+        self.alive: set[int] = set()
+        self.phase = WorldPhase.WAITING
+        self.started_at = now
+        self.run_began = now
+        self.finished_at = now
+        self.violations = 0
+        self.unsafe = 0
+        self.collisions = 0
+        self.joins = 0
+        self.dropped = 0
+        self.outages = 0
+        self.router_gave_up = False
+        self.resend_at: float | None = None
+        self.reconcile_at: float | None = None
+        self._reconcile_request: int | None = None
+        self._reconcile_began = 0.0
+        self._requests = 0
+        self.stats: dict[int, m.Stats] = {}
+        self.trajectory: list[list[list[float]]] = []
+        self.ticks = 0
+        self.t = -1
+        self.max_step = 0.0
+        self.cmds: dict[int, m.Command] = {}
+        self.barrier: set[int] = set()
+        self.converged = False
+        self.max_error = math.inf
+        self.final_live: list[int] | None = None
+        self.exit_code: int | None = None
+        # realtime
+        self.rt_last = now
+        self.rt_next = now
+        self.travelled: dict[int, float] = {}
+        self.seen_tick: dict[int, int] = {}
+        self._now = now
+        self._out: list = []
+
+    # -- the driver's interface -----------------------------------------------------------
+    def start(self, now: float) -> list:
+        self._now = now
+        self.started_at = now
+        self._put(self.keys.world(), m.World(status="waiting", stamp_ns=self._stamp(now)))
+        self._maybe_begin(now)
+        return self._take()
+
+    def handle(self, event, now: float) -> list:
+        self._now = now
+        if self.phase is WorldPhase.DONE:
+            return self._take()
+        match event:
+            case Message(key=key, payload=payload):
+                self._on_message(key, payload, now)
+            case Liveliness(key=key, alive=up):
+                self._on_liveliness(key, up, now)
+            case LinkPoll(zid=zid):
+                self._on_link(zid, now)
+            case QueryDone(request=req, keys=there):
+                if req == self._reconcile_request:
+                    self._reconciled(there, now)
+            case Timer():
+                self._on_timer(now)
+            case Stop():
+                self._end(EXIT_OK, now, collect=False)
+        for k in self.departures.confirmed():
+            self._depart(k)
+        return self._take()
+
+    def deadline(self) -> float | None:
+        times = [self.departures.next_check(), self.resend_at, self.reconcile_at]
+        if self.phase is WorldPhase.WAITING:
+            times.append(self.started_at + self.cfg.start_timeout)
+        if self.link.offline_since is not None:
+            times.append(self.link.offline_since + self.cfg.router_timeout)
+        if self.phase is WorldPhase.RUNNING and self.cfg.mode is Mode.REALTIME:
+            times.append(self.rt_next)
+        if self.phase is WorldPhase.FINISHING:
+            times.append(self.finished_at + self.cfg.collect_for)
+        times = [t for t in times if t is not None]
+        return min(times) if times else None
+
+    @property
+    def done(self) -> bool:
+        return self.phase is WorldPhase.DONE
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _take(self) -> list:
+        out, self._out = self._out, []
+        return out
+
+    def _stamp(self, now: float) -> int:
+        return self._wall0 + int(now * 1e9)
+
+    def _put(self, key: str, msg) -> None:
+        self._out.append(Put(key, m.encode(msg)))
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_message(self, key: str, payload: bytes, now: float) -> None:
+        kind = self.keys.kind(key)
+        if kind not in ("cmd", "stats"):
+            return  # the recorder sees everything; the core only commands and counters
+        sender = self.keys.last_int(key)
+        try:
+            msg = m.decode(payload, m.Command if kind == "cmd" else m.Stats)
+        except m.DecodeError:
+            self.dropped += 1
+            return
+        if sender is None or msg.sender != sender or sender >= self.n:
+            self.dropped += 1
+            return
+        if kind == "stats":
+            self.stats[sender] = msg
+            return
+        if self.phase is not WorldPhase.RUNNING:
+            return
+        if self.cfg.mode is Mode.REALTIME:
+            self.cmds[sender] = msg
+            return
+        if msg.tick != self.t:
+            self.dropped += 1  # stale or from the future
+            return
+        if sender in self.cmds:
+            self.dropped += 1  # a second command for the same tick: keep the first
+            return
+        self.cmds[sender] = msg
+        self._barrier_progress(now)
+
+    def _on_liveliness(self, key: str, up: bool, now: float) -> None:
+        k = self.keys.last_int(key)
+        if k is None or k >= self.n:
+            return
+        if up:
+            self.departures.returned(k)
+            if self.phase is not WorldPhase.WAITING and k not in self.alive:
+                self.joins += 1  # tells agents to distrust their completeness radii
+                log.info("agent %d joined (epoch %d)", k, self.joins)
+            self.alive.add(k)
+            self._maybe_begin(now)
+        else:
+            self.departures.deleted(k, now)  # a departure once the link is seen up
+
+    def _depart(self, k: int) -> None:
+        if k in self.alive:
+            self.alive.discard(k)
+            self._density_sent.pop(k, None)  # a restarted agent needs the density again
+            log.info("agent %d gone", k)
+            self._barrier_progress(self._now)
+
+    def _on_link(self, zid, now: float) -> None:
+        change = self.link.poll(zid, now)
+        if change is outage.LinkChange.DOWN:
+            log.warning("router unreachable: holding the run until it is back")
+            self.outages += 1
+        elif change is not None:
+            log.warning("router back: resending the open tick")
+            self.resend_at = now + outage.RESEND_AFTER     # clients need a moment
+            self.reconcile_at = now + outage.RECONCILE_AFTER  # then whoever is not back is gone
+            self.rt_last = now
+
+    def _on_timer(self, now: float) -> None:
+        if self.link.offline_for(now) >= self.cfg.router_timeout:
+            log.error("router unreachable for %.0fs: ending the run", self.cfg.router_timeout)
+            self.router_gave_up = True
+            self._end(EXIT_ROUTER_GONE, now, collect=False)
+            return
+        if self.phase is WorldPhase.WAITING and now >= self.started_at + self.cfg.start_timeout:
+            log.error("only %d of %d agents came up within %.0fs", len(self.alive), self.n,
+                      self.cfg.start_timeout)
+            self._finish_now(EXIT_NO_AGENTS)
+            return
+        if self.phase is WorldPhase.FINISHING and now >= self.finished_at + self.cfg.collect_for:
+            self._finish_now(self.exit_code if self.exit_code is not None else EXIT_OK)
+            return
+        if self.reconcile_at is not None and now >= self.reconcile_at:
+            self._reconcile(now)
+        if self.resend_at is not None and now >= self.resend_at:
+            if self.phase is WorldPhase.RUNNING and self.cfg.mode is Mode.LOCKSTEP:
+                self.resend_at = now + outage.RESEND_EVERY
+                self._publish_states(self.t, self.max_step, only=sorted(self.barrier & self.alive))
+            else:
+                self.resend_at = None  # realtime needs no resend: states go out every step
+        if self.phase is WorldPhase.RUNNING and self.cfg.mode is Mode.REALTIME and \
+                now >= self.rt_next:
+            self._rt_step(now)
+
+    def _reconcile(self, now: float) -> None:
+        """After an outage, drop the agents whose liveliness tokens did not come back.
+
+        Only through a link that stayed up throughout: a query through a broken one
+        returns nobody, at once, and would drop everybody."""
+        if self.link.up_for(now) < outage.STEADY_LINK:
+            self.reconcile_at = now + outage.RETRY_EVERY
+            return
+        self.reconcile_at = None
+        self._requests += 1
+        self._reconcile_request = self._requests
+        self._reconcile_began = now
+        self._out.append(LivelinessGet(self._reconcile_request, (self.keys.alive_agents(),)))
+
+    def _reconciled(self, there: frozenset, now: float) -> None:
+        self._reconcile_request = None
+        if not self.link.steady(self._reconcile_began):
+            self.reconcile_at = now + outage.RETRY_EVERY
+            return
+        back = {self.keys.last_int(key) for key in there}
+        for k in sorted(self.alive - back):
+            log.warning("agent %d did not come back after the outage: dropped", k)
+            self._depart(k)
+
+    # -- the run ------------------------------------------------------------------------------
+    def _maybe_begin(self, now: float) -> None:
+        if self.phase is not WorldPhase.WAITING or \
+                len(self.alive & set(range(self.n0))) < self.n0:
+            return
+        self.phase = WorldPhase.RUNNING
+        self._out.append(Scene(-1, self.pos.copy(), {}, frozenset(self.alive), static=True))
+        self._put(self.keys.world(), m.World(status="running", live=sorted(self.alive),
+                                             stamp_ns=self._stamp(now)))
+        self.run_began = now
+        self.rt_last = now
+        self._open(0, now)
+
+    def _open(self, t: int, now: float) -> None:
+        self.t = t
+        self.trajectory.append(self.pos.tolist())
+        if self.cfg.mode is Mode.LOCKSTEP:
+            self.barrier = set(self.alive)  # an agent that joins mid-tick starts next tick
+            self.cmds = {}
+            self._publish_states(t, self.max_step)
+            self._barrier_progress(now)
+        else:
+            self._publish_states(t, self.max_step)
+            self.rt_next = now + 1.0 / self.cfg.hz
+
+    def _barrier_progress(self, now: float) -> None:
+        if self.phase is not WorldPhase.RUNNING or self.cfg.mode is not Mode.LOCKSTEP:
+            return
+        if any(i not in self.cmds for i in self.barrier & self.alive):
+            return
+        self.resend_at = None
+        t = self.t
+        self.ticks = t
+        errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
+                for i, c in self.cmds.items() if i in self.alive]
+        self.max_error = max(errs, default=0.0)
+        self._tick_done(t, now)
+        if self.phase is not WorldPhase.RUNNING:
+            return
+        if self.alive and self.max_error < self.pb.scenario.tolerance:
+            self.converged = True
+            self._end(EXIT_OK, now)
+            return
+        if t == self.steps or not self.alive:
+            self._end(EXIT_OK, now)
+            return
+        self.max_step = self._apply(self.cmds, self.pb.scenario.dt)
+        self._open(t + 1, now)
+
+    def _tick_done(self, t: int, now: float) -> None:
+        if t % self.cfg.scene_every == 0:
+            self._out.append(Scene(t, self.pos.copy(), dict(self.cmds), frozenset(self.alive)))
+        self._put(self.keys.tick(), m.TickSummary(tick=t, max_error=min(self.max_error, 1e9),
+                                                  live=len(self.alive), violations=self.violations,
+                                                  stamp_ns=self._stamp(now)))
+
+    def _rt_step(self, now: float) -> None:
+        """Integrate since the last step with the latest commands, then the next step."""
+        if not self.link.up:
+            self.rt_last = now  # no router: nobody hears anything, nobody moves
+            self.rt_next = now + 1.0 / self.cfg.hz
+            return
+        dt_sim = self.pb.scenario.dt
+        h = (now - self.rt_last) * self.cfg.time_scale  # simulated seconds since the last step
+        self.rt_last = now
+        # each command allows at most dt_sim * |u| of travel (the agent's clipped step)
+        limit = {}
+        for i, c in self.cmds.items():
+            if self.seen_tick.get(i) != c.tick:
+                self.seen_tick[i] = c.tick
+                self.travelled[i] = 0.0
+            allowed = math.hypot(*c.velocity) * dt_sim - self.travelled.get(i, 0.0)
+            limit[i] = max(allowed, 0.0)
+        before = self.pos.copy()
+        self.max_step = self._apply(self.cmds, h, limit)
+        for i in self.cmds:
+            self.travelled[i] = self.travelled.get(i, 0.0) + float(np.hypot(*(self.pos[i] - before[i])))
+        t = self.t
+        self.ticks = t
+        errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
+                for i, c in self.cmds.items() if i in self.alive]
+        self.max_error = max(errs, default=math.inf)
+        self._tick_done(t, now)
+        if len(errs) == len(self.alive) and self.alive and self.max_error < self.pb.scenario.tolerance:
+            self.converged = True
+            self._end(EXIT_OK, now)
+            return
+        if t >= self.steps:
+            self._end(EXIT_OK, now)
+            return
+        self._open(t + 1, now)
+
+    def _end(self, code: int, now: float, *, collect: bool = True) -> None:
+        """The run is over: tell everybody, then collect the last counters."""
+        if self.phase in (WorldPhase.FINISHING, WorldPhase.DONE):
+            if not collect:
+                self._finish_now(self.exit_code if self.exit_code is not None else code)
+            return
+        was_running = self.phase is WorldPhase.RUNNING
+        self.finished_at = now
+        self.final_live = sorted(self.alive)
+        self.exit_code = code
+        if was_running:
+            self._put(self.keys.world(), m.World(status="done", tick=self.ticks,
+                                                 live=self.final_live, stamp_ns=self._stamp(now)))
+        if collect and was_running:
+            self.phase = WorldPhase.FINISHING
+        else:
+            self._finish_now(code)
+
+    def _finish_now(self, code: int) -> None:
+        if self.phase is WorldPhase.RUNNING or self.phase is WorldPhase.WAITING:
+            self.finished_at = self._now
+        self.phase = WorldPhase.DONE
+        self.exit_code = code
+        self._out.append(Exit(code))
+
+    # -- physics --------------------------------------------------------------------------------
+    def _apply(self, cmds: dict[int, m.Command], dt: float,
+               limit: dict[int, float] | None = None) -> float:
+        """Integrate one step; refuse commands that would leave Q_delta (true delta)."""
+        env = self.pb.env
+        vel = np.zeros_like(self.pos)
+        for i, c in cmds.items():
+            if i in self.alive:
+                vel[i] = c.velocity
+        new = integrate(self.pos, vel, dt)
+        if limit is not None:
+            for i, cap in limit.items():
+                d = new[i] - self.pos[i]
+                n = float(np.hypot(*d))
+                if n > cap:
+                    new[i] = self.pos[i] + d * (cap / n)
+        moved = np.flatnonzero(np.any(new != self.pos, axis=1))
+        if len(moved):
+            ok = env.in_true_free_space(new[moved])
+            for i in moved[~ok]:
+                self.unsafe += 1
+                if self.cfg.safety:
+                    log.warning("refused command of agent %d: would leave Q_delta", i)
+                    new[i] = self.pos[i]
+        self.collisions += len(count_collisions(env.region, self.pos, new))
+        step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
+        self.pos = new
+        bad = ~env.in_true_free_space(self.pos)
+        self.violations += int(bad.sum())
+        return step
+
+    def _publish_states(self, tick: int, max_step: float, only=None) -> None:
+        now = self._stamp(self._now)
+        if tick in self.schedule and only is None:
+            self.density_version += 1
+            self.density_spec = self.schedule[tick]
+            self._put(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
+                                                           stamp_ns=now))
+        for i in sorted(self.alive) if only is None else only:
+            p = self.pos[i]
+            dens = None
+            if self._density_sent.get(i, 0) != self.density_version:
+                dens = self.density_spec
+                self._density_sent[i] = self.density_version
+            self._put(self.keys.state(i), m.State(agent=i, tick=tick,
+                                                  position=(float(p[0]), float(p[1])),
+                                                  max_step=max_step, epoch=self.joins,
+                                                  density=dens, scan=self._scan(p), stamp_ns=now))
+
+    def _scan(self, p):
+        """The sensor: visibility polygon of Q from p (exact, or a lidar approximation)."""
+        if self.cfg.sensor is None:
+            return None
+        from viscover.geometry.sensing import scan_exact, scan_lidar
+
+        if self.cfg.sensor == "exact":
+            v, flags = scan_exact(self._q_env, p, max_range=self.cfg.sensor_range)
+        else:
+            v, flags = scan_lidar(self._q_env, p, self.cfg.beams, max_range=self.cfg.sensor_range)
+        return m.Scan(vertices=[(float(x), float(y)) for x, y in v],
+                      obstacle=[bool(f) for f in flags], max_range=self.cfg.sensor_range)
+
+    # -- the summary --------------------------------------------------------------------------
+    def summary(self) -> dict:
+        agents = {}
+        for i in range(self.n):
+            st = self.stats.get(i)
+            agents[str(i)] = ({"sent_msgs": st.sent_msgs, "sent_bytes": st.sent_bytes,
+                               "recv_msgs": st.recv_msgs, "recv_bytes": st.recv_bytes,
+                               "queries": st.queries, "query_replies": st.query_replies,
+                               "dropped": st.dropped} if st else None)
+        wall = max(self.finished_at - self.run_began, 0.0) if self.phase is not WorldPhase.WAITING \
+            else 0.0
+        return {"scenario": self.pb.scenario.name, "run": self.keys.run, "mode": self.cfg.mode.value,
+                "final_positions": self.pos.tolist(), "ticks": self.ticks,
+                "converged": self.converged, "max_error": self.max_error,
+                "violations": self.violations, "unsafe_commands": self.unsafe,
+                "collisions": self.collisions,
+                "dropped_messages": self.dropped, "router_outages": self.outages,
+                "router_gave_up": self.router_gave_up,
+                "live_agents": self.final_live if self.final_live is not None else sorted(self.alive),
+                "wall_time_s": wall, "agents": agents, "trajectory": self.trajectory}
