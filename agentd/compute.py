@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from viscover.control.law import control
-from viscover.geometry import Density, OutsideFreeSpaceError, sector_support
+from viscover.geometry import Density, OutsideFreeSpaceError
 
-__all__ = ["CellJob", "CellResult", "run_job", "outline"]
+from .knowledge import DIRECTIONS, support_samples_from
+
+__all__ = ["CellJob", "CellResult", "run_job", "outline", "cell_support"]
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class CellResult:
     mass: float = 0.0
     rho: float = 0.0
     neighbors: tuple[int, ...] = ()
-    support: tuple[float, ...] = (0.0,) * 8
+    support: tuple[float, ...] = (0.0,) * DIRECTIONS
     outline: tuple[tuple[float, float], ...] = ()
     error: str = ""
 
@@ -83,7 +85,14 @@ def run_job(problem, job: CellJob) -> CellResult:
         ok=True, velocity=(float(cmd.velocity[0]), float(cmd.velocity[1])),
         centroid=(float(cmd.centroid[0]), float(cmd.centroid[1])), mass=float(cell.mass),
         rho=float(cell.rho), neighbors=tuple(ids[j] for j in cell.neighbor_index),
-        support=tuple(float(v) for v in sector_support(cell)), outline=outline(cell))
+        support=tuple(float(v) for v in cell_support(cell)), outline=outline(cell))
+
+
+def cell_support(cell) -> np.ndarray:
+    """The cell's exact support samples (``agentd.knowledge``), relative to its agent."""
+    pts = np.concatenate([cell.seg_a, cell.seg_b]) if len(cell.seg_a) else np.zeros((0, 2))
+    arcs = list(zip(cell.arc_theta1, cell.arc_theta2))
+    return support_samples_from(pts, arcs, float(cell.sensing_range or 0.0))
 
 
 def outline(cell, max_points: int = 400) -> tuple[tuple[float, float], ...]:

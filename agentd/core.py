@@ -55,7 +55,7 @@ from viscover.protocol.keys import RunKeys
 
 from .compute import CellJob, CellResult
 from .counters import Counters
-from .knowledge import SECTORS, Knowledge
+from .knowledge import DIRECTIONS, Knowledge, as_samples
 from .tiles import TileGrid, tile_size_for
 
 __all__ = ["AgentConfig", "AgentCore", "Phase", "EXIT_OK", "EXIT_GONE"]
@@ -128,11 +128,6 @@ class _Query:
     payload: bytes
     began: float | None = None           # None: waiting for a steady link
     found: dict = field(default_factory=dict)
-
-
-def _full(listen) -> np.ndarray:
-    v = np.asarray(listen, dtype=float)
-    return np.full(SECTORS, float(v.max())) if v.size != SECTORS else v
 
 
 class AgentCore:
@@ -387,7 +382,7 @@ class AgentCore:
             if self.phase is Phase.EXCHANGE and msg.tick == self.open.t:
                 self._exchange_progress()
         else:
-            self.rt_seen[sender] = (np.asarray(msg.position, float), _full(msg.listen),
+            self.rt_seen[sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                     self._now)
 
     def _on_state(self, payload: bytes, now: float) -> None:
@@ -524,7 +519,7 @@ class AgentCore:
         for k, pm in box.items():
             # a position from a non-contact is still that agent's true position now
             tk.known[k] = np.asarray(pm.position, float)
-            self.know.record(k, pm.position, _full(pm.listen), tk.ann)
+            self.know.record(k, pm.position, as_samples(pm.listen), tk.ann)
         self.know.settle()  # contacts not heard from (timed out) are unknown now
         self._compute(tk)
 
@@ -570,17 +565,16 @@ class AgentCore:
             self._close_tick(now)
             return
         support = np.asarray(result.support)
-        tk.certified = self.know.certified(support)
+        tk.certified = self.know.certified(support, result.rho)
         if tk.certified or (tk.searched and tk.radius >= tk.full):
             self._close_tick(now)
             return
         if not tk.searched:
             # expanding search: start at the radius we can already vouch for (or two
             # tiles) and widen only while the cell, shrunk by who was found, needs it
-            tk.full = self.know.query_radius(support, tk.max_step)
+            tk.full = self.know.query_radius(result.rho, tk.max_step)
             tk.inner = 0.0
-            tk.radius = min(tk.full, max(2.0 * self.tiles.size,
-                                         float(self.know.completeness.min())))
+            tk.radius = min(tk.full, max(2.0 * self.tiles.size, self.know.vouched()))
             if tk.known:
                 # with partners the cell is near its true size: one query with the
                 # slack of query_radius keeps the certificate for many ticks
@@ -588,7 +582,7 @@ class AgentCore:
             tk.searched = True
         else:
             tk.inner, tk.radius = tk.radius, min(tk.full, max(
-                2.0 * tk.radius, self.know.query_radius(support, tk.max_step)))
+                2.0 * tk.radius, self.know.query_radius(result.rho, tk.max_step)))
         self._discover(tk, now)
 
     def _discover(self, tk: _Tick, now: float) -> None:
@@ -678,7 +672,7 @@ class AgentCore:
         self.dead -= set(q.found)  # it answered for this tick: it is alive
         for k, f in q.found.items():
             tk.known[k] = np.asarray(f.position, float)
-            self.know.record(k, f.position, _full(f.listen), self.know.announce)
+            self.know.record(k, f.position, as_samples(f.listen), self.know.announce)
         self.know.after_query(q.radius)
         self._compute(tk)
 
@@ -697,11 +691,8 @@ class AgentCore:
         data = self._command(tk.t, tk.p, res, tk.known, tk.certified, now)
         self.last_cmd = (tk.t, data)
         self._put(self.keys.cmd(self.id), data)
-        support = np.asarray(res.support) if res is not None and res.ok else np.zeros(SECTORS)
-        step = res.step * self.pb.scenario.dt if res is not None and res.ok else 0.0
-        # the announcement's slack must cover the motion of others too: an unknown agent
-        # comes closer by up to 2 max_step per tick
-        self.know.end_tick(support, max(step, tk.max_step))
+        support = np.asarray(res.support) if res is not None and res.ok else np.zeros(DIRECTIONS)
+        self.know.end_tick(support)
         self.closed_tick = tk.t
         if tk.t % self.cfg.stats_every == 0:  # cumulative; the last ones go out on exit
             self._send_stats(tk.t, now)
@@ -772,9 +763,9 @@ class AgentCore:
             data = m.encode(found)
             # the querier is our partner at that tick from now on
             if msg.tick in (self.closed_tick, self.know.tick):
-                self.know.record(msg.sender, msg.position, _full(msg.listen), ann, tick=msg.tick)
+                self.know.record(msg.sender, msg.position, as_samples(msg.listen), ann, tick=msg.tick)
             if self.cfg.mode is Mode.REALTIME:
-                self.rt_seen[msg.sender] = (np.asarray(msg.position, float), _full(msg.listen),
+                self.rt_seen[msg.sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                             self._now)
             # reply on the tile that was asked (the query's key), under our own id
             self._out.append(Reply(handle, key.rsplit("/", 1)[0] + f"/{self.id}", data))
@@ -955,9 +946,11 @@ class AgentCore:
             targets = sorted(self.alive - {self.id})
         else:
             cap = 2 * self.r if self.r else math.inf
+            # positions are up to a second old here: take 4 steps of slack either way
+            slack = 4 * st.max_step
             targets = sorted(k for k, (q, a, _) in fresh.items()
-                             if np.hypot(*(q - p)) <= min(self.know.pair_radius(p, q, ann, a)
-                                                          + 4 * st.max_step, cap))
+                             if np.hypot(*(q - p)) <= cap and
+                             self.know.pair_needed(p, q, ann, a, slack, slack))
         data = m.encode(msg)
         for k in targets:
             self._put(self.keys.pos(k, self.id), data, peer=k)
@@ -979,9 +972,8 @@ class AgentCore:
         st = self.rt_state
         if result.ok and self.cfg.comm is Comm.NEIGHBORS and not self.rt_queried:
             drift = 4 * st.max_step * (now - self.rt_last_query) * self.cfg.hz
-            support = np.asarray(result.support)
-            if 2 * support.max() > self.rt_query_radius - drift or now - self.rt_last_query > 2.0:
-                self.rt_query_radius = self.know.query_radius(support, st.max_step)
+            if 2 * result.rho > self.rt_query_radius - drift or now - self.rt_last_query > 2.0:
+                self.rt_query_radius = self.know.query_radius(result.rho, st.max_step)
                 self.rt_queried = True
                 self.rt_last_query = now
                 tiles = self.tiles.meeting_disc(self.rt_p, self.rt_query_radius)
@@ -1001,8 +993,7 @@ class AgentCore:
         data = self._command(self.rt_n, self.rt_p, result, self.rt_known, True, now)
         self._put(self.keys.cmd(self.id), data)
         if result.ok:
-            self.know.announce = np.minimum(2 * np.asarray(result.support) * 1.15 + 4 * st.max_step,
-                                            2 * self.r if self.r else math.inf)
+            self.know.announce = np.asarray(result.support, float)
         if self.rt_n % self.cfg.stats_every == 0:
             self._send_stats(self.rt_n, now)
         self.rt_n += 1
@@ -1010,7 +1001,7 @@ class AgentCore:
 
     def _rt_found(self, q: _Query, now: float) -> None:
         for k, f in q.found.items():
-            self.rt_seen[k] = (np.asarray(f.position, float), _full(f.listen), now)
+            self.rt_seen[k] = (np.asarray(f.position, float), as_samples(f.listen), now)
             self.rt_known[k] = np.asarray(f.position, float)
         self.rt_query = None
         self._rt_compute()

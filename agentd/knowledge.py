@@ -1,45 +1,62 @@
 """What an agent knows about the others, and when that knowledge certifies its cell.
 
-Pure bookkeeping (no I/O), shared by the lockstep and realtime loops of agentd.
+Pure bookkeeping (no I/O), used by the agent core in both modes.
 
-Directions from an agent are split into K angular sectors. For its cell the agent
-computes B_k, the largest reach of the cell's support function over sector k
-(:func:`geometry.sector_support`): an agent at distance d in sector k can change the
-cell only if d < 2 B_k. The agent announces ``A_k = 2 B_k (1 + margin) + 4 * step``
-(capped at 2r with a sensing range) in its messages.
+**Who can change a cell.** An agent J at distance d in direction u from agent I cuts
+I's cell C exactly when d < 2 h(u), where h(u) = max over x in C of (x - p_I) . u is the
+cell's *support function* (J's bisector must come closer than the cell reaches that
+way). So the set of agents that matter to I is given by h, one number per direction.
 
-The rule (lockstep):
+**What is announced.** Each agent announces the support function of its last cell as
+K = 16 exact samples h_k = h(2 pi k / K). Between two samples the support function of
+any set is bounded by the *wedge apex*: with u = a u_k + b u_k+1 (a, b >= 0),
+h(u) <= a h_k + b h_k+1, the support function of the apex of the two half-planes
+x . u_k <= h_k and x . u_k+1 <= h_k+1 (:func:`support_bound`). The bound is exact at the
+samples and, for a disc, overshoots by 1/cos(pi/K) - 1 = 2 % at worst; it is computed
+the same way, from the same numbers, by both agents of a pair.
 
-* Two agents that exchanged positions at tick t-1 (position messages or a discovery
-  query) are *partners*: both know both positions at t-1 and both announcements. They
-  exchange again at tick t iff ``d(t-1) <= max(A_I[sector of J], A_J[sector of I])``,
-  capped at ``2r - 2s`` with a sensing range r, where s is the largest displacement of
-  any agent from t-1 to t (worldsim sends it with the tick). Both sides evaluate the
-  same numbers, so each knows whom to send to and whom to wait for; with the cap, two
-  agents farther than 2r apart at tick t never exchange positions.
-* The *completeness radii* C_k(t): every agent in sector k closer than C_k is known at
-  tick t. They are the minimum of two bounds:
+**Whom to tell, whom to wait for (lockstep).** Two agents that exchanged positions at
+tick t (position messages or a discovery) are *partners*: both know both positions at t
+(q_I, q_J) and both announcements (the cells of t-1). They exchange again at t+1 iff::
 
-  - the *isotropic* bound D(t): after a discovery query of radius R, D = R (everybody
-    within R is known); each tick D falls by 2 s (an unknown agent and we each moved at
-    most s). D needs no direction, so it does not smear across sectors;
-  - *ghosts*: an agent known at t-1 that is no partner at t (or whose message did not
-    come) is remembered at its last position q with an uncertainty u, the sum of s since
-    then. It is somewhere in the disc (q, u), so it bounds C_k only in the sectors that
-    disc covers, by ``|q - p| - u``. A ghost is dropped when D alone is the stronger
-    bound, when it is heard again, or at the next discovery query.
+    d - 2 s2  <=  2 (1 + MARGIN) max(H_I, H_J) + GROWTH (s1 + s2)     and     d <= 2 r - 2 s2
 
-  With a sensing range r a cell that reaches the range circle in sector k needs
-  everybody within 2r known; nobody talks beyond 2r, so only a query at that very tick
-  certifies it, and such agents query every tick.
+with d = |q_J - q_I|, s1 and s2 the largest step of any agent into t and into t+1 (worldsim
+sends them with the ticks, so both sides know them), H_I the largest bound of I's
+announced support over the directions in which J can lie at t+1 (seen from I, J moves by
+at most 2 s2 relative to it: an angle of asin(2 s2 / d) either side), H_J the same for
+J. By t+1 the pair comes closer by at most 2 s2, exactly; the announced cell is that of
+t-1, and it can grow by t+1 (I moved, its bisectors moved, its visibility changed). That
+growth has no useful bound (a corner uncovers a whole corridor), so the rule does not
+pay for it in advance: MARGIN covers the usual few per cent, and when a cell grows more,
+the partner that did not send becomes a ghost that fails the certificate below, and the
+agent asks (one discovery query) instead of every pair paying a slack every tick.
+Measured in-memory over 60 ticks (position messages per agent-tick / mean VLVC degree,
+then discoveries per agent-tick) with GROWTH = 1 and 0: range-limited forest (r = 4)
+1.44 / 0.41 and 1.26 / 0.45; forest 1.46 / 0.13 and 1.29 / 0.17; office 1.46 / 0.15
+and 1.22 / 0.20; a 64-agent strip 1.08 / 0.10 and 1.04 / 0.11. (The rule before this
+one, 8 sectors widened to their neighbours with a slack of 3 steps: 1.84 on the
+range-limited forest.) Both sides evaluate the same numbers, so each knows whom to send
+to and whom to wait for; with a range r nobody farther than 2r apart at t+1 ever
+exchanges. This is the Cortes et al. adaptive radius, per direction and with the slack
+taken from the actual steps instead of one radius for everyone.
 
-  (An earlier rule, ``C_k = min over k' in {k-1, k, k+1} of min(C_k', A_k') - 2 s``, was
-  sound but smeared the smallest sector over all of them within a few ticks: 45 % of
-  agent-ticks needed a query in a 16-agent run.)
-* The cell is *certified* when ``2 B_k <= C_k`` for every sector (the adaptive-radius
-  argument of Cortes et al. 2004, per direction). Otherwise the agent discovers with a
-  spatially scoped query of radius ``R >= 2 max B_k`` and recomputes; adding agents only
-  shrinks the cell, so one query suffices.
+**Completeness.** After the exchange, the agent's unknowns are bounded in two ways:
+
+* the *isotropic* bound D: after a discovery query of radius R, D = R (everybody within
+  R is known); each tick D falls by 2 s (an unknown agent and we each moved at most s);
+* *ghosts*: an agent known at t that is no partner at t+1 (or whose message did not come)
+  is somewhere in the disc (q, u), q its last position, u the sum of s since then.
+
+**Certification.** The cell is certified when 2 rho <= D (rho: the cell's farthest point)
+and every ghost's disc lies outside the region d < 2 h(u) in the directions it spans
+(checked with the bound above). Otherwise the agent discovers with a spatially scoped
+query of radius R >= 2 rho and recomputes; adding agents only shrinks the cell, so one
+query suffices. A partner that is no contact any more satisfies the ghost test by
+construction, unless its cell grew faster than the margins allow; then the agent asks.
+
+With a sensing range r a cell that reaches the range circle needs everybody within 2r
+known; nobody talks beyond 2r, so only a query at that very tick certifies it.
 """
 
 from __future__ import annotations
@@ -49,16 +66,79 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Partner", "Knowledge", "SECTORS", "sector_of"]
+__all__ = ["Partner", "Knowledge", "DIRECTIONS", "support_samples_from", "support_bound",
+           "support_bound_max", "as_samples"]
 
-SECTORS = 8
-_WIDTH = 2.0 * math.pi / SECTORS
+#: Directions at which a cell's support function is sampled and announced.
+DIRECTIONS = 16
+_ALPHA = 2.0 * math.pi / DIRECTIONS
+_SIN_ALPHA = math.sin(_ALPHA)
+_THETA = np.arange(DIRECTIONS) * _ALPHA
+_U = np.stack([np.cos(_THETA), np.sin(_THETA)], axis=1)
+_TWO_PI = 2.0 * math.pi
+#: Relative slack of the exchange rule (vertices moving faster than their lines).
+MARGIN = 0.05
+#: Slack of the exchange rule per unit of step (s1 + s2) for the cells' growth (see above).
+GROWTH = 0.0
 
 
-def sector_of(vec) -> int:
-    """Index of the angular sector holding direction ``vec``."""
-    ang = math.atan2(vec[1], vec[0]) % (2.0 * math.pi)
-    return min(int(ang / _WIDTH), SECTORS - 1)
+def support_samples_from(points: np.ndarray, arcs=(), radius: float = 0.0) -> np.ndarray:
+    """Exact support samples h_k of a region given by its boundary points (relative to
+    the agent) and range arcs (start, end angle) of ``radius``: the support function of a
+    polygon is attained at a vertex, and an arc spanning direction u reaches ``radius``."""
+    h = np.zeros(DIRECTIONS)
+    if len(points):
+        h = np.maximum(h, (np.asarray(points, float) @ _U.T).max(axis=0))
+    for t1, t2 in arcs:
+        lo, hi = min(t1, t2), max(t1, t2)
+        rel = np.mod(_THETA - lo, _TWO_PI)
+        h[rel <= (hi - lo)] = max(radius, 0.0)
+    return h
+
+
+def as_samples(values) -> np.ndarray:
+    """An announcement as K samples; anything else (a single radius, another K) is
+    taken as a disc of its largest value, which can only overstate the cell."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    if v.size == DIRECTIONS:
+        return v
+    return np.full(DIRECTIONS, float(v.max()) if v.size else 0.0)
+
+
+def _apex(h: np.ndarray, k: int) -> tuple[float, float]:
+    """The apex of the half-planes x.u_k <= h_k and x.u_k+1 <= h_k+1."""
+    a, b = _THETA[k], _THETA[k] + _ALPHA
+    hk, hn = h[k], h[(k + 1) % DIRECTIONS]
+    return ((hk * math.sin(b) - hn * math.sin(a)) / _SIN_ALPHA,
+            (hn * math.cos(a) - hk * math.cos(b)) / _SIN_ALPHA)
+
+
+def support_bound(h: np.ndarray, theta: float) -> float:
+    """An upper bound of the support function at angle ``theta`` from its samples."""
+    theta %= _TWO_PI
+    k = min(int(theta / _ALPHA), DIRECTIONS - 1)
+    x, y = _apex(h, k)
+    return x * math.cos(theta) + y * math.sin(theta)
+
+
+def support_bound_max(h: np.ndarray, theta0: float, theta1: float) -> float:
+    """The largest value of :func:`support_bound` over the angles [theta0, theta1]."""
+    if theta1 - theta0 >= _TWO_PI:
+        return float(max(math.hypot(*_apex(h, k)) for k in range(DIRECTIONS)))
+    best = max(support_bound(h, theta0), support_bound(h, theta1))
+    start = theta0 % _TWO_PI
+    end = start + (theta1 - theta0)
+    k = int(start / _ALPHA)
+    while k * _ALPHA < end:
+        lo, hi = max(start, k * _ALPHA), min(end, (k + 1) * _ALPHA)
+        x, y = _apex(h, k % DIRECTIONS)
+        phi = math.atan2(y, x) % _TWO_PI
+        # the apex's own direction, if it lies in this piece, is where the bound peaks
+        for p in (phi, phi + _TWO_PI, phi - _TWO_PI):
+            if lo <= p <= hi:
+                best = max(best, math.hypot(x, y))
+        k += 1
+    return float(best)
 
 
 @dataclass
@@ -68,56 +148,61 @@ class Partner:
     ann_mine: np.ndarray
 
 
-def _vec(a) -> np.ndarray:
-    v = np.asarray(a, dtype=float).reshape(-1)
-    if v.size == 1:
-        return np.full(SECTORS, float(v[0]))
-    return v
-
-
 class Knowledge:
-    """Partners, announcements and completeness radii of one agent."""
+    """Partners, announcements, the isotropic bound and the ghosts of one agent."""
 
-    def __init__(self, *, sensing_range: float | None, margin: float = 0.05,
+    def __init__(self, *, sensing_range: float | None, margin: float = MARGIN,
                  query_slack: float = 0.25):
         self.sensing_range = sensing_range
         self.margin = margin
         self.query_slack = query_slack
         self.previous: dict[int, Partner] = {}
         self.current: dict[int, Partner] = {}
-        self.completeness = np.zeros(SECTORS)   # C_k at the current tick
         self.isotropic = 0.0                    # D: everybody unknown is farther
         self.ghosts: dict[int, list] = {}       # id -> [last position, uncertainty]
         self.contacts: list[int] = []
-        self._max_step = 0.0
-        self.announce = np.zeros(SECTORS)       # A_k carried by this tick's messages
+        self._max_step = 0.0                    # s into this tick
+        self._step_before = 0.0                 # s into the previous tick
+        self.announce = np.zeros(DIRECTIONS)    # support samples carried by this tick's messages
         self._position_prev: np.ndarray | None = None
         self.position: np.ndarray | None = None
         self.tick: int | None = None
         self.closed_tick: int | None = None
 
+    # -- the exchange rule ------------------------------------------------------------------
     def _cap(self, step: float) -> float:
         if self.sensing_range is None:
             return math.inf
         return 2.0 * self.sensing_range - 2.0 * step
 
-    def pair_radius(self, me, them, ann_mine, ann_theirs) -> float:
-        """The symmetric exchange radius of a pair (both sides compute the same value)."""
+    def pair_needed(self, me, them, ann_mine, ann_theirs, s1: float, s2: float) -> bool:
+        """The symmetric exchange rule of a pair (both sides compute the same value)."""
         rel = np.asarray(them, float) - np.asarray(me, float)
-        return max(float(ann_mine[sector_of(rel)]), float(ann_theirs[sector_of(-rel)]))
+        d = float(math.hypot(rel[0], rel[1]))
+        if d > self._cap(s2):
+            return False
+        if d <= 2.0 * s2:
+            return True
+        theta = math.atan2(rel[1], rel[0])
+        half = math.asin(min(1.0, 2.0 * s2 / d))
+        h_me = support_bound_max(as_samples(ann_mine), theta - half, theta + half)
+        h_them = support_bound_max(as_samples(ann_theirs), theta + math.pi - half,
+                                   theta + math.pi + half)
+        need = 2.0 * (1.0 + self.margin) * max(h_me, h_them) + GROWTH * (s1 + s2)
+        return d - 2.0 * s2 <= need
 
     def begin_tick(self, tick: int, position, max_step: float) -> list[int]:
         """Start tick ``tick`` at ``position``; returns the contacts (sorted ids)."""
         self.tick = tick
         self.position = np.asarray(position, dtype=float)
+        self._step_before = self._max_step
         self._max_step = float(max_step)
-        cap = self._cap(max_step)
+        s1, s2 = self._step_before, self._max_step
         contacts = []
         if self._position_prev is not None:
             for k, prt in self.previous.items():
-                d = float(np.hypot(*(prt.position - self._position_prev)))
-                if d <= min(self.pair_radius(self._position_prev, prt.position,
-                                             prt.ann_mine, prt.ann_theirs), cap):
+                if self.pair_needed(self._position_prev, prt.position, prt.ann_mine,
+                                    prt.ann_theirs, s1, s2):
                     contacts.append(k)
         self.isotropic = max(0.0, self.isotropic - 2.0 * max_step)
         for g in self.ghosts.values():
@@ -128,54 +213,59 @@ class Knowledge:
                 self.ghosts[k] = [prt.position.copy(), float(max_step)]
         self.contacts = contacts
         self.current = {}
-        self._refresh()
+        self._prune()
         return sorted(contacts)
 
-    def _ghost_bound(self, q, u: float) -> tuple[float, np.ndarray]:
-        """Lower bound on a ghost's distance, and the sectors its disc (q, u) covers."""
+    # -- ghosts and completeness ----------------------------------------------------------------
+    def _ghost_span(self, q, u: float) -> tuple[float, float, float]:
+        """Lower bound on a ghost's distance, and the angles its disc (q, u) spans."""
         rel = np.asarray(q, float) - self.position
-        dist = float(np.hypot(rel[0], rel[1]))
+        dist = float(math.hypot(rel[0], rel[1]))
         lower = dist - u
         if u >= dist or lower <= 0.0:
-            return max(lower, 0.0), np.ones(SECTORS, bool)
+            return max(lower, 0.0), 0.0, _TWO_PI
         half = math.asin(min(1.0, u / dist)) + 1e-12
         mid = math.atan2(rel[1], rel[0])
-        covered = np.zeros(SECTORS, bool)
-        a0 = (mid - half) % (2.0 * math.pi)
-        span = 2.0 * half
-        k0 = min(int(a0 / _WIDTH), SECTORS - 1)
-        # sectors from the one holding the start angle through the end angle
-        n = int(math.floor((a0 - k0 * _WIDTH + span) / _WIDTH)) + 1
-        for j in range(min(n, SECTORS)):
-            covered[(k0 + j) % SECTORS] = True
-        return lower, covered
+        return lower, mid - half, mid + half
 
-    def _refresh(self) -> None:
-        """C_k from the isotropic bound and the ghosts; drop ghosts D already implies."""
-        c = np.full(SECTORS, self.isotropic)
+    def _prune(self) -> None:
+        """Drop ghosts the isotropic bound already implies, and those heard again."""
         for k in list(self.ghosts):
             q, u = self.ghosts[k]
-            lower, covered = self._ghost_bound(q, u)
-            if lower >= self.isotropic or k in self.current:
+            if k in self.current or self._ghost_span(q, u)[0] >= self.isotropic:
                 del self.ghosts[k]
-                continue
-            c[covered] = np.minimum(c[covered], lower)
-        self.completeness = c
+
+    def completeness_at(self, rel) -> float:
+        """Every agent unknown now in direction ``rel`` is at least this far."""
+        theta = math.atan2(rel[1], rel[0])
+        c = self.isotropic
+        for q, u in self.ghosts.values():
+            lower, a, b = self._ghost_span(q, u)
+            if (b - a >= _TWO_PI) or ((theta - a) % _TWO_PI) <= (b - a):
+                c = min(c, lower)
+        return c
+
+    def vouched(self) -> float:
+        """A radius within which everybody is known now (in every direction)."""
+        c = self.isotropic
+        for q, u in self.ghosts.values():
+            c = min(c, self._ghost_span(q, u)[0])
+        return c
 
     def settle(self) -> None:
         """The exchange of this tick is over: contacts not heard from become ghosts.
 
-        Called before the certificate is checked; until then C counts on every contact."""
+        Called before the certificate is checked; until then the core counts on every
+        contact."""
         for k in self.contacts:
             if k not in self.current and k not in self.ghosts and k in self.previous:
                 self.ghosts[k] = [self.previous[k].position.copy(), self._max_step]
-        self._refresh()
+        self._prune()
 
     def reset(self) -> None:
         """Distrust everything not heard this tick (an agent joined somewhere)."""
         self.isotropic = 0.0
         self.ghosts.clear()
-        self.completeness = np.zeros(SECTORS)
 
     def record(self, peer: int, position, ann_theirs, ann_mine, *, tick: int | None = None) -> None:
         """An exchange with ``peer`` (values merge by max within a tick).
@@ -185,7 +275,7 @@ class Knowledge:
         """
         table = self.previous if (tick is not None and tick == self.closed_tick) else self.current
         pos = np.asarray(position, dtype=float)
-        theirs, mine = _vec(ann_theirs), _vec(ann_mine)
+        theirs, mine = as_samples(ann_theirs), as_samples(ann_mine)
         old = table.get(peer)
         if old is None:
             table[peer] = Partner(pos, theirs, mine)
@@ -195,8 +285,6 @@ class Knowledge:
             old.ann_mine = np.maximum(old.ann_mine, mine)
         if table is self.current and peer in self.ghosts:
             del self.ghosts[peer]
-            if self.position is not None:
-                self._refresh()
 
     def forget(self, peer: int) -> None:
         """``peer`` left (its liveliness token went): no partner any more, but a ghost.
@@ -213,15 +301,25 @@ class Knowledge:
             elif before is not None:
                 self.ghosts[peer] = [before.position.copy(), self._max_step]
         if self.position is not None:
-            self._refresh()
+            self._prune()
 
-    def certified(self, support) -> bool:
-        # 1e-12: support points computed on the range circle may exceed r by an ulp
-        return bool(np.all(2.0 * np.asarray(support) <= self.completeness * (1 + 1e-12)))
+    # -- the certificate ---------------------------------------------------------------------------
+    def certified(self, samples, rho: float) -> bool:
+        """True when nobody unknown can change the cell whose support samples and
+        farthest point are given (1e-12: points on the range circle may exceed r by an ulp)."""
+        tol = 1.0 + 1e-12
+        if 2.0 * rho > self.isotropic * tol:
+            return False
+        h = as_samples(samples)
+        for q, u in self.ghosts.values():
+            lower, a, b = self._ghost_span(q, u)
+            if 2.0 * support_bound_max(h, a, b) > lower * tol:
+                return False
+        return True
 
-    def query_radius(self, support, max_step: float) -> float:
-        """Radius of a discovery query that certifies the cell (with slack)."""
-        need = 2.0 * float(np.max(support))
+    def query_radius(self, rho: float, max_step: float) -> float:
+        """Radius of a discovery query that certifies a cell reaching ``rho`` (with slack)."""
+        need = 2.0 * float(rho)
         r = need * (1.0 + self.query_slack) + 8.0 * max_step
         if self.sensing_range is not None:
             r = min(r, 2.0 * self.sensing_range)
@@ -233,26 +331,19 @@ class Knowledge:
         A ghost whose disc reaches inside ``radius`` and that did not answer is beyond
         ``radius``; with no position for it any more, D can claim no more than that."""
         radius = float(radius)
-        inside = [k for k, (q, u) in self.ghosts.items()
-                  if self._ghost_bound(q, u)[0] < radius]
+        inside = [k for k, (q, u) in self.ghosts.items() if self._ghost_span(q, u)[0] < radius]
         for k in inside:
             del self.ghosts[k]
         if inside and self.isotropic > radius:
             self.isotropic = radius
         else:
             self.isotropic = max(self.isotropic, radius)
-        self._refresh()
+        self._prune()
 
-    def end_tick(self, support, step_length: float) -> None:
-        """Close the tick: partners become the previous tick's, A for the next tick."""
-        raw = 2.0 * np.asarray(support, float) * (1.0 + self.margin) + 3.0 * step_length
-        # widen each sector to its neighbours' needs: an agent can drift one sector per
-        # tick, so completeness is a min over adjacent sectors (see begin_tick)
-        nxt = np.maximum(raw, np.maximum(np.roll(raw, 1), np.roll(raw, -1)))
-        if self.sensing_range is not None:
-            nxt = np.minimum(nxt, 2.0 * self.sensing_range)
+    def end_tick(self, samples) -> None:
+        """Close the tick: partners become the previous tick's; announce this cell."""
         self.previous = self.current
         self.current = {}
-        self.announce = nxt
+        self.announce = as_samples(samples).copy()
         self._position_prev = self.position
         self.closed_tick = self.tick

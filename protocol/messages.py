@@ -81,9 +81,9 @@ class State(_Msg):
 class Position(_Msg):
     """agent -> agent: the sender's position at ``tick``.
 
-    ``listen`` is the sender's announced radii A_k, one per angular sector (see
-    agentd.knowledge): the pair (I, J) exchanges positions at tick t+1 iff
-    |p_I(t) - p_J(t)| <= max(A_I[sector of J], A_J[sector of I]) (capped by the range).
+    ``listen`` is the sender's announcement: the support function of its last cell,
+    sampled at 16 equally spaced directions (see agentd.knowledge, which also says how a
+    pair decides from both announcements whether to exchange at the next tick).
     """
 
     kind: Literal["pos"] = "pos"

@@ -72,15 +72,3 @@ def load_per_tick_window(log, n, start):
     msgs = float(np.mean([per[t] / n for t in cmds]))
     deg = [len(c["neighbors"]) for cc in cmds.values() for c in cc.values()]
     return msgs, float(np.mean(deg))
-
-
-def interior_load(log, n, start, x_min, x_max):
-    """Mean position messages sent per tick by agents with x in (x_min, x_max)."""
-    pos = positions_by_tick(log)
-    traffic = [x for x in position_traffic(log) if x[0] >= start]
-    sent = defaultdict(int)
-    for t, s, _ in traffic:
-        sent[(t, s)] += 1
-    vals = [sent[(t, i)] for t in pos if t >= start for i, p in pos[t].items()
-            if x_min < p[0] < x_max]
-    return float(np.mean(vals)) if vals else float("nan")

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import ROOT, scenario_dict
 from viscover.geometry import compute_cell
-from runtime_helpers import (commands_by_tick, interior_load, load_per_tick,
+from runtime_helpers import (commands_by_tick, load_per_tick,
                              load_per_tick_window, position_traffic, positions_by_tick, run)
 from viscover.tools.launcher import Launch, RunOptions
 from viscover.tools.mcap_io import read_run
@@ -112,27 +112,27 @@ def test_same_run_twice_is_identical(tmp_path):
 
 
 def test_load_near_degree_and_flat_in_n_while_broadcast_grows(tmp_path):
-    """Strips of fixed height whose length grows with N (same agent density).
+    """Strips of fixed height whose length grows with N (same agent density), over zenoh.
 
-    Agents within 3 units of the strip's two ends see fewer neighbours; their share
-    shrinks with N, so the flatness claim is checked on the interior agents (the
-    all-agent figures are printed too)."""
+    Each agent hears its VLVC neighbours and not much more (the issue's target: at most
+    1.35x the mean degree), at both sizes; the broadcast baseline grows as N - 1. (The
+    short 8-agent strip has fewer neighbours per agent than the 32-agent one, so the
+    raw load is compared relative to the degree; `viscover bench swarm` shows the load
+    flat from 64 to 1,024 agents.)"""
     rows = {}
     for n in (8, 32):
         d = swarm_scenario(n, layout="strip", seed=1)
-        length = d["boundary"][1][0]
         s, log = run(tmp_path, d, name=f"n{n}", steps=60)
         msgs, deg = load_per_tick_window(log, n, 30)
-        inner = interior_load(log, n, 30, 3.0, length - 3.0)
         s, blog = run(tmp_path, d, name=f"n{n}b", steps=5, comm="broadcast")
-        rows[n] = (msgs, deg, inner, load_per_tick(blog, n)[0])
-        print(f"N={n:>2}: {msgs:.2f} position messages per agent per tick (interior {inner:.2f}), "
-              f"VLVC degree {deg:.2f}; broadcast {rows[n][3]:.2f}")
-    for n, (msgs, deg, inner, bcast) in rows.items():
-        assert deg <= msgs <= 2.0 * deg  # everyone hears its neighbours, and not much more
+        rows[n] = (msgs, deg, load_per_tick(blog, n)[0])
+        print(f"N={n:>2}: {msgs:.2f} position messages per agent per tick, VLVC degree "
+              f"{deg:.2f} ({msgs / deg:.2f}x); broadcast {rows[n][2]:.2f}")
+    for n, (msgs, deg, bcast) in rows.items():
+        assert deg <= msgs <= 1.35 * deg  # everyone hears its neighbours, and not much more
         assert bcast == pytest.approx(n - 1), bcast
-    change = rows[32][2] / rows[8][2] - 1
-    assert abs(change) < 0.25, change
+    ratio = (rows[32][0] / rows[32][1]) / (rows[8][0] / rows[8][1])
+    assert abs(ratio - 1) < 0.15, ratio
 
 
 def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
@@ -212,9 +212,10 @@ def test_interrupting_viscover_run_leaves_nothing_behind(tmp_path, sig):
             break
         time.sleep(0.2)
     assert mcap.exists()
-    # the agents' command lines carry the run id
-    ps = subprocess.run(["pgrep", "-af", "agentd.daemon"], capture_output=True, text=True).stdout
-    run_ids = {w for line in ps.splitlines() for w in line.split() if w.startswith("r") and len(w) == 11}
+    # the launcher's own children (not other runs on this machine) carry its run id
+    ps = subprocess.run(["pgrep", "-a", "-P", str(proc.pid)], capture_output=True, text=True).stdout
+    run_ids = {line.split("--run ")[1].split()[0] for line in ps.splitlines() if "--run " in line}
+    assert run_ids, ps
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode in (130, 0), err
