@@ -21,6 +21,10 @@ Baselines (paper Table I), with no step limiting, so that their failures show:
 Voronoi cell projected to the closest point of Q_delta, approached in a straight line (no
 path planner). An agent that ends up outside Q_delta computes its visibility from the
 nearest point of Q_delta (it cannot see from inside a wall), but moves from where it is.
+
+``exact`` (after Marier et al., :mod:`.exact`) and ``lu`` (after Lu et al., :mod:`.lu`)
+need more than the neighbours' positions (their cells' bisector pieces, their
+visibility polygons), so they have entry points of their own.
 """
 
 from __future__ import annotations
@@ -32,9 +36,12 @@ import numpy as np
 from viscover.geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
                       compute_voronoi_cell, radial_extent)
 
-__all__ = ["Command", "control", "CONTROLLERS"]
+__all__ = ["Command", "control", "CONTROLLERS", "NEEDS_NEIGHBOR_DATA"]
 
-CONTROLLERS = ("vlvc", "lloyd", "projected")
+CONTROLLERS = ("vlvc", "lloyd", "projected", "exact", "lu")
+#: Controllers that need more than the neighbours' positions; their entry points.
+NEEDS_NEIGHBOR_DATA = {"exact": "viscover.control.exact.exact_command",
+                       "lu": "viscover.control.lu.lu_command"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +72,9 @@ def control(env: Environment, position, neighbors, *, density: Density, gain: fl
             dt: float, sensing_range: float | None = None, controller: str = "vlvc") -> Command:
     """Velocity command of one agent from its own position and known neighbours."""
     p = np.asarray(position, dtype=float)
+    if controller in NEEDS_NEIGHBOR_DATA:
+        raise ValueError(f"controller {controller!r} needs its neighbours' data, not only "
+                         f"their positions: use {NEEDS_NEIGHBOR_DATA[controller]}")
     if controller == "lloyd":
         cell = compute_voronoi_cell(env, p, neighbors, density=density,
                                     sensing_range=sensing_range)

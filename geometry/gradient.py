@@ -59,7 +59,7 @@ from .objective import coverage_cost, free_space_mass
 
 __all__ = [
     "WALL", "SHADOW", "BISECTOR", "BisectorPieces", "GradientTerms", "all_cells",
-    "objective", "edge_kinds", "cell_boundary_terms", "bisector_pieces", "local_gradient",
+    "objective", "shadow_edges", "edge_kinds", "cell_boundary_terms", "bisector_pieces", "local_gradient",
     "exact_gradient", "gradient_terms", "approx_gradient", "gradient_angles",
     "mean_angle_deg",
 ]
@@ -139,31 +139,71 @@ def objective(env: Environment, positions, *, density: Density, penalty: float,
 
 # --------------------------------------------------------------------------- edge kinds
 
-def edge_kinds(env: Environment, cell: Cell) -> np.ndarray:
-    """WALL, SHADOW or BISECTOR for each straight edge ``seg_a[k] -> seg_b[k]``.
+def shadow_edges(env: Environment, cell: Cell):
+    """The shadow ("frontier") parts of a cell's boundary, each on a ray from the agent
+    through an occluding vertex w of Q_delta, from w outwards.
 
-    A visibility (OBSTACLE) edge is a WALL when its midpoint lies on dQ_delta (within
-    ``env.tol``, 1e-9 of the scene) and a SHADOW edge otherwise (it crosses the free
-    space, on a ray from the agent through an occluding vertex). Wall edges of a
-    visibility polygon are exact intersections with the wall (measured: <= 1e-14 of the
-    scene off over 120 random configurations of the shipped scenes; the nearest shadow
-    midpoint was 1e-6 of the scene from a wall). A shadow edge shorter than ~2 tol taken
-    for a wall loses a term of order tol^2. Edges through the agent itself (an agent on
-    dQ_delta) are walls.
+    Returns ``(pivot, far, normal, edge)``: (m, 2) arrays relative to the agent (w, the
+    far end, the outward unit normal) and (m,) the index of the straight edge each lies
+    on. A visibility (OBSTACLE) edge is a wall where it lies on dQ_delta (its midpoint
+    within ``env.tol``, 1e-9 of the scene) and shadow where it crosses the free space.
+    Wall edges of a visibility polygon are exact intersections with the wall (measured:
+    <= 1e-14 of the scene off over 120 random configurations of the shipped scenes; the
+    nearest shadow midpoint was 1e-6 of the scene from a wall); a shadow piece shorter
+    than ~2 tol taken for a wall loses a term of order tol^2.
+
+    An agent on dQ_delta sees along the wall it stands on, and past the wall's end the
+    same edge of its visibility polygon continues as a shadow edge: such an edge is cut
+    at the vertices of Q_delta on it, and only the part beyond the last wall piece
+    pivots (about that vertex). A shadow part that would pivot about the agent itself
+    (the agent at the occluding vertex: Remark 1's non-differentiable case) is left out.
     """
-    kinds = np.where(cell.seg_labels >= 0, BISECTOR, WALL)
+    empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=int))
     obst = np.flatnonzero(cell.seg_labels == OBSTACLE)
     if len(obst) == 0 or env.n_edges == 0:
-        return kinds
+        return empty
     # shadow edges are radial by construction (both ends at one event angle, clipped by
-    # interpolation): only nearly radial edges need the distance test
+    # interpolation): only nearly radial edges need a closer look
     a, b = cell.seg_a[obst], cell.seg_b[obst]
     sin = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
     obst = obst[sin <= _RADIAL * np.hypot(*a.T) * np.hypot(*b.T)]
-    if len(obst) == 0:
-        return kinds
-    mid = cell.position + 0.5 * (cell.seg_a[obst] + cell.seg_b[obst])
-    kinds[obst[_distance_to_edges(mid, env.edge_a, env.edge_b) > env.tol]] = SHADOW
+    tol = env.tol
+    verts = env.edge_a - cell.position
+    out = []
+    for k in obst:
+        a, b = cell.seg_a[k], cell.seg_b[k]
+        near, far = (a, b) if np.hypot(*a) <= np.hypot(*b) else (b, a)
+        d = far - near
+        length = float(np.hypot(*d))
+        if length <= tol:
+            continue
+        rel = verts - near
+        t = rel @ d / length ** 2
+        off = np.abs(d[0] * rel[:, 1] - d[1] * rel[:, 0]) / length
+        inner = (off <= tol) & (t * length > tol) & ((1.0 - t) * length > tol)
+        breaks = np.concatenate([[0.0], np.sort(t[inner]), [1.0]])
+        mids = near + 0.5 * (breaks[:-1] + breaks[1:])[:, None] * d
+        shadow = _distance_to_edges(mids + cell.position, env.edge_a, env.edge_b) > tol
+        if not shadow.any():
+            continue
+        pivot = near + breaks[int(np.argmax(shadow))] * d
+        if np.hypot(*pivot) <= tol:
+            continue
+        e = b - a
+        normal = np.array([e[1], -e[0]]) / np.hypot(*e)      # outward: the ring is CCW
+        out.append((pivot, far, normal, k))
+    if not out:
+        return empty
+    piv, far, nrm, idx = zip(*out)
+    return np.array(piv), np.array(far), np.array(nrm), np.array(idx, dtype=int)
+
+
+def edge_kinds(env: Environment, cell: Cell) -> np.ndarray:
+    """WALL, SHADOW or BISECTOR for each straight edge ``seg_a[k] -> seg_b[k]``: SHADOW
+    for the visibility edges with a shadow part (:func:`shadow_edges`), WALL for the
+    other visibility edges (on dQ_delta; static)."""
+    kinds = np.where(cell.seg_labels >= 0, BISECTOR, WALL)
+    kinds[shadow_edges(env, cell)[3]] = SHADOW
     return kinds
 
 
@@ -198,22 +238,16 @@ def _bisector_terms(density, a, b, p_own, p_other, penalty, h):
     return own, other
 
 
-def _shadow_terms(density, cell: Cell, idx: np.ndarray, penalty, h) -> np.ndarray:
-    """(9b) of the shadow edges ``idx``: int g (-s/L) n ds, pivoting about the near end."""
-    if len(idx) == 0:
+def _shadow_terms(density, cell: Cell, shadows, penalty, h) -> np.ndarray:
+    """(9b) of the shadow parts: int g (-s/L) n ds, s the distance beyond the pivot."""
+    pivot, far, normal, _ = shadows
+    if len(pivot) == 0:
         return np.zeros(2)
-    a, b = cell.seg_a[idx], cell.seg_b[idx]
-    near_is_a = np.hypot(*a.T) <= np.hypot(*b.T)
-    w_rel = np.where(near_is_a[:, None], a, b)
-    L = np.hypot(*w_rel.T)
-    e = b - a
-    n = np.stack([e[:, 1], -e[:, 0]], 1) / np.hypot(*e.T)[:, None]   # outward (CCW ring)
-    # integrate from the pivot outwards so that the arc length is s
-    far = np.where(near_is_a[:, None], b, a)
+    L = np.hypot(*pivot.T)
     p = cell.position
-    pts, w, owner, s = _segment_rule(w_rel + p, far + p, h)
+    pts, w, owner, s = _segment_rule(pivot + p, far + p, h)
     val = _g(density, pts, p, penalty) * w * (-s / L[owner])
-    return (val[:, None] * n[owner]).sum(0)
+    return (val[:, None] * normal[owner]).sum(0)
 
 
 def _arc_terms(density, cell: Cell, penalty, h) -> np.ndarray:
@@ -264,11 +298,10 @@ def cell_boundary_terms(env: Environment, cell: Cell, neighbors, *, density: Den
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
     p = cell.position
     h = _panel_length(density)
-    kinds = edge_kinds(env, cell)
-    own = _shadow_terms(density, cell, np.flatnonzero(kinds == SHADOW), penalty, h)
+    own = _shadow_terms(density, cell, shadow_edges(env, cell), penalty, h)
     own = own + _arc_terms(density, cell, penalty, h)
     others: dict[int, np.ndarray] = {}
-    for k in np.unique(cell.seg_labels[kinds == BISECTOR]):
+    for k in np.unique(cell.seg_labels[cell.seg_labels >= 0]):
         sel = cell.seg_labels == k
         o, t = _bisector_terms(density, cell.seg_a[sel] + p, cell.seg_b[sel] + p, p,
                                nb[int(k)], penalty, h)
@@ -445,8 +478,7 @@ def local_gradient(env: Environment, cell: Cell, neighbors,
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
     p = cell.position
     h = _panel_length(density)
-    kinds = edge_kinds(env, cell)
-    frontier = _shadow_terms(density, cell, np.flatnonzero(kinds == SHADOW), penalty, h)
+    frontier = _shadow_terms(density, cell, shadow_edges(env, cell), penalty, h)
     arcs = _arc_terms(density, cell, penalty, h)
     neighbor_terms = np.zeros(2)
     eps = 1e-12 * env.scale

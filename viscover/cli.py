@@ -153,7 +153,8 @@ def cmd_simulate(args) -> int:
     status = "converged" if res.converged else "did not converge"
     print(f"{pb.scenario.name}: {status} after {res.steps} steps; max|c-p|={res.errors[-1]:.3g}; "
           f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}; "
-          f"collisions {res.collisions}")
+          f"collisions {res.collisions}"
+          + (f"; projections {res.projections}" if args.controller == "exact" else ""))
     return 0
 
 
@@ -212,8 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
     s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
-                   help="vlvc: this paper (default); lloyd, projected: Table I baselines")
+    s.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
+                   default="vlvc",
+                   help="vlvc: this paper (default); lloyd, projected: Table I baselines; "
+                        "exact: exact-gradient descent (after Marier et al.); lu: visibility "
+                        "partition + path planner (after Lu et al.)")
     s.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",

@@ -37,6 +37,7 @@ class SimResult:
     collision_log: list[tuple[int, int]] = field(default_factory=list)
     converged: bool = False
     steps: int = 0
+    projections: int = 0       # steps projected back into Q_delta (controller "exact")
     final_commands: list[Command] = field(default_factory=list)
 
     def to_json(self) -> dict:
@@ -51,6 +52,7 @@ class SimResult:
             "violations": self.violations,
             "violation_log": [list(v) for v in self.violation_log],
             "collisions": self.collisions,
+            "projections": self.projections,
         }
 
 
@@ -62,6 +64,18 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     simulation reports) gets ``None`` instead of raising: it holds still.
     """
     scn = problem.scenario
+    if controller == "exact":
+        from viscover.control.exact import exact_commands
+
+        return exact_commands(problem.env, positions, density=problem.density,
+                              penalty=problem.penalty, gain=scn.gain, dt=scn.dt,
+                              sensing_range=scn.sensing_range, hold_outside=hold_outside)
+    if controller == "lu":
+        from viscover.control.lu import lu_commands
+
+        return lu_commands(problem.env, positions, density=problem.density, gain=scn.gain,
+                           dt=scn.dt, sensing_range=scn.sensing_range,
+                           hold_outside=hold_outside)
     cmds = []
     for i in range(len(positions)):
         others = np.delete(positions, i, axis=0)
@@ -123,6 +137,7 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             break
         if t == limit:
             break
+        res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
         vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
         new = integrate(pos, vel, scn.dt)
         for i in count_collisions(env.region, pos, new):
