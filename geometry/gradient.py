@@ -61,7 +61,7 @@ __all__ = [
     "WALL", "SHADOW", "BISECTOR", "BisectorPieces", "GradientTerms", "all_cells",
     "objective", "shadow_edges", "edge_kinds", "cell_boundary_terms", "bisector_pieces", "local_gradient",
     "exact_gradient", "gradient_terms", "approx_gradient", "gradient_angles",
-    "mean_angle_deg",
+    "mean_angle_deg", "assumption1_angle",
 ]
 
 #: Edge kinds of a cell boundary (see :func:`edge_kinds`).
@@ -567,3 +567,15 @@ def mean_angle_deg(exact, approx) -> float:
     ang = gradient_angles(exact, approx)
     ok = np.isfinite(ang)
     return float(ang[ok].mean()) if ok.any() else math.nan
+
+
+def assumption1_angle(env: Environment, positions, *, density: Density, penalty: float,
+                      sensing_range: float | None = None,
+                      cells: Sequence[Cell] | None = None) -> float:
+    """:func:`mean_angle_deg` of the exact and the approximate gradient at ``positions``
+    (degrees): 0 where Assumption 1 is exact, 90 where eq. (10) is blind to the gradient."""
+    pos = np.asarray(positions, dtype=float).reshape(-1, 2)
+    if cells is None:
+        cells = all_cells(env, pos, density=density, sensing_range=sensing_range)
+    exact = exact_gradient(env, pos, density=density, penalty=penalty, cells=cells)
+    return mean_angle_deg(exact, approx_gradient(cells))

@@ -206,6 +206,15 @@ def test_neighbor_terms_need_the_neighbors_messages():
     assert np.abs(alone.total - terms[i].total).max() > 1e-3 * np.abs(terms[i].total).max()
 
 
+def test_assumption1_angle(fd_cases):
+    from viscover.geometry.gradient import assumption1_angle
+
+    pb, pos, D, r, fd, terms, central, cells = fd_cases[CASES[6], 0]
+    want = mean_angle_deg(central, approx_gradient(cells))
+    assert assumption1_angle(pb.env, pos, density=pb.density, penalty=D) == want
+    assert 0 < want < 180
+
+
 def test_gradient_angles():
     g = np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0], [0.0, 0.0]])
     a = np.array([[2.0, 0.0], [0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
@@ -245,3 +254,45 @@ def test_grad_cli(tmp_path, capsys):
     pos.write_text(json.dumps([[1, 1], [4, 4]]))
     assert main(["grad", "scene_b", "--positions", str(pos)]) == 2
     assert "positions[1]" in capsys.readouterr().err
+
+
+def test_agent_on_the_boundary_one_sided_derivatives():
+    """An agent standing on a wall of Q_delta that ends in reflex vertices: its view runs
+    along the wall and on past its end as a shadow edge pivoting about that vertex. The
+    gradient gives the one-sided derivatives: along the wall and into the free space."""
+    from viscover.geometry.gradient import shadow_edges
+
+    pb = problem("scene_b")
+    env = pb.env
+    a, b, prev = env.edge_a, env.edge_b, env.edge_prev
+    nxt = np.argsort(prev)                       # the edge that starts where k ends
+    e = b - a
+
+    def turn(k_in, k_out):
+        return e[k_in, 0] * e[k_out, 1] - e[k_in, 1] * e[k_out, 0]
+
+    ok = [k for k in range(env.n_edges) if turn(prev[k], k) < 0 and turn(k, nxt[k]) < 0]
+    k = max(ok, key=lambda k: np.hypot(*e[k]))
+    tau = e[k] / np.hypot(*e[k])
+    inward = np.array([-tau[1], tau[0]])          # free space is on the left
+    pos = np.asarray(pb.scenario.agents, float)
+    pos[1] = a[k] + 0.3 * e[k]
+    cells = all_cells(env, pos, density=pb.density)
+    pivot, far, _, idx = shadow_edges(env, cells[1])
+    rel_ends = np.concatenate([cells[1].seg_a[idx], cells[1].seg_b[idx]])
+    assert np.hypot(*rel_ends.T).min() < 1e-12            # an edge from the agent itself
+    assert np.hypot(*pivot.T).min() > 0.1                 # pivoting about the wall's end
+    g = exact_gradient(env, pos, density=pb.density, penalty=pb.penalty, cells=cells)
+    total = free_space_mass(env, pb.density)
+    h = 1e-7 * env.scale
+
+    def H(step):
+        p = pos.copy()
+        p[1] = p[1] + step
+        return objective(env, p, density=pb.density, penalty=pb.penalty, total_mass=total)
+
+    along = (H(h * tau) - H(-h * tau)) / (2 * h)
+    into = (-3 * H(0 * tau) + 4 * H(h * inward) - H(2 * h * inward)) / (2 * h)
+    scale = np.abs(g[1]).max()
+    assert g[1] @ tau == pytest.approx(along, abs=1e-6 * scale)
+    assert g[1] @ inward == pytest.approx(into, abs=1e-5 * scale)
