@@ -379,7 +379,14 @@ def lu_commands(env: Environment, positions, *, density: Density, gain: float, d
     """
     pos = np.asarray(positions, dtype=float).reshape(-1, 2)
     graph = visibility_graph(env)
-    views = [agent_view(env, p, sensing_range=sensing_range) for p in pos]
+    views = []
+    for p in pos:
+        try:
+            views.append(agent_view(env, p, sensing_range=sensing_range))
+        except OutsideFreeSpaceError:   # inside an obstacle: sees nothing
+            if not hold_outside:
+                raise
+            views.append(AgentView(owner=p.copy(), polygon=np.zeros((0, 2))))
     shapes = [v.shape for v in views]
     for s in shapes:
         shapely.prepare(s)

@@ -6,19 +6,12 @@ import numpy as np
 import pytest
 import shapely
 
-from conftest import scenario_dict
+from test_gradient import problem
 from viscover.control.exact import exact_command, exact_commands
 from viscover.control.law import CONTROLLERS, control
-from viscover.control.problem import parse_scenario
 from viscover.geometry.gradient import all_cells, bisector_pieces, exact_gradient
 from viscover.worldsim.simulate import simulate, step_all
 from viscover.cli import main
-
-
-def problem(name, **changes):
-    d = scenario_dict(name)
-    d.update(changes)
-    return parse_scenario(d)
 
 
 def test_exact_decreases_h_where_vlvc_raises_it():
@@ -118,3 +111,17 @@ def test_simulate_cli_new_controllers(controller, capsys):
     out = capsys.readouterr().out
     assert "violations 0" in out
     assert ("projections" in out) == (controller == "exact")
+
+
+@pytest.mark.parametrize("controller", ["exact", "lu"])
+def test_agent_outside_q_delta_holds_still(controller):
+    """As for vlvc: an agent pushed into a wall gets None with hold_outside, else raises."""
+    from viscover.geometry import OutsideFreeSpaceError
+
+    pb = problem("scene_b")
+    pos = np.asarray(pb.scenario.agents, float)
+    pos[0] = [0.05, 1.0]          # inside the wall's delta-band
+    cmds = step_all(pb, pos, hold_outside=True, controller=controller)
+    assert cmds[0] is None and all(c is not None for c in cmds[1:])
+    with pytest.raises(OutsideFreeSpaceError):
+        step_all(pb, pos, controller=controller)

@@ -9,20 +9,12 @@ import pytest
 import shapely
 from shapely.geometry import LineString, Point
 
-from conftest import scenario_dict
-from test_gradient import random_positions
+from test_gradient import problem, random_positions
 from viscover.control.law import control
 from viscover.control.lu import (AgentView, agent_view, follow_path, lu_commands,
                                  region_target, shortest_path, visibility_graph,
                                  visibility_partition)
-from viscover.control.problem import parse_scenario
 from viscover.worldsim.simulate import simulate
-
-
-def problem(name, **changes):
-    d = scenario_dict(name)
-    d.update(changes)
-    return parse_scenario(d)
 
 
 def sees(region, p, q, r):
