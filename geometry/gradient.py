@@ -30,15 +30,15 @@ of its own cell, its own frontier terms, and the :class:`BisectorPieces` its nei
 send it; it trims both against each other on the common bisector, so only the pieces that
 border area invisible to one side are integrated (the rest cancels), see there.
 
-Line integrals use Gauss-Legendre rules: 12 nodes per piece, panels no longer than the
-smallest standard deviation of a Gaussian component (exact for uniform density, whose
-integrands are cubic; ~1e-14 relative for Gaussians, as in :mod:`geometry.density`).
+Line integrals use 12-node Gauss-Legendre panels, one per piece for uniform density
+(whose integrands are cubic: exact), no longer than the smallest standard deviation of a
+Gaussian component otherwise (~1e-14 relative, as in :mod:`geometry.density`).
 
-Non-differentiable configurations (Remark 1: p on an extension of an edge through a
-reflex vertex, on a bitangent, two agents with equidistant occluders, ...) have measure
-zero; there the result is the gradient of one of the adjacent smooth pieces. An agent on
-dQ_delta gets the one-sided derivative of the directions that stay in Q_delta (the edges
-through it are static walls).
+Non-differentiable configurations (Remark 1: p on the extension of an edge of Q_delta
+through a reflex vertex, on a line through two reflex vertices, a bisector through a
+reflex vertex, ...) have measure zero; there the result is that of whichever smooth piece
+the cell computation lands on, not a generalized gradient. An agent on dQ_delta gets the
+one-sided derivatives for the directions that stay in Q_delta (tested).
 
 No I/O; inputs are never modified.
 """
@@ -59,9 +59,9 @@ from .objective import coverage_cost, free_space_mass
 
 __all__ = [
     "WALL", "SHADOW", "BISECTOR", "BisectorPieces", "GradientTerms", "all_cells",
-    "objective", "shadow_edges", "edge_kinds", "cell_boundary_terms", "bisector_pieces", "local_gradient",
-    "exact_gradient", "gradient_terms", "approx_gradient", "gradient_angles",
-    "mean_angle_deg", "assumption1_angle",
+    "objective", "shadow_edges", "edge_kinds", "cell_boundary_terms", "bisector_pieces",
+    "local_gradient", "exact_gradient", "gradient_terms", "approx_gradient",
+    "gradient_angles", "mean_angle_deg", "assumption1_angle",
 ]
 
 #: Edge kinds of a cell boundary (see :func:`edge_kinds`).
@@ -107,13 +107,6 @@ def _segment_rule(a: np.ndarray, b: np.ndarray, h: float):
     return pts, w.ravel(), owner, t * length[owner]
 
 
-def _sum_by(owner: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    out = np.zeros((n, 2))
-    if len(owner):
-        np.add.at(out, owner, values)
-    return out
-
-
 # --------------------------------------------------------------------------- cells, H
 
 def all_cells(env: Environment, positions, *, density: Density,
@@ -154,8 +147,8 @@ def shadow_edges(env: Environment, cell: Cell):
 
     An agent on dQ_delta sees along the wall it stands on, and past the wall's end the
     same edge of its visibility polygon continues as a shadow edge: such an edge is cut
-    at the vertices of Q_delta on it, and only the part beyond the last wall piece
-    pivots (about that vertex). A shadow part that would pivot about the agent itself
+    at the vertices of Q_delta on it, and only the part from the first piece off the
+    wall outwards pivots (about that vertex). A shadow part that would pivot about the agent itself
     (the agent at the occluding vertex: Remark 1's non-differentiable case) is left out.
     """
     empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=int))
