@@ -21,6 +21,10 @@ Baselines (paper Table I), with no step limiting, so that their failures show:
 Voronoi cell projected to the closest point of Q_delta, approached in a straight line (no
 path planner). An agent that ends up outside Q_delta computes its visibility from the
 nearest point of Q_delta (it cannot see from inside a wall), but moves from where it is.
+
+``exact`` (after Marier et al., :mod:`.exact`) and ``lu`` (after Lu et al., :mod:`.lu`)
+need more than the neighbours' positions (their cells' bisector pieces, their
+visibility polygons), so they have entry points of their own.
 """
 
 from __future__ import annotations
@@ -33,18 +37,24 @@ import numpy as np
 from viscover.geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
                       compute_voronoi_cell, radial_extent)
 
-__all__ = ["Command", "Controller", "control", "CONTROLLERS"]
+__all__ = ["Command", "Controller", "control", "CONTROLLERS", "NEEDS_NEIGHBOR_DATA"]
 
 
 class Controller(str, enum.Enum):
-    """The control laws: this paper's and the baselines of Table I."""
+    """The control laws: this paper's, the baselines, and the two methods Table I
+    compares with (``exact`` after Marier et al., ``lu`` after Lu et al.)."""
 
     VLVC = "vlvc"
     LLOYD = "lloyd"
     PROJECTED = "projected"
+    EXACT = "exact"
+    LU = "lu"
 
 
 CONTROLLERS = tuple(c.value for c in Controller)
+#: Controllers that need more than the neighbours' positions; their entry points.
+NEEDS_NEIGHBOR_DATA = {"exact": "viscover.control.exact.exact_command",
+                       "lu": "viscover.control.lu.lu_command"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,6 +89,9 @@ def control(env: Environment, position, neighbors, *, density: Density, gain: fl
         controller = Controller(controller)
     except ValueError:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}") from None
+    if controller.value in NEEDS_NEIGHBOR_DATA:
+        raise ValueError(f"controller {controller.value!r} needs its neighbours' data, not only "
+                         f"their positions: use {NEEDS_NEIGHBOR_DATA[controller.value]}")
     if controller is Controller.LLOYD:
         cell = compute_voronoi_cell(env, p, neighbors, density=density,
                                     sensing_range=sensing_range)
