@@ -48,7 +48,7 @@ class CellResult:
     rho: float = 0.0
     neighbors: tuple[int, ...] = ()
     support: tuple[float, ...] = (0.0,) * DIRECTIONS
-    outline: tuple[tuple[float, float], ...] = ()
+    outline: list = ()
     error: str = ""
 
     @property
@@ -95,7 +95,7 @@ def cell_support(cell) -> np.ndarray:
     return support_samples_from(pts, arcs, float(cell.sensing_range or 0.0))
 
 
-def outline(cell, max_points: int = 400) -> tuple[tuple[float, float], ...]:
+def outline(cell, max_points: int = 400) -> list[list[float]]:
     """The cell's boundary for viewers: the exact ring, or ring ∩ range disc sampled."""
     if cell.sensing_range is None or not len(cell.arc_theta1):
         ring = cell.ring
@@ -110,4 +110,4 @@ def outline(cell, max_points: int = 400) -> tuple[tuple[float, float], ...]:
         ring = rel[order] + cell.position
     if len(ring) > max_points:
         ring = ring[:: int(np.ceil(len(ring) / max_points))]
-    return tuple((float(x), float(y)) for x, y in ring)
+    return ring.tolist()

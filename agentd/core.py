@@ -58,12 +58,14 @@ from .counters import Counters
 from .knowledge import DIRECTIONS, Knowledge, as_samples
 from .tiles import TileGrid, tile_size_for
 
-__all__ = ["AgentConfig", "AgentCore", "Phase", "EXIT_OK", "EXIT_GONE"]
+__all__ = ["AgentConfig", "AgentCore", "Phase", "EXIT_OK", "EXIT_GONE", "RUNTIME_CONTROLLERS"]
 
 log = logging.getLogger("agentd")
 
 EXIT_OK = 0
 EXIT_GONE = 3  # worldsim or the router gone for longer than allowed
+#: The controllers an agent can run from its neighbours' positions alone.
+RUNTIME_CONTROLLERS = ("vlvc", "lloyd", "projected")
 
 
 class Phase(enum.Enum):
@@ -519,7 +521,7 @@ class AgentCore:
         for k, pm in box.items():
             # a position from a non-contact is still that agent's true position now
             tk.known[k] = np.asarray(pm.position, float)
-            self.know.record(k, pm.position, as_samples(pm.listen), tk.ann)
+            self.know.record(k, pm.position, pm.listen)
         self.know.settle()  # contacts not heard from (timed out) are unknown now
         self._compute(tk)
 
@@ -672,7 +674,7 @@ class AgentCore:
         self.dead -= set(q.found)  # it answered for this tick: it is alive
         for k, f in q.found.items():
             tk.known[k] = np.asarray(f.position, float)
-            self.know.record(k, f.position, as_samples(f.listen), self.know.announce)
+            self.know.record(k, f.position, f.listen)
         self.know.after_query(q.radius)
         self._compute(tk)
 

@@ -19,8 +19,8 @@ import sys
 import time
 
 from viscover.agentd.compute import run_job
-from viscover.agentd.core import AgentConfig, AgentCore
-from viscover.control.law import CONTROLLERS, Controller
+from viscover.agentd.core import RUNTIME_CONTROLLERS, AgentConfig, AgentCore
+from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode
 from viscover.control.problem import ScenarioError, load_scenario
 from viscover.protocol.keys import RunKeys
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--comm", choices=[c.value for c in Comm], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
     ap.add_argument("--hz", type=_positive("--hz"), default=20.0, help="realtime control rate")
-    ap.add_argument("--controller", choices=list(CONTROLLERS), default="vlvc",
+    ap.add_argument("--controller", choices=list(RUNTIME_CONTROLLERS), default="vlvc",
                     help="vlvc: this paper; the others: baselines (see viscover.control.law)")
     ap.add_argument("--map", choices=[m.value for m in MapMode], default="known", dest="map_mode",
                     help="known: the scenario's map; sensed: only worldsim's scans (uniform phi)")

@@ -66,8 +66,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Partner", "Knowledge", "DIRECTIONS", "support_samples_from", "support_bound",
-           "support_bound_max", "as_samples"]
+__all__ = ["Partner", "Knowledge", "Support", "DIRECTIONS", "support_samples_from",
+           "support_bound", "support_bound_max", "as_samples"]
 
 #: Directions at which a cell's support function is sampled and announced.
 DIRECTIONS = 16
@@ -105,47 +105,67 @@ def as_samples(values) -> np.ndarray:
     return np.full(DIRECTIONS, float(v.max()) if v.size else 0.0)
 
 
-def _apex(h: np.ndarray, k: int) -> tuple[float, float]:
-    """The apex of the half-planes x.u_k <= h_k and x.u_k+1 <= h_k+1."""
-    a, b = _THETA[k], _THETA[k] + _ALPHA
-    hk, hn = h[k], h[(k + 1) % DIRECTIONS]
-    return ((hk * math.sin(b) - hn * math.sin(a)) / _SIN_ALPHA,
-            (hn * math.cos(a) - hk * math.cos(b)) / _SIN_ALPHA)
+_SIN_A, _COS_A = np.sin(_THETA), np.cos(_THETA)
+_SIN_B, _COS_B = np.sin(_THETA + _ALPHA), np.cos(_THETA + _ALPHA)
+_NEXT = (np.arange(DIRECTIONS) + 1) % DIRECTIONS
 
 
-def support_bound(h: np.ndarray, theta: float) -> float:
+class Support:
+    """An announcement: support samples with the wedge apexes between them, computed
+    once (a pair is evaluated every tick against the same announcement)."""
+
+    __slots__ = ("h", "ax", "ay", "norm", "angle", "hmax", "hmin")
+
+    def __init__(self, samples):
+        h = as_samples(samples)
+        hn = h[_NEXT]
+        self.h = h
+        ax = (h * _SIN_B - hn * _SIN_A) / _SIN_ALPHA
+        ay = (hn * _COS_A - h * _COS_B) / _SIN_ALPHA
+        norm = np.hypot(ax, ay)
+        self.ax, self.ay, self.norm = ax.tolist(), ay.tolist(), norm.tolist()
+        self.angle = np.mod(np.arctan2(ay, ax), _TWO_PI).tolist()
+        self.hmax = float(norm.max())     # no bound anywhere exceeds this
+        self.hmin = float(h.min())        # and none is below this (a + b >= 1 in a gap)
+
+    def bound(self, theta: float) -> float:
+        theta %= _TWO_PI
+        k = min(int(theta / _ALPHA), DIRECTIONS - 1)
+        return self.ax[k] * math.cos(theta) + self.ay[k] * math.sin(theta)
+
+    def bound_max(self, theta0: float, theta1: float) -> float:
+        if theta1 - theta0 >= _TWO_PI:
+            return self.hmax
+        best = max(self.bound(theta0), self.bound(theta1))
+        start = theta0 % _TWO_PI
+        end = start + (theta1 - theta0)
+        k = int(start / _ALPHA)
+        while k * _ALPHA < end:
+            lo, hi = max(start, k * _ALPHA), min(end, (k + 1) * _ALPHA)
+            j = k % DIRECTIONS
+            phi = self.angle[j]
+            # the apex's own direction, if it lies in this piece, is where the bound peaks
+            if lo <= phi <= hi or lo <= phi + _TWO_PI <= hi or lo <= phi - _TWO_PI <= hi:
+                best = max(best, self.norm[j])
+            k += 1
+        return best
+
+
+def support_bound(h, theta: float) -> float:
     """An upper bound of the support function at angle ``theta`` from its samples."""
-    theta %= _TWO_PI
-    k = min(int(theta / _ALPHA), DIRECTIONS - 1)
-    x, y = _apex(h, k)
-    return x * math.cos(theta) + y * math.sin(theta)
+    return Support(h).bound(theta)
 
 
-def support_bound_max(h: np.ndarray, theta0: float, theta1: float) -> float:
+def support_bound_max(h, theta0: float, theta1: float) -> float:
     """The largest value of :func:`support_bound` over the angles [theta0, theta1]."""
-    if theta1 - theta0 >= _TWO_PI:
-        return float(max(math.hypot(*_apex(h, k)) for k in range(DIRECTIONS)))
-    best = max(support_bound(h, theta0), support_bound(h, theta1))
-    start = theta0 % _TWO_PI
-    end = start + (theta1 - theta0)
-    k = int(start / _ALPHA)
-    while k * _ALPHA < end:
-        lo, hi = max(start, k * _ALPHA), min(end, (k + 1) * _ALPHA)
-        x, y = _apex(h, k % DIRECTIONS)
-        phi = math.atan2(y, x) % _TWO_PI
-        # the apex's own direction, if it lies in this piece, is where the bound peaks
-        for p in (phi, phi + _TWO_PI, phi - _TWO_PI):
-            if lo <= p <= hi:
-                best = max(best, math.hypot(x, y))
-        k += 1
-    return float(best)
+    return Support(h).bound_max(theta0, theta1)
 
 
 @dataclass
 class Partner:
     position: np.ndarray
-    ann_theirs: np.ndarray
-    ann_mine: np.ndarray
+    ann_theirs: Support
+    ann_mine: Support
 
 
 class Knowledge:
@@ -164,6 +184,7 @@ class Knowledge:
         self._max_step = 0.0                    # s into this tick
         self._step_before = 0.0                 # s into the previous tick
         self.announce = np.zeros(DIRECTIONS)    # support samples carried by this tick's messages
+        self._announce_support = Support(self.announce)
         self._position_prev: np.ndarray | None = None
         self.position: np.ndarray | None = None
         self.tick: int | None = None
@@ -177,19 +198,26 @@ class Knowledge:
 
     def pair_needed(self, me, them, ann_mine, ann_theirs, s1: float, s2: float) -> bool:
         """The symmetric exchange rule of a pair (both sides compute the same value)."""
-        rel = np.asarray(them, float) - np.asarray(me, float)
-        d = float(math.hypot(rel[0], rel[1]))
+        mine = ann_mine if isinstance(ann_mine, Support) else Support(ann_mine)
+        theirs = ann_theirs if isinstance(ann_theirs, Support) else Support(ann_theirs)
+        dx, dy = float(them[0]) - float(me[0]), float(them[1]) - float(me[1])
+        d = math.hypot(dx, dy)
         if d > self._cap(s2):
             return False
-        if d <= 2.0 * s2:
+        reach = d - 2.0 * s2
+        if reach <= 0.0:
             return True
-        theta = math.atan2(rel[1], rel[0])
+        scale, slack = 2.0 * (1.0 + self.margin), GROWTH * (s1 + s2)
+        # exact shortcuts: no bound exceeds hmax, none is below hmin
+        if reach > scale * max(mine.hmax, theirs.hmax) + slack:
+            return False
+        if reach <= scale * max(mine.hmin, theirs.hmin) + slack:
+            return True
+        theta = math.atan2(dy, dx)
         half = math.asin(min(1.0, 2.0 * s2 / d))
-        h_me = support_bound_max(as_samples(ann_mine), theta - half, theta + half)
-        h_them = support_bound_max(as_samples(ann_theirs), theta + math.pi - half,
-                                   theta + math.pi + half)
-        need = 2.0 * (1.0 + self.margin) * max(h_me, h_them) + GROWTH * (s1 + s2)
-        return d - 2.0 * s2 <= need
+        h = max(mine.bound_max(theta - half, theta + half),
+                theirs.bound_max(theta + math.pi - half, theta + math.pi + half))
+        return reach <= scale * h + slack
 
     def begin_tick(self, tick: int, position, max_step: float) -> list[int]:
         """Start tick ``tick`` at ``position``; returns the contacts (sorted ids)."""
@@ -267,22 +295,28 @@ class Knowledge:
         self.isotropic = 0.0
         self.ghosts.clear()
 
-    def record(self, peer: int, position, ann_theirs, ann_mine, *, tick: int | None = None) -> None:
-        """An exchange with ``peer`` (values merge by max within a tick).
+    def record(self, peer: int, position, ann_theirs, ann_mine=None, *,
+               tick: int | None = None) -> None:
+        """An exchange with ``peer`` (values merge by max within a tick). ``ann_mine``:
+        what this agent announced to it (default: its announcement of this tick).
 
         ``tick`` may name the tick just closed (a discovery query that reached us after
         we finished it); the record then goes to that tick's partners.
         """
         table = self.previous if (tick is not None and tick == self.closed_tick) else self.current
         pos = np.asarray(position, dtype=float)
-        theirs, mine = as_samples(ann_theirs), as_samples(ann_mine)
+        theirs = ann_theirs if isinstance(ann_theirs, Support) else Support(ann_theirs)
+        if ann_mine is None or ann_mine is self.announce:
+            mine = self._announce_support  # what this agent announces this tick
+        else:
+            mine = ann_mine if isinstance(ann_mine, Support) else Support(ann_mine)
         old = table.get(peer)
         if old is None:
             table[peer] = Partner(pos, theirs, mine)
         else:
             old.position = pos
-            old.ann_theirs = np.maximum(old.ann_theirs, theirs)
-            old.ann_mine = np.maximum(old.ann_mine, mine)
+            old.ann_theirs = Support(np.maximum(old.ann_theirs.h, theirs.h))
+            old.ann_mine = Support(np.maximum(old.ann_mine.h, mine.h))
         if table is self.current and peer in self.ghosts:
             del self.ghosts[peer]
 
@@ -310,10 +344,11 @@ class Knowledge:
         tol = 1.0 + 1e-12
         if 2.0 * rho > self.isotropic * tol:
             return False
-        h = as_samples(samples)
+        sup = None
         for q, u in self.ghosts.values():
             lower, a, b = self._ghost_span(q, u)
-            if 2.0 * support_bound_max(h, a, b) > lower * tol:
+            sup = sup or Support(samples)
+            if 2.0 * sup.bound_max(a, b) > lower * tol:
                 return False
         return True
 
@@ -345,5 +380,6 @@ class Knowledge:
         self.previous = self.current
         self.current = {}
         self.announce = as_samples(samples).copy()
+        self._announce_support = Support(self.announce)
         self._position_prev = self.position
         self.closed_tick = self.tick

@@ -133,7 +133,7 @@ class MemoryBus:
     _subs: _Index = field(default_factory=_Index)
     _queryables: _Index = field(default_factory=_Index)
     _tokens: dict[str, int] = field(default_factory=dict)
-    _live_subs: list[tuple[str, Callable[[str, bool], None]]] = field(default_factory=list)
+    _live_subs: dict[str, list[Callable[[str, bool], None]]] = field(default_factory=dict)
     _queries: dict[int, _Pending] = field(default_factory=dict)
     _next_query: int = 0
     puts: int = 0
@@ -220,24 +220,25 @@ class MemoryBus:
     def declare_token(self, key: str) -> None:
         self._tokens[key] = self._tokens.get(key, 0) + 1
         if self._tokens[key] == 1:
-            for expr, cb in self._live_subs:
-                if keyexpr_matches(expr, key):
-                    self.queue.append((cb, key, True))
+            self._live_event(key, True)
 
     def undeclare_token(self, key: str) -> None:
         n = self._tokens.get(key, 0)
         if n <= 1:
             self._tokens.pop(key, None)
             if n == 1:
-                for expr, cb in self._live_subs:
-                    if keyexpr_matches(expr, key):
-                        self.queue.append((cb, key, False))
+                self._live_event(key, False)
         else:
             self._tokens[key] = n - 1
 
+    def _live_event(self, key: str, alive: bool) -> None:
+        for expr, callbacks in self._live_subs.items():   # few distinct expressions
+            if keyexpr_matches(expr, key):
+                self.queue.extend((cb, key, alive) for cb in callbacks)
+
     def subscribe_liveliness(self, expr: str, callback: Callable[[str, bool], None]) -> None:
         """With history: the tokens that exist now are delivered first."""
-        self._live_subs.append((expr, callback))
+        self._live_subs.setdefault(expr, []).append(callback)
         for key in sorted(self._tokens):
             if keyexpr_matches(expr, key):
                 self.queue.append((callback, key, True))

@@ -186,8 +186,16 @@ def commload(run: Run) -> dict:
             if pc.sent_msgs != raw and not run.log.truncated:
                 disagreements.append({"agent": i, "peer": int(peer), "counter": pc.sent_msgs,
                                       "recorded": raw})
+    # the paper's floor: an agent needs only its VLVC neighbours' positions
+    agent_ticks = sum(len(run.states[t]) for t in ticks)
+    degrees = [len(c.neighbors) for t in ticks for c in run.cmds.get(t, {}).values()]
+    msgs = len(run.pos) / agent_ticks if agent_ticks else 0.0
+    degree = float(np.mean(degrees)) if degrees else 0.0
     return {"agents": agents, "broadcast_peers": n - 1, "counters_checked": len(run.stats),
-            "disagreements": disagreements, "truncated": run.log.truncated}
+            "disagreements": disagreements, "truncated": run.log.truncated,
+            "pos_msgs_per_agent_tick": msgs, "mean_vlvc_degree": degree,
+            "ratio_to_degree": msgs / degree if degree > 0 else None,
+            "queries_per_agent_tick": sum(queries.values()) / agent_ticks if agent_ticks else 0.0}
 
 
 def verify(run: Run) -> dict:

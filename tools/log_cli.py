@@ -179,6 +179,11 @@ def cmd_commload(args) -> int:
                   f"{a['recv_msgs']['max']:<5} {a['peers']['mean']:>7.2f} "
                   f"{a['peers']['mean'] / max(n1, 1):>6.0%} {a['vlvc_degree']:>7.2f} "
                   f"{a['queries_per_tick']:>12.2f}")
+        ratio = rep["ratio_to_degree"]
+        print(f"position messages per agent per tick {rep['pos_msgs_per_agent_tick']:.2f}, mean "
+              f"VLVC degree {rep['mean_vlvc_degree']:.2f}: "
+              + (f"{ratio:.2f}x the degree" if ratio is not None else "no neighbours")
+              + f"; discovery queries per agent per tick {rep['queries_per_agent_tick']:.2f}")
         if rep["disagreements"]:
             print(f"WARNING: {len(rep['disagreements'])} disagreements between the raw traffic "
                   f"and the agents' counters, e.g. {rep['disagreements'][0]}")
