@@ -84,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds to hold still without a router before exiting (status 3)")
     ap.add_argument("--world-timeout", type=_positive("--world-timeout"), default=10.0,
                     help="seconds to wait for a vanished worldsim before exiting (status 3)")
+    ap.add_argument("--profile-out", metavar="FILE",
+                    help="benchmarking: at exit, write this agent's CPU time (cell jobs, zenoh's "
+                         "threads, the rest) and its ticks as JSON")
     ap.add_argument("--log-level", default="WARNING",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
@@ -127,7 +130,25 @@ def main(argv=None) -> int:
             compute_delay=args.delay_ms / 1000.0)
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())
-        return driver.run()
+        code = driver.run()
+    if args.profile_out:
+        _write_profile(args.profile_out, driver, core)
+    return code
+
+
+def _write_profile(path, driver, core) -> None:
+    """CPU seconds split into the cell jobs, zenoh's threads (the network and the
+    callbacks that enqueue) and the rest of the main thread (the core: decode, decide,
+    encode), with the ticks they were spent on."""
+
+    from viscover.tools.fileio import atomic_write_json
+
+    atomic_write_json(path, {
+        "agent": core.id, "ticks": core.closed_tick + 1 if core.closed_tick >= 0 else 0,
+        "cpu_s": driver.cpu_process, "cell_s": driver.cpu_compute,
+        "messaging_s": max(driver.cpu_process - driver.cpu_main, 0.0),
+        "rest_s": max(driver.cpu_main - driver.cpu_compute, 0.0),
+        "sent_msgs": core.counters.sent_msgs, "recv_msgs": core.counters.recv_msgs})
 
 
 if __name__ == "__main__":

@@ -87,6 +87,10 @@ class ZenohDriver:
         self._raw = dict(raw or {})
         self._compute_delay = compute_delay
         self._late: list[tuple[float, Computed]] = []
+        #: CPU seconds: the main thread's inside Compute jobs, and all of it
+        self.cpu_compute = 0.0
+        self.cpu_main = 0.0
+        self.cpu_process = 0.0
         self.pubs = PublisherCache(session, wait_for=publisher_wait)
         self._queryables: dict[str, zenoh.Queryable] = {}
         self._gets: dict[int, list] = {}
@@ -134,7 +138,9 @@ class ZenohDriver:
                         self._queryables[key] = self.s.declare_queryable(
                             key, _direct(self._on_query), complete=False)
                 case Compute(request=req, job=job):
+                    c0 = time.thread_time()
                     result = Computed(req, self._compute(job))
+                    self.cpu_compute += time.thread_time() - c0
                     if self._compute_delay > 0:
                         self._late.append((time.monotonic() + self._compute_delay, result))
                     else:
@@ -211,6 +217,7 @@ class ZenohDriver:
         token = lv.declare_token(self._token_key) if self._token_key else None
         watch = _Watch(s, self.events, self._stop, router_zid(s))
         watch.start()
+        main0, proc0 = time.thread_time(), time.process_time()
         try:
             while self.exit_code is None:
                 deadline = self.core.deadline()
@@ -234,6 +241,8 @@ class ZenohDriver:
                     self._timer()
             return self.exit_code
         finally:
+            self.cpu_main = time.thread_time() - main0
+            self.cpu_process = time.process_time() - proc0
             self._stop.set()
             if token is not None:
                 token.undeclare()
