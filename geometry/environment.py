@@ -30,6 +30,8 @@ __all__ = ["Environment", "build_environment", "contract", "DEFAULT_ARC_SEGMENTS
 
 #: Segments per quarter circle on the arcs of Q_delta (GEOS ``quad_segs``).
 DEFAULT_ARC_SEGMENTS = 8
+#: Maps with more edges than this get a spatial index of their edges (see edges_in_box).
+INDEX_MIN_EDGES = 128
 
 
 def _polygons(geom) -> list[Polygon]:
@@ -100,10 +102,44 @@ class Environment:
     scale: float
     tol: float
     _region_boundary: object = field(repr=False)
+    #: derived data built on first use (edge index, reflex flags): a per-tick map from a
+    #: scan that is used for one cell never pays for them
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_edges(self) -> int:
         return len(self.edge_a)
+
+    @property
+    def edge_reflex(self) -> np.ndarray:
+        """True where the vertex ``edge_a[k]`` is not a strictly convex corner of Q_delta.
+
+        Reflex vertices (and, conservatively, flat ones) are where the free space stops
+        being locally convex; the cell code's convex fast path needs none inside a cell.
+        """
+        out = self._cache.get("reflex")
+        if out is None:
+            d_out = self.edge_b - self.edge_a
+            d_in = d_out[self.edge_prev]
+            cross = d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]
+            size = np.hypot(*d_in.T) * np.hypot(*d_out.T)
+            out = self._cache["reflex"] = cross <= 1e-12 * size
+        return out
+
+    def edges_in_box(self, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+        """Indices (ascending) of the edges whose bounding box meets [x0, x1] x [y0, y1].
+
+        Maps of up to ``INDEX_MIN_EDGES`` edges return every index (filtering them with
+        numpy costs less than a query); larger ones use an STRtree built on first use.
+        """
+        n = self.n_edges
+        if n <= INDEX_MIN_EDGES:
+            return np.arange(n)
+        tree = self._cache.get("tree")
+        if tree is None:
+            tree = self._cache["tree"] = shapely.STRtree(
+                shapely.linestrings(np.stack([self.edge_a, self.edge_b], axis=1)))
+        return np.sort(tree.query(shapely.box(x0, y0, x1, y1)))
 
     def clearance(self, points) -> np.ndarray:
         """Signed distance to dQ: positive inside Q, negative outside (exact, GEOS)."""

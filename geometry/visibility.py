@@ -60,7 +60,7 @@ def point_segment_distance(p, a, b) -> np.ndarray:
     return np.hypot(c[:, 0] - p[0], c[:, 1] - p[1])
 
 
-def _wedges_at(env: Environment, p, incident: np.ndarray, tol: float) -> list[tuple[float, float]]:
+def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, float]]:
     """Wedges (start angle, sweep) of directions that enter Q_delta from boundary point p.
 
     The entering directions are the *intersection* of the wedges (see :func:`_in_wedges`):
@@ -69,7 +69,7 @@ def _wedges_at(env: Environment, p, incident: np.ndarray, tol: float) -> list[tu
     of Q_delta narrower than 2 tol) can leave only between both. (A union let rays from
     p 1e-8 from both walls of a right-angle corner run through the walls.)"""
     a, b, prev = env.edge_a, env.edge_b, env.edge_prev
-    inc = set(int(k) for k in np.flatnonzero(incident))
+    inc = set(int(k) for k in incident)  # indices of the edges within tol of p
 
     def following(k: int) -> int:
         return int(np.flatnonzero(prev == k)[0])
@@ -133,49 +133,66 @@ def _in_wedges(angles: np.ndarray, wedges) -> np.ndarray:
     return ok
 
 
-def _ranges(starts: np.ndarray, stops: np.ndarray):
-    """Concatenate arange(start, stop) for each pair; returns (index, owner)."""
+def _ranges(starts: np.ndarray, stops: np.ndarray, n_owners: int | None = None):
+    """Concatenate arange(start, stop) for each pair; returns (index, owner).
+
+    With ``n_owners`` the pairs come in blocks of that many, and the owner is the
+    position within a block (pair ``k`` belongs to ``k % n_owners``)."""
     counts = np.maximum(stops - starts, 0)
     total = int(counts.sum())
     owner = np.repeat(np.arange(len(starts)), counts)
     offs = np.cumsum(counts) - counts
-    idx = np.arange(total) - np.repeat(offs, counts) + np.repeat(starts, counts)
+    idx = np.arange(total) - np.repeat(offs - starts, counts)
+    if n_owners is not None:
+        owner %= n_owners
     return idx, owner
 
 
-def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray):
-    """One angular sweep over the front-facing edges [a, b]; returns (vertices, max radius).
+def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | None = None):
+    """One angular sweep over the front-facing edges [a, b]; returns (vertices, hit).
 
     ``seg_dist`` holds each edge's distance from ``p`` (the nearest a hit can be).
+    ``hit[i]`` is the edge seen in interval ``i`` (between vertices ``2i`` and ``2i+1``),
+    -1 where nothing is seen.
+
+    The first ``n_walls`` edges (all by default) are walls. Any others bound the region
+    of interest (the cell's Voronoi polygon, closed around ``p``): they are seen where no
+    wall comes first, and since they close the region, no ray misses everything.
 
     A ray that hits no edge ends at ``far``; pass ``far=0`` when nothing may be missed
     (no sensing range: from a point of the bounded Q_delta every entering ray hits a
     wall, so a miss can only be a zero-width sliver of fp noise, and 0 keeps it inside).
+    A sliver (an interval between wall events narrower than ``_SLIVER``) that meets no
+    wall sees nothing, whatever bounds it.
 
     Each edge is tested only against the rays of the intervals its angular span covers
     (a searchsorted range), so the work is O((n + P) log n) with P the total depth
     complexity, instead of rays x edges.
     """
+    n_all = len(a)
+    n_walls = n_all if n_walls is None else n_walls
     rel_a = a - p
     rel_b = b - p
     th_a = np.arctan2(rel_a[:, 1], rel_a[:, 0])
     th_b = np.arctan2(rel_b[:, 1], rel_b[:, 0])
-    ang = np.concatenate([th_a, th_b, np.linspace(-math.pi, math.pi, 7)[:-1]])
+    fixed = [-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3]
     for start, sweep in wedges:
-        ang = np.append(ang, [start, start + sweep])
-    ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
-    keep = np.concatenate([[True], np.diff(ang) > _ANGLE_MERGE])
-    ang = ang[keep]
-    if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
-        ang = ang[:-1]
+        fixed += [start, start + sweep]
+    # Voronoi edges chain head to tail: their start angles are all their events
+    wall_ang = _merge_angles(np.concatenate([th_a[:n_walls], th_b[:n_walls], fixed]))
+    ang = wall_ang if n_walls == n_all else _merge_angles(np.concatenate([wall_ang,
+                                                                          th_a[n_walls:]]))
     lo = ang
     hi = np.append(ang[1:], ang[0] + _TWO_PI)
     mid = 0.5 * (lo + hi)
     n_int = len(lo)
+    cos_lo, sin_lo = np.cos(lo), np.sin(lo)
+    cos_hi, sin_hi = np.cos(hi), np.sin(hi)
     t_lo = np.full(n_int, far)
     t_hi = np.full(n_int, far)
-    hit_ray = np.zeros(0, dtype=int)  # intervals whose ray met an edge
-    if len(a):
+    hit = np.full(n_int, -1)
+    wall_seen = np.zeros(n_int, dtype=bool)
+    if n_all:
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
         # a hit on edge k lies between these distances from p; clamping to them keeps a
@@ -191,59 +208,128 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray):
         i0 = np.searchsorted(mid, s0, side="right")
         i1 = np.searchsorted(mid, s1, side="left")
         j1 = np.searchsorted(mid, s1 - _TWO_PI, side="left")
-        ray1, edge1 = _ranges(i0, i1)
-        ray2, edge2 = _ranges(np.zeros_like(j1), j1)
-        ray = np.concatenate([ray1, ray2])
-        edge = np.concatenate([edge1, edge2])
+        ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]), np.concatenate([i1, j1]),
+                            n_all)
         if len(ray):
-            dm_x = np.cos(mid[ray])
-            dm_y = np.sin(mid[ray])
-            den = dm_x * e[edge, 1] - dm_y * e[edge, 0]
+            den = np.cos(mid)[ray] * e[edge, 1] - np.sin(mid)[ray] * e[edge, 0]
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = cae[edge] / den
             t = np.where((den != 0) & (t > 0), np.clip(t, t_min[edge], t_max[edge]), np.inf)
+            ok = np.isfinite(t)
+            wall_seen[ray[ok & (edge < n_walls)]] = True
             order = np.lexsort((t, ray))
             ray_s = ray[order]
-            first = np.concatenate([[True], ray_s[1:] != ray_s[:-1]])
-            hit_ray = ray_s[first]
-            hit_edge = edge[order][first]
-            hit_t = t[order][first]
-            ok = np.isfinite(hit_t)
-            hit_ray, hit_edge = hit_ray[ok], hit_edge[ok]
-            for arr, angles in ((t_lo, lo[hit_ray]), (t_hi, hi[hit_ray])):
-                eh = e[hit_edge]
-                den_b = np.cos(angles) * eh[:, 1] - np.sin(angles) * eh[:, 0]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    tt = cae[hit_edge] / den_b
-                tt = np.clip(tt, t_min[hit_edge], t_max[hit_edge])
-                arr[hit_ray] = np.where(np.isfinite(tt), tt, hit_t[ok])
-    missed = np.ones(n_int, dtype=bool)
-    missed[hit_ray] = False
-    # a sliver no edge covers exists only by fp noise (the same point's angle computed
-    # two ways): nothing is seen through it, whatever the range
-    sliver = missed & ((hi - lo) < _SLIVER)
-    t_lo[sliver] = 0.0
-    t_hi[sliver] = 0.0
-    infeasible = ~_in_wedges(mid, wedges)
-    t_lo[infeasible] = 0.0
-    t_hi[infeasible] = 0.0
+            first = np.ones(len(ray_s), dtype=bool)
+            first[1:] = ray_s[1:] != ray_s[:-1]
+            sel = order[first]
+            sel = sel[ok[sel]]
+            hit_ray, hit_edge = ray[sel], edge[sel]
+            hit[hit_ray] = hit_edge
+            # the interval's bounding rays meet the edge's line at exact intersections
+            he2 = np.tile(hit_edge, 2)
+            cos_b = np.concatenate([cos_lo[hit_ray], cos_hi[hit_ray]])
+            sin_b = np.concatenate([sin_lo[hit_ray], sin_hi[hit_ray]])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = cae[he2] / (cos_b * e[he2, 1] - sin_b * e[he2, 0])
+            tt = np.clip(tt, t_min[he2], t_max[he2])
+            tt = np.where(np.isfinite(tt), tt, np.tile(t[sel], 2))
+            m = len(hit_ray)
+            t_lo[hit_ray] = tt[:m]
+            t_hi[hit_ray] = tt[m:]
+    # a sliver no wall covers exists only by fp noise (the same point's angle computed
+    # two ways): nothing is seen through it, whatever the range or the region
+    if n_walls == n_all:
+        narrow = (hi - lo) < _SLIVER
+    else:
+        k = np.searchsorted(wall_ang, mid, side="right")
+        w_hi = np.append(wall_ang, wall_ang[0] + _TWO_PI)[k]
+        w_lo = np.concatenate([[wall_ang[-1] - _TWO_PI], wall_ang])[k]
+        narrow = (w_hi - w_lo) < _SLIVER
+    blind = (narrow & ~wall_seen) | ~_in_wedges(mid, wedges)
+    t_lo[blind] = 0.0
+    t_hi[blind] = 0.0
+    hit[blind] = -1
     pts = np.empty((2 * n_int, 2))
-    pts[0::2, 0] = p[0] + t_lo * np.cos(lo)
-    pts[0::2, 1] = p[1] + t_lo * np.sin(lo)
-    pts[1::2, 0] = p[0] + t_hi * np.cos(hi)
-    pts[1::2, 1] = p[1] + t_hi * np.sin(hi)
-    radius = float(max(t_lo.max(initial=0.0), t_hi.max(initial=0.0)))
-    return pts, radius
+    pts[0::2, 0] = p[0] + t_lo * cos_lo
+    pts[0::2, 1] = p[1] + t_lo * sin_lo
+    pts[1::2, 0] = p[0] + t_hi * cos_hi
+    pts[1::2, 1] = p[1] + t_hi * sin_hi
+    return pts, hit
+
+
+def _merge_angles(ang: np.ndarray) -> np.ndarray:
+    """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped."""
+    ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
+    keep = np.ones(len(ang), dtype=bool)
+    keep[1:] = np.diff(ang) > _ANGLE_MERGE
+    ang = ang[keep]
+    if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
+        ang = ang[:-1]
+    return ang
+
+
+def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
+    """Which ring vertices to keep: those more than tol from their predecessor (one, at
+    least)."""
+    step = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T)
+    keep = step > tol
+    if not keep.any():
+        keep[0] = True
+    return keep
 
 
 def _dedupe_ring(pts: np.ndarray, tol: float) -> np.ndarray:
     if len(pts) == 0:
         return pts
-    step = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T)
-    keep = step > tol
-    if not keep.any():
-        return pts[:1]
-    return pts[keep]
+    return pts[_dedupe_keep(pts, tol)]
+
+
+class _View:
+    """What the sweep needs to know about edges ``idx`` (global indices) seen from p.
+
+    Raises OutsideFreeSpaceError when p is farther than tol outside Q_delta: p within
+    tol of an edge is on the boundary (its wedges of entering directions are computed);
+    otherwise it must be inside. ``idx`` must hold every edge within tol of p.
+    """
+
+    __slots__ = ("idx", "a", "b", "dist", "incident", "front", "wedges")
+
+    def __init__(self, env: Environment, p, idx: np.ndarray):
+        tol = env.tol
+        a, b = env.edge_a[idx], env.edge_b[idx]
+        dist = point_segment_distance(p, a, b)
+        incident = dist <= tol
+        if incident.any():
+            self.wedges = _wedges_at(env, p, idx[incident], tol)
+        else:
+            import shapely  # local: keeps the hot path free of the import lookup
+
+            if not shapely.contains_xy(env.free, p[0], p[1]):
+                gap = float(env.distance_to_free(p[None])[0])
+                raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
+            self.wedges = []
+        # Only edges with free space on the side of p can be the first hit of a ray that
+        # starts in the free space; back faces and edges through p are skipped.
+        # cross / |e| is the signed distance from p to the edge's line. Edges whose line
+        # passes within tol of p are seen (nearly) edge-on: a radial wall (a shadow edge
+        # of a scanned polygon), or the next edge of a nearly flat chain. They stay: they
+        # block the thin span they cover, and the sweep clamps every hit to the edge's
+        # own distances from p, so fp noise cannot put a hit at t ~ 0 (that collapsed
+        # whole intervals onto p) nor hundreds of units away.
+        e = b - a
+        cross = e[:, 0] * (p[1] - a[:, 1]) - e[:, 1] * (p[0] - a[:, 0])
+        elen = np.hypot(e[:, 0], e[:, 1])
+        self.front = cross > -tol * np.maximum(elen, 1e-300)
+        self.idx, self.a, self.b, self.dist, self.incident = idx, a, b, dist, incident
+
+
+def _checked_point(env: Environment, p) -> np.ndarray:
+    p = np.asarray(p, dtype=float).reshape(2)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"query point must be finite, got {p.tolist()}")
+    if env.n_edges == 0:
+        raise OutsideFreeSpaceError("Q_delta is empty")
+    return p
 
 
 def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -> np.ndarray:
@@ -257,7 +343,8 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     max_range : float or None, keyword-only
         Only edges closer than this can occlude anything of interest (the caller clips the
         result to the disc of that radius). Rays that see no edge within the range end at
-        ``2 * max_range``, and chords between such points stay outside the disc.
+        ``2 * max_range``, and chords between such points stay outside the disc. On a
+        large map only the edges near the disc are looked at (the map's edge index).
 
     Returns
     -------
@@ -270,39 +357,18 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
     OutsideFreeSpaceError
         If ``p`` is farther than ``env.tol`` outside Q_delta.
     """
-    p = np.asarray(p, dtype=float).reshape(2)
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"query point must be finite, got {p.tolist()}")
-    if env.n_edges == 0:
-        raise OutsideFreeSpaceError("Q_delta is empty")
-    tol = env.tol
-    dist = point_segment_distance(p, env.edge_a, env.edge_b)
-    incident = dist <= tol
-    if not incident.any():
-        import shapely  # local: keeps the hot path free of the import lookup
-
-        if not shapely.contains_xy(env.free, p[0], p[1]):
-            raise OutsideFreeSpaceError(
-                f"point {p.tolist()} is outside Q_delta by {float(dist.min()):.3g}")
-    wedges = _wedges_at(env, p, incident, tol) if incident.any() else []
-    # Only edges with free space on the side of p can be the first hit of a ray that
-    # starts in the free space; back faces and edges through p are skipped.
-    e = env.edge_b - env.edge_a
-    w = p - env.edge_a
-    # cross / |e| is the signed distance from p to the edge's line. Edges whose line passes within tol of p are seen (nearly) edge-on: a radial wall
-    # (a shadow edge of a scanned polygon), or the next edge of a nearly flat chain.
-    # They stay: they block the thin span they cover, and the sweep clamps every hit to
-    # the edge's own distances from p, so fp noise cannot put a hit at t ~ 0 (that
-    # collapsed whole intervals onto p) nor hundreds of units away.
-    elen = np.hypot(e[:, 0], e[:, 1])
-    cross = e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]
-    front = cross > -tol * np.maximum(elen, 1e-300)
-    candidates = front & ~incident
-    if max_range is not None:
-        candidates &= dist <= max_range
-        far = 2.0 * max_range
-    else:
+    p = _checked_point(env, p)
+    if max_range is None:
+        idx = np.arange(env.n_edges)
         far = 0.0  # every ray meets a wall: a miss is a zero-width sliver (see _sweep)
-    sel = np.flatnonzero(candidates)
-    pts, _ = _sweep(p, env.edge_a[sel], env.edge_b[sel], wedges, far, dist[sel])
-    return _dedupe_ring(pts, tol)
+    else:
+        reach = max_range + env.tol
+        idx = env.edges_in_box(p[0] - reach, p[1] - reach, p[0] + reach, p[1] + reach)
+        far = 2.0 * max_range
+    view = _View(env, p, idx)
+    candidates = view.front & ~view.incident
+    if max_range is not None:
+        candidates &= view.dist <= max_range
+    pts, _ = _sweep(p, view.a[candidates], view.b[candidates], view.wedges, far,
+                    view.dist[candidates])
+    return _dedupe_ring(pts, env.tol)
