@@ -21,13 +21,12 @@ import numpy as np
 
 from .density import Density, Moments, region_moments
 from .environment import Environment
-from .visibility import _checked_point, point_segment_distance, visibility_polygon
+from .local import OBSTACLE, local_ring
+from .visibility import _checked_point, visibility_polygon
 
-__all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "local_walls", "radial_extent",
-           "sector_support", "OBSTACLE", "ARC"]
+__all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
+           "OBSTACLE", "ARC"]
 
-#: Edge label of a visibility (environment or shadow) edge.
-OBSTACLE = -1
 #: Edge label of an arc of the sensing disc.
 ARC = -2
 
@@ -115,6 +114,8 @@ def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
 
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
+    if float((ring * ring).sum(1).max()) <= r * r:  # all inside: the disc is convex
+        return ring, np.concatenate([ring[1:], ring[:1]]), labels, _EMPTY, _EMPTY
     a = ring
     b = np.roll(ring, -1, axis=0)
     d = b - a
@@ -168,8 +169,8 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     density : Density, keyword-only; uniform by default.
     sensing_range : float or None, keyword-only; r of eq. (13)/(14).
     cull : bool, keyword-only
-        True (default): only the edges near the agent's Voronoi cell are looked at (see
-        :func:`local_walls`), so a cell costs what its neighbourhood costs. False: the
+        True (default): only the edges that meet the agent's Voronoi polygon are looked
+        at (see :mod:`geometry.local`), so a cell costs what its neighbourhood costs. False: the
         brute-force construction (visibility polygon over every edge of Q_delta, then one
         clip per neighbour), kept as the reference the tests hold the default against.
 
@@ -184,20 +185,16 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     OutsideFreeSpaceError
         If ``position`` is farther than ``env.tol`` outside Q_delta.
     """
-    density = density or Density.uniform()
+    density = density or _UNIFORM
     p = _checked_point(env, position)
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
     if not np.all(np.isfinite(nb)):
         raise ValueError("neighbour positions must be finite")
     r = None if sensing_range is None else float(sensing_range)
-    if not cull:
-        ring, labels = _brute_force_ring(env, p, nb, r)
+    if cull:
+        ring, labels = local_ring(env, p, nb, r)
     else:
-        vor, vor_labels, halfplanes = _voronoi_polygon(p, nb - p, env.free.bounds)
-        walls = local_walls(env, p, vor, halfplanes, r)
-        ring, labels = _convex_ring(env, p, vor, vor_labels, walls)
-        if ring is None:
-            ring, labels = _swept_ring(env, p, vor, vor_labels, walls)
+        ring, labels = _brute_force_ring(env, p, nb, r)
     return _finish(env, p, ring, labels, density, r)
 
 
@@ -229,255 +226,31 @@ def _finish(env, p, ring, labels, density, r) -> Cell:
     if len(ring) and r is not None:
         seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, r)
     else:
-        seg_a, seg_b, seg_lab = ring, np.roll(ring, -1, axis=0), labels
-        th1 = th2 = np.zeros(0)
+        seg_a, seg_b, seg_lab = ring, np.concatenate([ring[1:], ring[:1]]), labels
+        th1 = th2 = _EMPTY
     mom = region_moments(density, p, seg_a, seg_b, radius=r or 0.0,
                          arc_theta1=th1, arc_theta2=th2)
     if len(th1):
         rho = r
     elif len(seg_a):
-        rho = float(np.sqrt(max((seg_a * seg_a).sum(1).max(), (seg_b * seg_b).sum(1).max())))
+        rho = math.sqrt(max(float((seg_a * seg_a).sum(1).max()),
+                            float((seg_b * seg_b).sum(1).max())))
     else:
         rho = 0.0
-    if len(seg_a):
-        d = seg_b - seg_a
-        shared = (seg_lab >= 0) & ((d * d).sum(1) > env.tol * env.tol)
-        nbr = tuple(int(j) for j in np.unique(seg_lab[shared]))
-    else:
-        nbr = ()
+    nbr: tuple[int, ...] = ()
+    shared = seg_lab >= 0
+    if shared.any():
+        d = seg_b[shared] - seg_a[shared]
+        long = (d * d).sum(1) > env.tol * env.tol
+        nbr = tuple(sorted(set(seg_lab[shared][long].tolist())))
     return Cell(position=p, ring=ring + p, labels=labels, sensing_range=r,
                 seg_a=seg_a, seg_b=seg_b, seg_labels=seg_lab, arc_theta1=th1,
                 arc_theta2=th2, moments=mom, rho=rho, neighbor_index=nbr)
 
 
-#: Neighbours sorted in full only when the nearest ones leave doubt (see _voronoi_polygon).
-_NEAREST_FIRST = 24
-
-
-def _voronoi_polygon(p, rel, bounds):
-    """The agent's Voronoi cell from the given neighbours, inside Q_delta's padded box.
-
-    ``rel`` are the neighbours relative to p. Returns (vertices, labels, halfplanes)
-    relative to p: the vertices counter-clockwise, as lists, ``labels[k]`` naming the
-    edge from vertex k to k+1 (a neighbour index, or OBSTACLE for the box), and the
-    half-planes whose intersection the polygon is (see local_walls). Neighbours are taken nearest first and
-    the loop stops at the first one farther than twice the polygon's reach (its
-    bisector cannot cut it). A handful of vertices and neighbours: plain floats beat
-    numpy here. The box is padded by 1 % of the scene, so it never touches Q_delta.
-    """
-    minx, miny, maxx, maxy = bounds
-    pad = 0.01 * max(maxx - minx, maxy - miny, 1e-300)
-    x0, y0 = minx - pad - p[0], miny - pad - p[1]
-    x1, y1 = maxx + pad - p[0], maxy + pad - p[1]
-    poly = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
-    labs = [OBSTACLE] * 4
-    box = ([(0.0, -1.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0)], [-y0, x1, y1, -x0])
-    n = len(rel)
-    if n == 0:
-        return poly, labs, _halfplanes(box, rel, None, labs)
-    d2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
-    if n > _NEAREST_FIRST:
-        part = np.argpartition(d2, _NEAREST_FIRST)
-        head = part[:_NEAREST_FIRST]
-        order = head[np.argsort(d2[head], kind="stable")]
-        rest = float(d2[part[_NEAREST_FIRST]])  # nearest of the others
-    else:
-        order = np.argsort(d2, kind="stable")
-        rest = math.inf
-    rad2 = max(x * x + y * y for x, y in poly)
-    done = False
-    while not done:
-        for j, (nx, ny), dj in zip(order.tolist(), rel[order].tolist(), d2[order].tolist()):
-            if dj == 0.0:
-                continue
-            if dj >= 4.0 * rad2:
-                done = True  # sorted by distance: nobody farther can cut the cell
-                break
-            poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
-            if cut:
-                rad2 = max(x * x + y * y for x, y in poly)
-        else:
-            if rest >= 4.0 * rad2:
-                done = True
-            else:  # a farther neighbour may still cut: take the others in order
-                full = np.argsort(d2, kind="stable")
-                order = full[~np.isin(full, order)]
-                rest = math.inf
-    return poly, labs, _halfplanes(box, rel, d2, labs)
-
-
-def _halfplanes(box, rel, d2, labs):
-    """(normals, offsets) of the box sides and of the bisectors that bound the polygon."""
-    nrm, off = list(box[0]), list(box[1])
-    for j in sorted({lab for lab in labs if lab >= 0}):
-        nrm.append((float(rel[j, 0]), float(rel[j, 1])))
-        off.append(0.5 * float(d2[j]))
-    return np.array(nrm), np.array(off)
-
-
-def _clip_convex(poly, labs, nx, ny, c, label):
-    """Keep {x : x . n <= c} of a convex polygon (lists); returns (poly, labels, changed)."""
-    s = [nx * x + ny * y - c for x, y in poly]
-    if max(s) <= 0.0:
-        return poly, labs, False
-    out, out_lab = [], []
-    m = len(poly)
-    for i in range(m):
-        k = i + 1 if i + 1 < m else 0
-        si, sk = s[i], s[k]
-        if si <= 0.0:
-            out.append(poly[i])
-            if sk <= 0.0:
-                out_lab.append(labs[i])
-            elif si == 0.0:  # leaving at vertex i itself: the new edge starts there
-                out_lab.append(label)
-            else:  # leaving: the crossing starts the new edge
-                out_lab.append(labs[i])
-                f = si / (si - sk)
-                (xi, yi), (xk, yk) = poly[i], poly[k]
-                out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-                out_lab.append(label)
-        elif sk < 0.0:  # entering: the crossing continues edge i (at vertex k: nothing)
-            f = si / (si - sk)
-            (xi, yi), (xk, yk) = poly[i], poly[k]
-            out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-            out_lab.append(labs[i])
-    return out, out_lab, True
-
-
-class _Walls:
-    """The edges of Q_delta that can change a cell (see local_walls).
-
-    ``view`` describes them as they are (absolute coordinates); ``a``, ``b`` relative to
-    p; ``inner_a``, ``inner_b`` (absolute) are their pieces inside the Voronoi polygon
-    (``has_inner`` where that piece has positive length).
-    """
-
-    __slots__ = ("view", "a", "b", "inner_a", "inner_b", "has_inner", "back", "reflex_inside")
-
-    def __init__(self, **kw):
-        for k, v in kw.items():
-            setattr(self, k, v)
-
-
-def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> _Walls:
-    """Cull the edges of Q_delta to those that can change the cell of p.
-
-    The cell lies in the agent's Voronoi polygon ``vor`` (relative to p, from the
-    neighbours it was given) and in the disc of radius r, so the segment from p to any
-    cell point stays in both: an edge that misses vor ∩ disc (widened by tol) cannot cut it.
-
-    ``halfplanes`` = (normals (k, 2), offsets (k,)): {x : n . x <= c} whose intersection
-    is ``vor`` (the bisectors and box sides it was cut from: exact normals, unlike those
-    of its own edges, which a near-zero edge leaves pointing anywhere). Candidates come
-    from the map's edge index (the bounding box of vor ∩ disc); each is then clipped
-    against the half-planes (Liang-Barsky) and, with a range, tested against the disc.
-    When vor is the whole box (few agents) nothing is culled.
-    """
-    from .visibility import _View
-
-    tol = env.tol
-    margin = 4.0 * tol
-    xs = [x for x, _ in vor]
-    ys = [y for _, y in vor]
-    bx0, bx1, by0, by1 = min(xs), max(xs), min(ys), max(ys)
-    if sensing_range is not None:
-        bx0, by0 = max(bx0, -sensing_range), max(by0, -sensing_range)
-        bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
-    idx = env.edges_in_box(p[0] + bx0 - margin, p[1] + by0 - margin,
-                           p[0] + bx1 + margin, p[1] + by1 + margin)
-    a = env.edge_a[idx] - p
-    b = env.edge_b[idx] - p
-    nrm, c = halfplanes
-    gap = c[None, :] - a @ nrm.T        # (edges, half-planes): c - n . a
-    den = (b - a) @ nrm.T
-    widen = margin * np.hypot(nrm[:, 0], nrm[:, 1])
-    t_in, t_out = _liang_barsky(gap + widen, den)
-    keep = t_in <= t_out
-    inside_a = (gap + widen >= 0).all(axis=1)  # start vertex in the widened polygon
-    if sensing_range is not None:
-        reach = sensing_range + margin
-        keep &= point_segment_distance(np.zeros(2), a, b) <= reach
-        inside_a &= (a * a).sum(1) <= reach * reach
-    sel = np.flatnonzero(keep)
-    a, b = a[sel], b[sel]
-    view = _View(env, p, idx[sel])
-    # the pieces inside vor itself: vor's edges close the region, nothing crosses them
-    t0, t1 = _liang_barsky(gap[sel], den[sel])
-    d = b - a
-    e = view.b - view.a
-    cross = e[:, 0] * (p[1] - view.a[:, 1]) - e[:, 1] * (p[0] - view.a[:, 0])
-    # p behind an edge's line, or within tol of it (edge-on), and not on the edge itself
-    back = (cross < tol * np.hypot(e[:, 0], e[:, 1])) & ~view.incident
-    return _Walls(view=view, a=a, b=b, inner_a=p + a + t0[:, None] * d,
-                  inner_b=p + a + t1[:, None] * d, has_inner=t1 > t0, back=back,
-                  reflex_inside=env.edge_reflex[idx[sel]] & inside_a[sel])
-
-
-def _liang_barsky(gap, den):
-    """Parameter range [t_in, t_out] of segments a + t (b - a), t in [0, 1], inside the
-    half-planes n . x <= c, given gap = c - n . a and den = n . (b - a) (one row per
-    segment); t_in > t_out where a segment misses the polygon."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = gap / den
-    t_in = np.where(den < 0, ratio, 0.0).max(axis=1, initial=0.0)
-    t_out = np.where(den > 0, ratio, 1.0).min(axis=1, initial=1.0)
-    parallel_out = ((den == 0) & (gap < 0)).any(axis=1)
-    return t_in, np.where(parallel_out, -1.0, t_out)
-
-
-def _convex_ring(env, p, vor, vor_labels, walls):
-    """The cell when Q_delta is convex inside the Voronoi polygon; (None, None) otherwise.
-
-    Let W be the Voronoi polygon (∩ the disc), widened by tol. If no reflex vertex of
-    Q_delta lies in W and no edge meeting W has p behind (or on) its line, Q_delta ∩ W
-    is one convex piece: each piece's boundary turns only convex, and another piece
-    would, being convex and without p, have an edge facing away from p. That piece is
-    what p sees, so the cell is W clipped by the half-planes of those edges.
-    """
-    if walls.back.any() or walls.reflex_inside.any():
-        return None, None
-    on = walls.view.idx[walls.view.incident]
-    prev = env.edge_prev
-    if len(on) > 2 or (len(on) == 2 and prev[on[0]] != on[1] and prev[on[1]] != on[0]):
-        return None, None  # p within tol of two walls that do not meet: a neck
-    poly, labs = vor, vor_labels
-    for (ax, ay), (bx, by) in zip(walls.a.tolist(), walls.b.tolist()):
-        # free space on the left of a -> b: keep {x : (x - a) x (b - a) <= 0}
-        nx, ny = by - ay, ax - bx
-        poly, labs, _ = _clip_convex(poly, labs, nx, ny, nx * ax + ny * ay, OBSTACLE)
-        if not poly:
-            break
-    return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
-
-
-def _swept_ring(env, p, vor, vor_labels, walls):
-    """The cell by one angular sweep over the local walls and the Voronoi polygon's edges.
-
-    The Voronoi edges close the region around p, so every ray ends at the first wall or
-    at the polygon, whichever comes first: the sweep gives the clipped ring directly.
-    """
-    from .visibility import _dedupe_keep, _sweep
-
-    view = walls.view
-    cand = view.front & ~view.incident & walls.has_inner
-    v = np.asarray(vor, dtype=float) + p
-    vb = np.roll(v, -1, axis=0)
-    a = np.concatenate([walls.inner_a[cand], v])
-    b = np.concatenate([walls.inner_b[cand], vb])
-    n_walls = int(cand.sum())
-    dist = point_segment_distance(p, a, b)
-    pts, hit = _sweep(p, a, b, view.wedges, 0.0, dist, n_walls)
-    edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
-    labels = np.full(len(pts), OBSTACLE, dtype=int)
-    labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)
-    pts -= p
-    keep = _dedupe_keep(pts, env.tol)
-    kept = np.flatnonzero(keep)
-    # a dropped vertex repeats its predecessor: the kept edge ends on the last piece
-    nxt = np.roll(kept, -1)
-    labels = labels[(nxt - 1) % len(pts)]
-    return pts[kept], labels
+_UNIFORM = Density.uniform()
+_EMPTY = np.zeros(0)
+_EMPTY.flags.writeable = False
 
 
 def radial_extent(cell: Cell, direction, tol: float) -> float:

@@ -10,8 +10,8 @@ boundaries count positive, clockwise ones negative, so rings with holes just add
 * Each Gaussian component is integrated by Green's theorem, ``int_R f dA = oint F dy`` with
   ``dF/dx = f``. For a Gaussian, F is an error function times a Gaussian in y, in closed
   form, so the line integral has a smooth, entire integrand. We integrate it with
-  Gauss-Legendre panels no longer than the component's smallest standard deviation, which
-  converges to ~1e-14 relative, far below the 1e-9 required. F is taken relative to the
+  12-point Gauss-Legendre panels no longer than twice the component's smallest standard
+  deviation, which converges to ~1e-13 relative (roundoff), far below the 1e-9 required. F is taken relative to the
   side of the mean where the region lies (erfc instead of 1 + erf) to avoid cancellation
   for cells far out in the tail.
 
@@ -90,10 +90,9 @@ class Moments:
 def _fan(a: np.ndarray, b: np.ndarray, r: float, th1: np.ndarray, th2: np.ndarray):
     """Closed-form area, first moments and polar moment of the fan (constant phi = 1)."""
     c = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    area = 0.5 * c.sum()
-    mx = (c * (a[:, 0] + b[:, 0])).sum() / 6.0
-    my = (c * (a[:, 1] + b[:, 1])).sum() / 6.0
-    polar = (c * ((a * a).sum(1) + (a * b).sum(1) + (b * b).sum(1))).sum() / 12.0
+    area = 0.5 * float(c.sum())
+    mx, my = (c @ (a + b)) / 6.0
+    polar = float(c @ (a * a + a * b + b * b).sum(1)) / 12.0
     if len(th1):
         dth = th2 - th1
         area += 0.5 * r * r * dth.sum()
@@ -109,31 +108,30 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
     Panels are at most ``h_panel`` long. With ``window = (my, half_width)`` the straight
     pieces are only sampled where |y - my| <= half_width: outside, the component's
     factor exp(-(y-my)^2/2vy) is exactly zero in double precision, so narrow Gaussians
-    on long walls cost panels only where they matter.
+    on long walls cost panels only where they matter. Horizontal pieces (dy = 0) carry
+    no weight in oint F dy and get no nodes.
     """
     xs, ys, ws = [], [], []
     if len(a):
         d = b - a
+        tilted = d[:, 1] != 0
+        a, d = a[tilted], d[tilted]
         length = np.hypot(d[:, 0], d[:, 1])
         s0 = np.zeros(len(a))
         s1 = np.ones(len(a))
         if window is not None:
             my, half = window
-            with np.errstate(divide="ignore", invalid="ignore"):
-                lo = (my - half - a[:, 1]) / d[:, 1]
-                hi = (my + half - a[:, 1]) / d[:, 1]
-            flat = d[:, 1] == 0
-            inside_flat = np.abs(a[:, 1] - my) <= half
-            s0 = np.where(flat, np.where(inside_flat, 0.0, 1.0), np.clip(np.minimum(lo, hi), 0, 1))
-            s1 = np.where(flat, np.where(inside_flat, 1.0, 1.0), np.clip(np.maximum(lo, hi), 0, 1))
+            lo = (my - half - a[:, 1]) / d[:, 1]
+            hi = (my + half - a[:, 1]) / d[:, 1]
+            s0 = np.clip(np.minimum(lo, hi), 0, 1)
+            s1 = np.clip(np.maximum(lo, hi), 0, 1)
         span = s1 - s0
         keep = span > 0
         a, d, length, s0, span = a[keep], d[keep], length[keep], s0[keep], span[keep]
         npan = np.clip(np.ceil(span * length / h_panel), 1, _MAX_PANELS).astype(int)
-        seg = np.repeat(np.arange(len(a)), npan)
-        rep = np.repeat(npan, npan)
-        start = s0[seg] + span[seg] * np.concatenate([np.arange(n) for n in npan] or [[]]) / rep
-        width = span[seg] / rep
+        seg, start, width = _panels(npan)
+        start = s0[seg] + span[seg] * start
+        width = span[seg] * width
         s = start[:, None] + width[:, None] * _GL_S[None, :]
         xs.append((a[seg, 0][:, None] + s * d[seg, 0][:, None]).ravel())
         ys.append((a[seg, 1][:, None] + s * d[seg, 1][:, None]).ravel())
@@ -141,9 +139,7 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
     if len(th1):
         dth = th2 - th1
         npan = np.clip(np.ceil(np.abs(dth) * r / h_panel), 1, _MAX_PANELS).astype(int)
-        arc = np.repeat(np.arange(len(th1)), npan)
-        start = np.concatenate([np.arange(n) for n in npan]) / np.repeat(npan, npan)
-        width = 1.0 / np.repeat(npan, npan)
+        arc, start, width = _panels(npan)
         th = th1[arc][:, None] + (start[:, None] + width[:, None] * _GL_S[None, :]) * dth[arc][:, None]
         xs.append((r * np.cos(th)).ravel())
         ys.append((r * np.sin(th)).ravel())
@@ -155,29 +151,74 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
 
 
+def _panels(npan: np.ndarray):
+    """Piece index, start and width (fractions of the piece) of ``npan[k]`` equal panels
+    on each piece k."""
+    piece = np.repeat(np.arange(len(npan)), npan)
+    count = npan[piece]
+    first = np.cumsum(npan) - npan
+    start = (np.arange(len(piece)) - first[piece]) / count
+    return piece, start, 1.0 / count
+
+
 def _gaussian_green(x, y, w, mean, var, peak):
-    """oint F dy for mass, first moments and polar moment of one Gaussian component."""
+    """oint F dy for mass, first moments and polar moment of Gaussian components.
+
+    ``mean``, ``var`` (k, 2) and ``peak`` (k,): the components, relative to the origin of
+    the node coordinates. Returns the sums over the components (mass, (fx, fy), polar).
+    """
     from scipy.special import erfc  # lazy: 20 MB of RSS that uniform-density agents never need
 
-    mx, my = mean
-    vx, vy = var
-    sx = math.sqrt(2.0 * vx)
-    z = (x - mx) / sx
-    side = 1.0 if float(np.mean(x)) >= mx else -1.0
+    mx, my = mean[:, 0], mean[:, 1]
+    vx, vy = var[:, 0], var[:, 1]
+    z = (x[:, None] - mx) * (1.0 / np.sqrt(2.0 * vx))
     # E0 = int_{+-inf}^{x} exp(-(s-mx)^2/(2vx)) ds, anchored on the region's side
-    if side > 0:
-        e0 = -math.sqrt(math.pi * vx / 2.0) * erfc(z)
-    else:
-        e0 = math.sqrt(math.pi * vx / 2.0) * erfc(-z)
-    ex = np.exp(-z * z)
-    e1 = mx * e0 - vx * ex
-    e2 = (vx + mx * mx) * e0 - vx * (x + mx) * ex
-    gy = peak * np.exp(-((y - my) ** 2) / (2.0 * vy))
-    mass = float(np.dot(w, gy * e0))
-    fx = float(np.dot(w, gy * e1))
-    fy = float(np.dot(w, y * gy * e0))
-    polar = float(np.dot(w, gy * (e2 + y * y * e0)))
-    return mass, np.array([fx, fy]), polar
+    side = np.where(x.mean() >= mx, 1.0, -1.0)
+    dy = y[:, None] - my
+    g = np.exp(dy * dy * (-0.5 / vy)) * np.outer(w, peak)
+    both = np.empty((len(x), 2, len(mx)))
+    both[:, 0] = g * erfc(side * z) * (-side * np.sqrt(0.5 * math.pi * vx))   # g E0
+    both[:, 1] = g * np.exp(-z * z)                                           # g e^{-z^2}
+    # one product gives every sum: rows 1, x, y, y^2 against g E0 and g e^{-z^2}
+    sums = np.stack([np.ones_like(x), x, y, y * y]) @ both.reshape(len(x), -1)
+    s0, s1 = sums.reshape(4, 2, -1)[:, 0], sums.reshape(4, 2, -1)[:, 1]
+    m0, ex0, ex1 = s0[0], s1[0], s1[1]
+    # with E1 = mx E0 - vx e^{-z^2} and E2 = (vx + mx^2) E0 - vx (x + mx) e^{-z^2}:
+    mass = m0.sum()
+    fx = (mx * m0 - vx * ex0).sum()
+    fy = s0[2].sum()
+    polar = ((vx + mx * mx) * m0 - vx * ex1 - vx * mx * ex0).sum() + s0[3].sum()
+    return float(mass), np.array([fx, fy]), float(polar)
+
+
+#: Relative bound on what the skipped Gaussian components may add (see region_moments).
+SKIP_TOLERANCE = 1e-13
+#: Mixtures of up to this many components are integrated whole, without the tail bound.
+_BOUND_MIN_COMPONENTS = 4
+#: Gauss-Legendre panels are at most this many of the component's smallest standard
+#: deviations long: 12 nodes on 2 sigma leave a quadrature error near 1e-19 of the peak
+#: (the remainder of the rule for exp(-s^2/2)), below the roundoff of the sums (1e-13).
+_PANEL_SIGMAS = 2.0
+#: A component shares the common Gauss-Legendre nodes when its smallest standard deviation
+#: allows at most this many panels along the boundary; narrower ones get their own.
+_SHARED_PANELS = 256
+
+
+def _box_mass(density: Density, o, lo, hi) -> np.ndarray:
+    """Each component's integral over the box [lo, hi] (relative to o): closed form, a
+    product of erfc differences, an upper bound of its integral over anything inside."""
+    from scipy.special import erfc
+
+    s = np.sqrt(2.0 * density.variances)                    # (k, 2)
+    z0 = (lo - (density.means - o)) / s
+    z1 = (hi - (density.means - o)) / s
+    # P = (erf(z1) - erf(z0)) / 2 on the side of the mean where the interval lies
+    right = z0 >= 0
+    left = z1 <= 0
+    p = np.where(right, erfc(z0) - erfc(z1),
+                 np.where(left, erfc(-z1) - erfc(-z0), 2.0 - erfc(-z0) - erfc(z1)))
+    return density.peaks * (2.0 * math.pi) * np.sqrt(density.variances.prod(1)) * \
+        (0.25 * p.prod(1))
 
 
 def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.0,
@@ -193,6 +234,15 @@ def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.
     arc_theta1, arc_theta2 : (m,) arrays of arc start and end angles (CCW positive).
 
     An empty boundary gives zero moments.
+
+    Components that cannot matter are skipped, provably: a component's integral over
+    the region is at most its integral B_k over the region's bounding box (closed form),
+    and its first and polar moments at most rho B_k and rho^2 B_k (rho: the box's
+    farthest corner from the origin). Skipped components add up to at most
+    ``SKIP_TOLERANCE`` (1e-13) of the computed mass and of the computed polar moment, so
+    mass and polar moment are within 1e-13 relative, the centroid within 2e-13 rho.
+    The rest are integrated together on shared nodes. (Mixtures of at most 4
+    components are integrated whole.)
     """
     o = np.asarray(origin, dtype=float)
     a = np.asarray(seg_a, dtype=float).reshape(-1, 2)
@@ -203,15 +253,58 @@ def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.
     mass = density.base * area
     first = density.base * first1
     polar = density.base * polar1
-    if not density.is_uniform:
-        for m, v, h in zip(density.means, density.variances, density.peaks):
-            sig = float(np.sqrt(min(v)))
-            x, y, w = _nodes(a, b, radius, th1, th2, sig,
-                             window=(float(m[1] - o[1]), _WINDOW * float(np.sqrt(v[1]))))
-            if len(x) == 0:
-                continue
-            gm, gf, gp = _gaussian_green(x, y, w, m - o, v, h)
-            mass += gm
-            first = first + gf
-            polar += gp
+    if density.is_uniform or (len(a) == 0 and len(th1) == 0):
+        return Moments(mass=float(mass), first=first, polar=float(polar), area=float(area))
+    k = len(density.peaks)
+    if k <= _BOUND_MIN_COMPONENTS:  # bounding costs more than it saves
+        gm, gf, gp = _components(density, o, a, b, radius, th1, th2, np.arange(k))
+        return Moments(mass=float(mass + gm), first=first + gf, polar=float(polar + gp),
+                       area=float(area))
+    lo = np.minimum(a.min(0, initial=np.inf), b.min(0, initial=np.inf))
+    hi = np.maximum(a.max(0, initial=-np.inf), b.max(0, initial=-np.inf))
+    if len(th1):
+        lo, hi = np.minimum(lo, -radius), np.maximum(hi, radius)
+    rho2 = float(np.maximum(lo * lo, hi * hi).sum())
+    bound = _box_mass(density, o, lo, hi)
+    done = np.zeros(k, dtype=bool)
+    # first pass: every component that may hold 1e-6 of the largest bound
+    todo = bound > SKIP_TOLERANCE * max(mass, 1e-6 * bound.max()) / k
+    while True:
+        if todo.any():
+            gm, gf, gp = _components(density, o, a, b, radius, th1, th2, np.flatnonzero(todo))
+            mass, first, polar = mass + gm, first + gf, polar + gp
+            done |= todo
+        rest = bound[~done].sum()
+        limit = SKIP_TOLERANCE * min(mass, polar / rho2 if rho2 > 0 else mass)
+        if rest <= limit:
+            break
+        # second pass: each remaining component may take an equal share of the budget
+        todo = ~done & (bound > limit / k)
+        if not todo.any():
+            todo = ~done & (bound > 0)
+            if not todo.any():
+                break
     return Moments(mass=float(mass), first=first, polar=float(polar), area=float(area))
+
+
+def _components(density, o, a, b, r, th1, th2, which):
+    """Green's-theorem moments of the components ``which``: shared nodes for the wide
+    ones, windowed nodes of their own for narrow ones."""
+    means = density.means[which] - o
+    var = density.variances[which]
+    peaks = density.peaks[which]
+    sig = np.sqrt(var.min(1))
+    perimeter = float(np.hypot(*(b - a).T).sum()) + float(np.abs(th2 - th1).sum()) * r
+    wide = _PANEL_SIGMAS * sig * _SHARED_PANELS >= perimeter
+    mass, first, polar = 0.0, np.zeros(2), 0.0
+    if wide.any():
+        x, y, w = _nodes(a, b, r, th1, th2, _PANEL_SIGMAS * float(sig[wide].min()))
+        if len(x):
+            mass, first, polar = _gaussian_green(x, y, w, means[wide], var[wide], peaks[wide])
+    for j in np.flatnonzero(~wide):
+        x, y, w = _nodes(a, b, r, th1, th2, _PANEL_SIGMAS * float(sig[j]),
+                         window=(float(means[j, 1]), _WINDOW * float(np.sqrt(var[j, 1]))))
+        if len(x):
+            gm, gf, gp = _gaussian_green(x, y, w, means[j:j + 1], var[j:j + 1], peaks[j:j + 1])
+            mass, first, polar = mass + gm, first + gf, polar + gp
+    return mass, first, polar

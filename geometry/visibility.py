@@ -44,6 +44,8 @@ _ANGLE_MERGE = 1e-12
 _SLIVER = 1e-9
 #: A wedge side measured from p is used when it narrows the wedge by less than this.
 _SIDE_AGREES = 0.1
+#: Sweeps with at most this many (interval, edge) pairs test every pair at once.
+_DENSE_PAIRS = 4096
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -167,7 +169,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
 
     Each edge is tested only against the rays of the intervals its angular span covers
     (a searchsorted range), so the work is O((n + P) log n) with P the total depth
-    complexity, instead of rays x edges.
+    complexity, instead of rays x edges. Small sweeps (a local cell's) test all pairs
+    as one matrix, masked to the same spans: the same answer in fewer numpy calls.
     """
     n_all = len(a)
     n_walls = n_all if n_walls is None else n_walls
@@ -208,10 +211,25 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
         i0 = np.searchsorted(mid, s0, side="right")
         i1 = np.searchsorted(mid, s1, side="left")
         j1 = np.searchsorted(mid, s1 - _TWO_PI, side="left")
-        ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]), np.concatenate([i1, j1]),
-                            n_all)
-        if len(ray):
-            den = np.cos(mid)[ray] * e[edge, 1] - np.sin(mid)[ray] * e[edge, 0]
+        cos_mid, sin_mid = np.cos(mid), np.sin(mid)
+        if n_int * n_all <= _DENSE_PAIRS:
+            # few rays and edges: every pair at once (fewer numpy calls than the ranges)
+            k = np.arange(n_int)[:, None]
+            covered = ((k >= i0) & (k < i1)) | (k < j1)
+            den = cos_mid[:, None] * e[:, 1] - sin_mid[:, None] * e[:, 0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = cae / den
+            t = np.where(covered & (den != 0) & (t > 0), np.clip(t, t_min, t_max), np.inf)
+            if n_walls < n_all:
+                wall_seen = np.isfinite(t[:, :n_walls]).any(axis=1)
+            best = t.argmin(axis=1)
+            best_t = t[np.arange(n_int), best]
+            hit_ray = np.flatnonzero(np.isfinite(best_t))
+            hit_edge, hit_t = best[hit_ray], best_t[hit_ray]
+        else:
+            ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
+                                np.concatenate([i1, j1]), n_all)
+            den = cos_mid[ray] * e[edge, 1] - sin_mid[ray] * e[edge, 0]
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = cae[edge] / den
             t = np.where((den != 0) & (t > 0), np.clip(t, t_min[edge], t_max[edge]), np.inf)
@@ -223,7 +241,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             first[1:] = ray_s[1:] != ray_s[:-1]
             sel = order[first]
             sel = sel[ok[sel]]
-            hit_ray, hit_edge = ray[sel], edge[sel]
+            hit_ray, hit_edge, hit_t = ray[sel], edge[sel], t[sel]
+        if len(hit_ray):
             hit[hit_ray] = hit_edge
             # the interval's bounding rays meet the edge's line at exact intersections
             he2 = np.tile(hit_edge, 2)
@@ -232,10 +251,12 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             with np.errstate(divide="ignore", invalid="ignore"):
                 tt = cae[he2] / (cos_b * e[he2, 1] - sin_b * e[he2, 0])
             tt = np.clip(tt, t_min[he2], t_max[he2])
-            tt = np.where(np.isfinite(tt), tt, np.tile(t[sel], 2))
+            tt = np.where(np.isfinite(tt), tt, np.tile(hit_t, 2))
             m = len(hit_ray)
             t_lo[hit_ray] = tt[:m]
             t_hi[hit_ray] = tt[m:]
+    if n_walls == n_all:
+        wall_seen = hit >= 0
     # a sliver no wall covers exists only by fp noise (the same point's angle computed
     # two ways): nothing is seen through it, whatever the range or the region
     if n_walls == n_all:
