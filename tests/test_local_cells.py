@@ -1,0 +1,286 @@
+"""Local cells (culled edges, convex fast path, Gaussian tail bound) against references
+that do not share their code: the cells recorded before the rewrite (commit cbc786d),
+the brute-force sweep over every edge, GEOS (Voronoi polygons, intersections, distances)
+and closed-form Gaussian integrals."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from shapely.geometry import MultiPoint, Point, Polygon, box
+
+from test_cells import _rect_gauss
+from viscover.control.problem import parse_scenario
+from viscover.geometry import Density, build_environment, compute_cell, region_moments
+from viscover.geometry.checks import InputError, check_region
+from viscover.geometry.local import convex_ring, local_walls, voronoi_polygon
+from viscover.tools.scenegen import swarm_scenario
+
+RECORDED = json.loads((Path(__file__).parent / "data" / "cells_before.json").read_text())
+
+
+def _agree(cell, ref, scale, *, rel=1e-9):
+    """Area, mass, polar moment (relative), centroid (relative to the scene), neighbours."""
+    assert cell.area == pytest.approx(ref["area"], rel=rel, abs=1e-12 * scale ** 2)
+    assert cell.mass == pytest.approx(ref["mass"], rel=rel, abs=1e-300)
+    assert cell.polar_moment == pytest.approx(ref["polar"], rel=rel, abs=1e-12 * scale ** 4)
+    assert np.hypot(*(cell.centroid - np.asarray(ref["centroid"]))) <= rel * scale
+    assert list(cell.neighbor_index) == list(ref["neighbors"])
+
+
+@pytest.mark.parametrize("case", RECORDED["cases"], ids=[c["label"] for c in RECORDED["cases"]])
+@pytest.mark.parametrize("cull", [True, False])
+def test_cells_equal_those_recorded_before_the_rewrite(case, cull):
+    """Every shipped scene (as given, after 15 steps, 24 random agents, with r = 2), swarms
+    of 64 and 128 agents, CoverageControl's 32-Gaussian world: 866 cells of commit cbc786d."""
+    pb = parse_scenario(case["scenario"])
+    agents = np.asarray(case["agents"], float)
+    for i, ref in enumerate(case["cells"]):
+        cell = compute_cell(pb.env, agents[i], np.delete(agents, i, 0), density=pb.density,
+                            sensing_range=case["sensing_range"], cull=cull)
+        _agree(cell, ref, pb.env.scale)
+
+
+# -- random rooms with holes and random swarms ------------------------------------------
+
+@st.composite
+def rooms(draw):
+    n = draw(st.integers(5, 10))
+    radii = draw(st.lists(st.floats(3.0, 6.0), min_size=n, max_size=n))
+    jit = draw(st.lists(st.floats(-0.3, 0.3), min_size=n, max_size=n))
+    ang = [2 * math.pi * (k + 0.5 + j) / n for k, j in enumerate(jit)]
+    boundary = [(r * math.cos(a), r * math.sin(a)) for r, a in zip(radii, ang)]
+    outer = Polygon(boundary)
+    holes = []
+    for _ in range(draw(st.integers(0, 5))):
+        cx, cy = draw(st.floats(-3, 3)), draw(st.floats(-3, 3))
+        k = draw(st.integers(3, 6))
+        rad = draw(st.floats(0.2, 0.9))
+        a0 = draw(st.floats(0, math.pi))
+        h = Polygon([(cx + rad * math.cos(a0 + 2 * math.pi * j / k),
+                      cy + rad * math.sin(a0 + 2 * math.pi * j / k)) for j in range(k)])
+        if outer.buffer(-0.3).contains(h) and all(h.distance(o) > 0.05 for o in holes):
+            holes.append(h)
+    delta = draw(st.floats(0.02, 0.3))
+    q = draw(st.integers(1, 6))
+    try:
+        region = check_region(boundary, [list(h.exterior.coords)[:-1] for h in holes])
+    except InputError:
+        assume(False)
+    env = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
+                            delta=delta, arc_segments=q)
+    assume(env.n_edges > 0)
+    return env
+
+
+def _swarm(env, n, seed, on_boundary):
+    """n distinct agents in Q_delta; ``on_boundary`` of them on its edges or vertices."""
+    rng = np.random.default_rng(seed)
+    minx, miny, maxx, maxy = env.free.bounds
+    pts = []
+    for _ in range(on_boundary):
+        k = int(rng.integers(env.n_edges))
+        w = float(rng.choice([0.0, rng.uniform(), 1e-7]))
+        pts.append(env.edge_a[k] + w * (env.edge_b[k] - env.edge_a[k]))
+    tries = 0
+    while len(pts) < n and tries < 5000:
+        tries += 1
+        q = rng.uniform([minx, miny], [maxx, maxy])
+        if shapely.contains_xy(env.free, q[0], q[1]):
+            pts.append(q)
+    pts = np.asarray(pts)
+    keep = [i for i in range(len(pts)) if all(np.hypot(*(pts[i] - pts[j])) > 1e-6 for j in range(i))]
+    return pts[keep]
+
+
+def _mixture(seed, k, scale=4.0):
+    rng = np.random.default_rng(seed)
+    return Density.gaussian_mixture(float(rng.uniform(0, 0.5)), [
+        (tuple(rng.uniform(-scale, scale, 2)), tuple(rng.uniform(0.3, 4.0, 2)),
+         float(rng.uniform(0.1, 2.0))) for _ in range(k)])
+
+
+def _geos_voronoi(agents, i, env):
+    """Agent i's Voronoi cell from GEOS (the reference for the polygon culled against)."""
+    big = box(*env.free.bounds).buffer(10 * env.scale)
+    cells = shapely.voronoi_polygons(MultiPoint([tuple(q) for q in agents]), extend_to=big)
+    return next(c for c in cells.geoms if c.covers(Point(*agents[i])))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rooms(), st.integers(1, 14), st.integers(0, 3), st.integers(0, 2**31),
+       st.sampled_from([None, 0.8, 2.5]), st.sampled_from([0, 1, 6]))
+def test_culled_cells_equal_brute_force_and_keep_every_edge_that_matters(
+        env, n, on_boundary, seed, r, n_gauss):
+    agents = _swarm(env, n, seed, on_boundary)
+    assume(len(agents) >= 1)
+    density = _mixture(seed, n_gauss) if n_gauss else Density.uniform()
+    segs = shapely.linestrings(np.stack([env.edge_a, env.edge_b], axis=1))
+    for i, p in enumerate(agents):
+        others = np.delete(agents, i, 0)
+        cell = compute_cell(env, p, others, density=density, sensing_range=r)
+        brute = compute_cell(env, p, others, density=density, sensing_range=r, cull=False)
+        _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
+                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
+        # every edge meeting the GEOS Voronoi cell (∩ the disc) was kept
+        region = _geos_voronoi(agents, i, env) if len(others) else box(*env.free.bounds)
+        if r is not None:
+            region = region.intersection(Point(*p).buffer(r, quad_segs=64))
+        matters = np.flatnonzero(shapely.distance(segs, region) <= 1e-12 * env.scale)
+        vor, _, halfplanes = voronoi_polygon(p, others - p, env.free.bounds)
+        kept = set(local_walls(env, p, vor, halfplanes, r).idx.tolist())
+        missing = set(matters.tolist()) - kept
+        assert not missing, (i, sorted(missing))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rooms(), st.integers(2, 14), st.integers(0, 2**31), st.sampled_from([None, 1.5]))
+def test_the_convex_fast_path_is_geos_voronoi_cell_intersect_free_space(env, n, seed, r):
+    """Where the fast path applies, the cell is the piece of (V ∩ Q_delta ∩ disc) that
+    holds p, by GEOS (the theorem in convex_ring's docstring, checked independently)."""
+    agents = _swarm(env, n, seed, 0)
+    assume(len(agents) >= 2)
+    taken = 0
+    for i, p in enumerate(agents):
+        others = np.delete(agents, i, 0)
+        vor, labels, halfplanes = voronoi_polygon(p, others - p, env.free.bounds)
+        walls = local_walls(env, p, vor, halfplanes, r)
+        if convex_ring(env, vor, labels, walls)[0] is None:
+            continue
+        taken += 1
+        ref = _geos_voronoi(agents, i, env).intersection(env.free)
+        if r is not None:
+            ref = ref.intersection(Point(*p).buffer(r, quad_segs=256))
+        piece = min(getattr(ref, "geoms", [ref]), key=lambda g: g.distance(Point(*p)))
+        cell = compute_cell(env, p, others, sensing_range=r)
+        tol = 2e-5 * cell.area if r is not None else 1e-9 * env.scale ** 2  # disc: 256/quarter
+        assert abs(cell.area - piece.area) <= tol, (i, cell.area, piece.area)
+    # the fast path is common: an interior agent away from obstacles takes it
+    assume(taken > 0)
+
+
+@pytest.mark.parametrize("n,layout,r", [(256, "square", None), (256, "strip", None),
+                                        (512, "strip", 1.5), (300, "square", 2.0)])
+def test_large_maps_use_the_index_and_agree_with_brute_force(n, layout, r):
+    pb = parse_scenario(swarm_scenario(n, layout=layout, seed=3))
+    env = pb.env
+    assert env.n_edges > 128  # the STRtree path
+    agents = np.asarray(pb.scenario.agents, float)
+    segs = shapely.linestrings(np.stack([env.edge_a, env.edge_b], axis=1))
+    rng = np.random.default_rng(n)
+    for i in rng.choice(n, 12, replace=False):
+        p, others = agents[i], np.delete(agents, i, 0)
+        cell = compute_cell(env, p, others, sensing_range=r)
+        brute = compute_cell(env, p, others, sensing_range=r, cull=False)
+        _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
+                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
+        vor, _, halfplanes = voronoi_polygon(p, others - p, env.free.bounds)
+        walls = local_walls(env, p, vor, halfplanes, r)
+        region = _geos_voronoi(agents, i, env)
+        if r is not None:
+            region = region.intersection(Point(*p).buffer(r, quad_segs=64))
+        matters = set(np.flatnonzero(shapely.distance(segs, region) <= 1e-12 * env.scale).tolist())
+        assert matters <= set(walls.idx.tolist())
+        assert len(walls.idx) < 0.1 * env.n_edges  # and the rest was culled
+
+
+def test_edges_in_box_finds_every_edge_geos_finds():
+    env = parse_scenario(swarm_scenario(512, layout="square", seed=1)).env
+    segs = shapely.linestrings(np.stack([env.edge_a, env.edge_b], axis=1))
+    rng = np.random.default_rng(0)
+    minx, miny, maxx, maxy = env.free.bounds
+    for _ in range(50):
+        x0, y0 = rng.uniform([minx, miny], [maxx, maxy])
+        w, h = rng.uniform(0.01, 8, 2)
+        ref = np.flatnonzero(shapely.intersects(segs, box(x0, y0, x0 + w, y0 + h)))
+        assert set(ref.tolist()) <= set(env.edges_in_box(x0, y0, x0 + w, y0 + h).tolist())
+
+
+def test_small_maps_build_no_index():
+    env = build_environment([(0, 0), (4, 0), (4, 4), (0, 4)], [[(1, 1), (2, 1), (2, 2)]], delta=0.1)
+    assert env.n_edges <= 128
+    compute_cell(env, (3.0, 3.0), [(0.5, 3.5)])
+    assert "tree" not in env._cache
+    assert list(env.edges_in_box(0, 0, 0.1, 0.1)) == list(range(env.n_edges))
+
+
+@pytest.mark.parametrize("name", ["scene_b", "office", "forest"])
+def test_reflex_flags_agree_with_geos(name):
+    """A vertex is convex iff a short chord across its corner stays in Q_delta (GEOS)."""
+    from conftest import scenario_dict
+
+    env = parse_scenario(scenario_dict(name)).env
+    a, b, prev = env.edge_a, env.edge_b, env.edge_prev
+    for k in range(env.n_edges):
+        v = a[k]
+        u_in = a[prev[k]] - v
+        u_out = b[k] - v
+        h = 1e-3 * min(np.hypot(*u_in), np.hypot(*u_out))
+        chord_mid = v + 0.5 * (h * u_in / np.hypot(*u_in) + h * u_out / np.hypot(*u_out))
+        cross = u_out[0] * u_in[1] - u_out[1] * u_in[0]
+        if abs(cross) < 1e-6 * np.hypot(*u_in) * np.hypot(*u_out):
+            continue  # nearly flat: either answer is safe (flagged reflex is conservative)
+        convex = bool(shapely.contains_xy(env.free, *chord_mid))
+        assert env.edge_reflex[k] == (not convex), k
+
+
+# -- the Gaussian tail bound ------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(4))
+def test_skipped_components_stay_below_the_bound_on_rectangles(seed):
+    """40 components over a 100 x 100 world, a 12 x 9 rectangle: region_moments (which
+    skips most) against the sum of the closed forms of all 40."""
+    rng = np.random.default_rng(seed)
+    comps = [(tuple(rng.uniform(0, 100, 2)), tuple(rng.uniform(4, 25, 2)), float(rng.uniform(1, 10)))
+             for _ in range(40)]
+    dens = Density.gaussian_mixture(0.0, comps)
+    x0, y0 = rng.uniform(0, 88, 2)
+    x1, y1 = x0 + 12, y0 + 9
+    o = np.array([x0 + 3.0, y0 + 4.0])
+    ring = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) - o
+    mom = region_moments(dens, o, ring, np.roll(ring, -1, axis=0))
+    mass, first, second = 0.0, np.zeros(2), 0.0
+    for m, v, h in comps:
+        cm, cf, cs = _rect_gauss(x0, x1, y0, y1, m, v, h)
+        mass, first, second = mass + cm, first + cf, second + cs
+    assert mom.mass == pytest.approx(mass, rel=1e-9)
+    assert mom.centroid(o) == pytest.approx(first / mass, rel=1e-9)
+    ref_polar = second - 2 * o @ first + (o @ o) * mass
+    assert mom.polar == pytest.approx(ref_polar, rel=1e-9)
+
+
+def test_a_cell_far_in_every_tail_keeps_its_mass():
+    """Every component is 9 to 16 sigma away: nothing may be skipped for being small,
+    since the bound is relative to the cell's own mass (base 0)."""
+    comps = [((100.0 + 10 * k, 5.0), (100.0, 100.0), 1.0) for k in range(8)]
+    dens = Density.gaussian_mixture(0.0, comps)
+    ring = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    mom = region_moments(dens, np.zeros(2), ring, np.roll(ring, -1, axis=0))
+    ref = sum(_rect_gauss(0, 10, 0, 10, m, v, h)[0] for m, v, h in comps)
+    assert ref > 0 and mom.mass == pytest.approx(ref, rel=1e-9)
+
+
+@pytest.mark.parametrize("r", [None, 150.0])
+def test_coveragecontrol_world_cells_against_the_per_component_sum(r):
+    """The 32-Gaussian world: the skipping, shared-node integration against one call per
+    component (each a single-component mixture: no skipping, its own nodes)."""
+    case = next(c for c in RECORDED["cases"] if c["label"] == "cc world 32")
+    pb = parse_scenario(case["scenario"])
+    d = pb.density
+    singles = [Density.gaussian_mixture(0.0, [(m, v, h)]) for m, v, h in
+               zip(d.means, d.variances, d.peaks)]
+    agents = np.asarray(case["agents"], float)
+    for i in range(0, len(agents), 4):
+        cell = compute_cell(pb.env, agents[i], np.delete(agents, i, 0), density=d, sensing_range=r)
+        ref = [region_moments(s, cell.position, cell.seg_a, cell.seg_b, radius=r or 0.0,
+                              arc_theta1=cell.arc_theta1, arc_theta2=cell.arc_theta2) for s in singles]
+        mass = sum(m.mass for m in ref)
+        first = sum(m.first for m in ref)
+        assert cell.mass == pytest.approx(mass, rel=1e-12)
+        assert cell.polar_moment == pytest.approx(sum(m.polar for m in ref), rel=1e-12)
+        assert np.hypot(*(cell.centroid - (cell.position + first / mass))) <= 1e-12 * cell.rho
