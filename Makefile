@@ -8,7 +8,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test bench bench-run bench-soak simulate-all clean
+.PHONY: demo test bench bench-peer bench-run bench-soak simulate-all clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,12 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) -m viscover.benchmarks.bench_cells
+
+# the peers are optional benchmark dependencies, not the project's: installed here, and
+# the benchmark says in one line which one it could not import
+bench-peer: $(VENV)/.installed
+	-$(PY) -m pip install -q coverage-control pyvispoly
+	$(PY) -m viscover.benchmarks.bench_peer
 
 bench-run: $(VENV)/.installed
 	$(VENV)/bin/viscover bench run

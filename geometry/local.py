@@ -290,8 +290,10 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     a = np.concatenate([inner_a, v])
     b = np.concatenate([inner_b, vb])
     n_walls = len(inner_a)
-    pts, hit = _sweep(np.zeros(2), a, b, walls.wedges, 0.0, _distance_to_origin(a, b - a),
-                      n_walls)
+    # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
+    # strictly inside the polygon, so its edges are never seen edge-on and need none
+    t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])
+    pts, hit = _sweep(np.zeros(2), a, b, walls.wedges, 0.0, t_min, n_walls)
     edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
     labels = np.full(len(pts), OBSTACLE, dtype=int)
     labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)
