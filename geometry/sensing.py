@@ -32,7 +32,7 @@ from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.polygon import orient
 
 from .environment import Environment, _polygons, _tolerance, edge_arrays
-from .visibility import point_segment_distance, visibility_polygon
+from .visibility import visibility_polygon
 
 __all__ = ["scan_exact", "scan_lidar", "environment_of_region", "local_environment"]
 

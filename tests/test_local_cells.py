@@ -4,7 +4,6 @@ the brute-force sweep over every edge, GEOS (Voronoi polygons, intersections, di
 and closed-form Gaussian integrals."""
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +11,9 @@ import pytest
 import shapely
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-from shapely.geometry import MultiPoint, Point, Polygon, box
+from shapely.geometry import MultiPoint, Point, box
 
+from geometry_strategies import polygon_with_holes
 from test_cells import _rect_gauss
 from viscover.control.problem import parse_scenario
 from viscover.geometry import Density, build_environment, compute_cell, region_moments
@@ -50,30 +50,13 @@ def test_cells_equal_those_recorded_before_the_rewrite(case, cull):
 
 @st.composite
 def rooms(draw):
-    n = draw(st.integers(5, 10))
-    radii = draw(st.lists(st.floats(3.0, 6.0), min_size=n, max_size=n))
-    jit = draw(st.lists(st.floats(-0.3, 0.3), min_size=n, max_size=n))
-    ang = [2 * math.pi * (k + 0.5 + j) / n for k, j in enumerate(jit)]
-    boundary = [(r * math.cos(a), r * math.sin(a)) for r, a in zip(radii, ang)]
-    outer = Polygon(boundary)
-    holes = []
-    for _ in range(draw(st.integers(0, 5))):
-        cx, cy = draw(st.floats(-3, 3)), draw(st.floats(-3, 3))
-        k = draw(st.integers(3, 6))
-        rad = draw(st.floats(0.2, 0.9))
-        a0 = draw(st.floats(0, math.pi))
-        h = Polygon([(cx + rad * math.cos(a0 + 2 * math.pi * j / k),
-                      cy + rad * math.sin(a0 + 2 * math.pi * j / k)) for j in range(k)])
-        if outer.buffer(-0.3).contains(h) and all(h.distance(o) > 0.05 for o in holes):
-            holes.append(h)
-    delta = draw(st.floats(0.02, 0.3))
-    q = draw(st.integers(1, 6))
+    boundary, holes, delta = draw(polygon_with_holes(max_vertices=10, max_holes=5))
     try:
-        region = check_region(boundary, [list(h.exterior.coords)[:-1] for h in holes])
+        region = check_region(boundary, holes)
     except InputError:
         assume(False)
     env = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
-                            delta=delta, arc_segments=q)
+                            delta=delta, arc_segments=draw(st.integers(1, 6)))
     assume(env.n_edges > 0)
     return env
 

@@ -12,7 +12,7 @@ from shapely.geometry import LineString, Point, Polygon
 
 from viscover.geometry import OutsideFreeSpaceError, build_environment, visibility_polygon
 from viscover.geometry.checks import InputError, check_region
-from geometry_reference import segment_in
+from geometry_strategies import polygon_with_holes
 
 TOL = 1e-7
 
@@ -114,29 +114,6 @@ def test_range_limited_agrees_inside_disc():
     disc = Point(p).buffer(r, quad_segs=128)
     lim = shapely.make_valid(Polygon(visibility_polygon(env, p, max_range=r)))
     assert lim.intersection(disc).symmetric_difference(full.intersection(disc)).area < 1e-9
-
-
-@st.composite
-def polygon_with_holes(draw):
-    n = draw(st.integers(5, 12))
-    radii = draw(st.lists(st.floats(3.0, 6.0), min_size=n, max_size=n))
-    jit = draw(st.lists(st.floats(-0.3, 0.3), min_size=n, max_size=n))
-    ang = [2 * math.pi * (k + 0.5 + j) / n for k, j in enumerate(jit)]
-    boundary = [(r * math.cos(a), r * math.sin(a)) for r, a in zip(radii, ang)]
-    outer = Polygon(boundary)
-    holes = []
-    for _ in range(draw(st.integers(0, 4))):
-        cx = draw(st.floats(-3, 3))
-        cy = draw(st.floats(-3, 3))
-        k = draw(st.integers(3, 6))
-        rad = draw(st.floats(0.2, 0.9))
-        a0 = draw(st.floats(0, math.pi))
-        h = Polygon([(cx + rad * math.cos(a0 + 2 * math.pi * j / k),
-                      cy + rad * math.sin(a0 + 2 * math.pi * j / k)) for j in range(k)])
-        if outer.buffer(-0.3).contains(h) and all(h.distance(o) > 0.05 for o in holes):
-            holes.append(h)
-    delta = draw(st.floats(0.02, 0.3))
-    return boundary, [list(h.exterior.coords)[:-1] for h in holes], delta
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
