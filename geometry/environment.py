@@ -32,6 +32,8 @@ __all__ = ["Environment", "build_environment", "contract", "DEFAULT_ARC_SEGMENTS
 DEFAULT_ARC_SEGMENTS = 8
 #: Maps with more edges than this get a spatial index of their edges (see edges_in_box).
 INDEX_MIN_EDGES = 128
+#: A convex Q_delta of at most this many edges is clipped against directly (convex_walls).
+CONVEX_MAX_EDGES = 64
 
 
 def _polygons(geom) -> list[Polygon]:
@@ -125,6 +127,20 @@ class Environment:
             size = np.hypot(*d_in.T) * np.hypot(*d_out.T)
             out = self._cache["reflex"] = cross <= 1e-12 * size
         return out
+
+    @property
+    def convex_walls(self) -> list | None:
+        """For a Q_delta that is one convex polygon of at most ``CONVEX_MAX_EDGES`` edges,
+        its edges as (ax, ay, dx, dy, length) floats; None for any other."""
+        if "convex" not in self._cache:
+            walls = None
+            if (len(self.components) == 1 and not self.components[0].interiors
+                    and self.n_edges <= CONVEX_MAX_EDGES and not self.edge_reflex.any()):
+                d = self.edge_b - self.edge_a
+                walls = [(ax, ay, dx, dy, math.hypot(dx, dy))
+                         for (ax, ay), (dx, dy) in zip(self.edge_a.tolist(), d.tolist())]
+            self._cache["convex"] = walls
+        return self._cache["convex"]
 
     def edges_in_box(self, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
         """Indices (ascending) of the edges whose bounding box meets [x0, x1] x [y0, y1].

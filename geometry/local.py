@@ -6,6 +6,8 @@ handful of half-planes, nearest neighbours first), and only the edges of Q_delta
 meet it are looked at (:func:`local_walls`): a cell costs what its neighbourhood costs,
 not what the map costs. Then, in the agent's frame (p at the origin):
 
+* where Q_delta is one small convex polygon, the cell is the Voronoi polygon clipped by
+  its edges, in plain floats (:func:`convex_room_ring`);
 * where Q_delta is convex inside the polygon (no reflex vertex there, no edge facing
   away from p), the cell is the polygon clipped by the half-planes of those edges, with
   no sweep (:func:`convex_ring`);
@@ -27,7 +29,7 @@ from .environment import Environment
 from .visibility import OutsideFreeSpaceError, _dedupe_keep, _sweep, _wedges_at
 
 __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
-           "swept_ring", "local_ring"]
+           "convex_room_ring", "swept_ring", "local_ring"]
 
 #: Edge label of a visibility (environment or shadow) edge, and of the polygon's box.
 OBSTACLE = -1
@@ -39,6 +41,8 @@ def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
                sensing_range: float | None):
     """The cell of p (relative ring, labels) from the given neighbours (absolute)."""
     vor, vor_labels, halfplanes = voronoi_polygon(p, neighbors - p, env.free.bounds)
+    if env.convex_walls is not None:
+        return convex_room_ring(env, p, vor, vor_labels)
     walls = local_walls(env, p, vor, halfplanes, sensing_range)
     ring, labels = convex_ring(env, vor, vor_labels, walls)
     if ring is None:
@@ -268,6 +272,26 @@ def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
         poly, labs, _ = _clip_convex(poly, labs, dy, -dx, dy * ax - dx * ay, OBSTACLE)
         if not poly:
             break
+    return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
+
+
+def convex_room_ring(env: Environment, p, vor, vor_labels):
+    """The cell in a Q_delta that is one small convex polygon: the Voronoi polygon
+    clipped by every edge's half-plane (p sees all of a convex set), in plain floats.
+
+    Raises OutsideFreeSpaceError when p is farther than tol behind an edge's line (for
+    a convex polygon, that is farther than tol outside it)."""
+    px, py = float(p[0]), float(p[1])
+    tol = env.tol
+    poly, labs = vor, vor_labels
+    for ax, ay, dx, dy, length in env.convex_walls:
+        ax, ay = ax - px, ay - py
+        # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
+        c = dy * ax - dx * ay
+        if c < -tol * length:  # p = origin is behind the edge
+            gap = float(env.distance_to_free(p[None])[0])
+            raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
+        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, c, OBSTACLE)
     return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
 
 

@@ -267,3 +267,34 @@ def test_coveragecontrol_world_cells_against_the_per_component_sum(r):
         assert cell.mass == pytest.approx(mass, rel=1e-12)
         assert cell.polar_moment == pytest.approx(sum(m.polar for m in ref), rel=1e-12)
         assert np.hypot(*(cell.centroid - (cell.position + first / mass))) <= 1e-12 * cell.rho
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("r", [None, 1.0])
+def test_convex_rooms_are_clipped_directly(seed, r):
+    """A convex Q_delta (convex hull of random points): the cells equal GEOS's V ∩ Q_delta
+    (∩ disc) and the brute-force sweep, and a point outside is refused as before."""
+    from viscover.geometry import OutsideFreeSpaceError
+
+    rng = np.random.default_rng(seed)
+    hull = MultiPoint(rng.uniform(-5, 5, (12, 2))).convex_hull
+    env = build_environment(list(hull.exterior.coords)[:-1], delta=0.1, arc_segments=2)
+    assert env.convex_walls is not None
+    agents = _swarm(env, 9, seed, 2)
+    for i, p in enumerate(agents):
+        others = np.delete(agents, i, 0)
+        cell = compute_cell(env, p, others, sensing_range=r)
+        brute = compute_cell(env, p, others, sensing_range=r, cull=False)
+        _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
+                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
+        ref = _geos_voronoi(agents, i, env).intersection(env.free)
+        if r is not None:
+            ref = ref.intersection(Point(*p).buffer(r, quad_segs=256))
+        assert cell.area == pytest.approx(ref.area, rel=2e-5 if r else 1e-9)
+    ext = np.asarray(env.free.exterior.coords)[:-1]
+    centre = ext.mean(0)
+    out = ext[0] + 1e-3 * (ext[0] - centre) / np.hypot(*(ext[0] - centre))
+    with pytest.raises(OutsideFreeSpaceError):
+        compute_cell(env, out, [])
+    with pytest.raises(OutsideFreeSpaceError):
+        compute_cell(env, out, [], cull=False)
