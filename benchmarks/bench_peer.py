@@ -41,6 +41,10 @@ from viscover.geometry import compute_cell
 __all__ = ["import_coverage_control", "coveragecontrol_rows", "pipeline_rows", "main"]
 
 
+#: viscover's clearance on CoverageControl's world (its robots are points).
+_DELTA = 1e-3
+
+
 class _Anything:
     """Any attribute, any call: enough for annotations and decorators at import time."""
 
@@ -95,8 +99,11 @@ def _world_of(core, system, n: int) -> dict:
         comps.append({"mean": [x, y], "variance": [sigma * sigma] * 2,
                       "peak": scale / (2.0 * np.pi * sigma * sigma)})
     side = float(core.Parameters().pWorldMapSize)
-    agents = [list(map(float, q)) for q in system.GetRobotPositions()]
-    return {"name": f"coveragecontrol-{n}", "delta": 0.5,
+    # CoverageControl's robots have no radius and may stand on the wall; ours keep
+    # delta = 1e-3 from it, so a robot closer than that moves in (by 2e-3 at most)
+    agents = np.clip(np.array([list(map(float, q)) for q in system.GetRobotPositions()]),
+                     2 * _DELTA, side - 2 * _DELTA).tolist()
+    return {"name": f"coveragecontrol-{n}", "delta": _DELTA,
             "boundary": [[0, 0], [side, 0], [side, side], [0, side]], "obstacles": [],
             "density": {"kind": "gaussian_mixture", "base": 0.0, "components": comps},
             "agents": agents}
