@@ -21,13 +21,12 @@ import numpy as np
 
 from .density import Density, Moments, region_moments
 from .environment import Environment
-from .visibility import visibility_polygon
+from .local import OBSTACLE, local_ring
+from .visibility import _checked_point, visibility_polygon
 
 __all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
            "OBSTACLE", "ARC"]
 
-#: Edge label of a visibility (environment or shadow) edge.
-OBSTACLE = -1
 #: Edge label of an arc of the sensing disc.
 ARC = -2
 
@@ -115,6 +114,8 @@ def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
 
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
+    if float((ring * ring).sum(1).max()) <= r * r:  # all inside: the disc is convex
+        return ring, np.concatenate([ring[1:], ring[:1]]), labels, _EMPTY, _EMPTY
     a = ring
     b = np.roll(ring, -1, axis=0)
     d = b - a
@@ -156,7 +157,7 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
 
 
 def compute_cell(env: Environment, position, neighbors, *, density: Density | None = None,
-                 sensing_range: float | None = None) -> Cell:
+                 sensing_range: float | None = None, cull: bool = True) -> Cell:
     """The VLVC of the agent at ``position`` given the ``neighbors`` it knows.
 
     Parameters
@@ -167,28 +168,46 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
         Agents farther than twice the resulting ``rho`` cannot change the cell.
     density : Density, keyword-only; uniform by default.
     sensing_range : float or None, keyword-only; r of eq. (13)/(14).
+    cull : bool, keyword-only
+        True (default): only the edges that meet the agent's Voronoi polygon are looked
+        at (see :mod:`geometry.local`), so a cell costs what its neighbourhood costs. False: the
+        brute-force construction (visibility polygon over every edge of Q_delta, then one
+        clip per neighbour), kept as the reference the tests hold the default against.
 
     Returns
     -------
     Cell. ``neighbor_index`` lists the indices (into ``neighbors``) whose bisector bounds
     the cell along an edge of positive length. A neighbour at exactly ``position`` is
     ignored (the scenario forbids coincident agents).
+
+    Raises
+    ------
+    OutsideFreeSpaceError
+        If ``position`` is farther than ``env.tol`` outside Q_delta.
     """
-    density = density or Density.uniform()
-    p = np.asarray(position, dtype=float).reshape(2)
+    density = density or _UNIFORM
+    p = _checked_point(env, position)
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
     if not np.all(np.isfinite(nb)):
         raise ValueError("neighbour positions must be finite")
-    vis = visibility_polygon(env, p, max_range=sensing_range) - p
-    labels = np.full(len(vis), OBSTACLE, dtype=int)
-    ring = vis
+    r = None if sensing_range is None else float(sensing_range)
+    if cull:
+        ring, labels = local_ring(env, p, nb, r)
+    else:
+        ring, labels = _brute_force_ring(env, p, nb, r)
+    return _finish(env, p, ring, labels, density, r)
+
+
+def _brute_force_ring(env, p, nb, r):
+    """Visibility polygon over every edge, clipped by each neighbour's half-plane."""
+    ring = visibility_polygon(env, p, max_range=r) - p
+    labels = np.full(len(ring), OBSTACLE, dtype=int)
     rel = nb - p
     dist = np.hypot(rel[:, 0], rel[:, 1])
-    order = np.argsort(dist, kind="stable")
     rad = float(np.hypot(ring[:, 0], ring[:, 1]).max(initial=0.0))
-    if sensing_range is not None:
-        rad = min(rad, sensing_range)
-    for j in order:
+    if r is not None:
+        rad = min(rad, r)
+    for j in np.argsort(dist, kind="stable"):
         if dist[j] == 0:
             continue
         if dist[j] >= 2.0 * rad:
@@ -197,26 +216,41 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
         if len(ring) == 0:
             break
         rad = float(np.hypot(ring[:, 0], ring[:, 1]).max())
-        if sensing_range is not None:
-            rad = min(rad, sensing_range)
-    if len(ring) and sensing_range is not None:
-        seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, float(sensing_range))
+        if r is not None:
+            rad = min(rad, r)
+    return ring, labels
+
+
+def _finish(env, p, ring, labels, density, r) -> Cell:
+    """The range disc, the exact moments, rho and the neighbours of a ring (relative)."""
+    if len(ring) and r is not None:
+        seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, r)
     else:
-        seg_a, seg_b, seg_lab = ring, np.roll(ring, -1, axis=0), labels
-        th1 = th2 = np.zeros(0)
-    mom = region_moments(density, p, seg_a, seg_b, radius=float(sensing_range or 0.0),
+        seg_a, seg_b, seg_lab = ring, np.concatenate([ring[1:], ring[:1]]), labels
+        th1 = th2 = _EMPTY
+    mom = region_moments(density, p, seg_a, seg_b, radius=r or 0.0,
                          arc_theta1=th1, arc_theta2=th2)
     if len(th1):
-        rho = float(sensing_range)
+        rho = r
+    elif len(seg_a):
+        rho = math.sqrt(max(float((seg_a * seg_a).sum(1).max()),
+                            float((seg_b * seg_b).sum(1).max())))
     else:
-        rho = float(np.hypot(seg_a[:, 0], seg_a[:, 1]).max(initial=0.0)) if len(seg_a) else 0.0
-        if len(seg_b):
-            rho = max(rho, float(np.hypot(seg_b[:, 0], seg_b[:, 1]).max()))
-    lengths = np.hypot(*(seg_b - seg_a).T) if len(seg_a) else np.zeros(0)
-    nbr = sorted({int(l) for l, ln in zip(seg_lab, lengths) if l >= 0 and ln > env.tol})
-    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=sensing_range,
+        rho = 0.0
+    nbr: tuple[int, ...] = ()
+    shared = seg_lab >= 0
+    if shared.any():
+        d = seg_b[shared] - seg_a[shared]
+        long = (d * d).sum(1) > env.tol * env.tol
+        nbr = tuple(sorted(set(seg_lab[shared][long].tolist())))
+    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=r,
                 seg_a=seg_a, seg_b=seg_b, seg_labels=seg_lab, arc_theta1=th1,
-                arc_theta2=th2, moments=mom, rho=rho, neighbor_index=tuple(nbr))
+                arc_theta2=th2, moments=mom, rho=rho, neighbor_index=nbr)
+
+
+_UNIFORM = Density.uniform()
+_EMPTY = np.zeros(0)
+_EMPTY.flags.writeable = False
 
 
 def radial_extent(cell: Cell, direction, tol: float) -> float:
