@@ -523,6 +523,13 @@ class AgentCore:
             tk.known[k] = np.asarray(pm.position, float)
             self.know.record(k, pm.position, pm.listen)
         self.know.settle()  # contacts not heard from (timed out) are unknown now
+        if not tk.known and self.know.vouched() <= 0.0 and self.cfg.comm is Comm.NEIGHBORS:
+            # knowing nobody, no cell can be certified (it needs 2 rho <= 0): its cell
+            # would be the whole view, the costliest one there is (on a 4,600-edge strip
+            # the sweep's depth complexity ran to millions of pairs), and is never used.
+            # Search first, compute after.
+            self._start_search(tk, None)
+            return
         self._compute(tk)
 
     def _job(self, p, known: dict[int, np.ndarray], scan) -> CellJob:
@@ -572,20 +579,28 @@ class AgentCore:
             self._close_tick(now)
             return
         if not tk.searched:
-            # expanding search: start at the radius we can already vouch for (or two
-            # tiles) and widen only while the cell, shrunk by who was found, needs it
-            tk.full = self.know.query_radius(result.rho, tk.max_step)
-            tk.inner = 0.0
-            tk.radius = min(tk.full, max(2.0 * self.tiles.size, self.know.vouched()))
-            if tk.known:
-                # with partners the cell is near its true size: one query with the
-                # slack of query_radius keeps the certificate for many ticks
-                tk.radius = tk.full
-            tk.searched = True
-        else:
-            tk.inner, tk.radius = tk.radius, min(tk.full, max(
-                2.0 * tk.radius, self.know.query_radius(result.rho, tk.max_step)))
+            self._start_search(tk, result.rho)
+            return
+        tk.full = min(tk.full, self.know.query_radius(result.rho, tk.max_step))
+        tk.inner, tk.radius = tk.radius, min(tk.full, max(
+            2.0 * tk.radius, self.know.query_radius(result.rho, tk.max_step)))
         self._discover(tk, now)
+
+    def _start_search(self, tk: _Tick, rho: float | None) -> None:
+        """The expanding search: start at the radius we can already vouch for (or two
+        tiles) and widen only while the cell, shrunk by who was found, needs it."""
+        if rho is None:  # no cell yet: the widest a search can need
+            tk.full = 2.0 * self.r if self.r else 2.0 * self.pb.env.scale
+        else:
+            tk.full = self.know.query_radius(rho, tk.max_step)
+        tk.inner = 0.0
+        tk.radius = min(tk.full, max(2.0 * self.tiles.size, self.know.vouched()))
+        if tk.known:
+            # with partners the cell is near its true size: one query with the slack of
+            # query_radius keeps the certificate for many ticks
+            tk.radius = tk.full
+        tk.searched = True
+        self._discover(tk, self._now)
 
     def _discover(self, tk: _Tick, now: float) -> None:
         """Ask the tiles meeting the annulus inner < d <= radius who is there."""
@@ -676,6 +691,12 @@ class AgentCore:
             tk.known[k] = np.asarray(f.position, float)
             self.know.record(k, f.position, f.listen)
         self.know.after_query(q.radius)
+        if not tk.known and tk.radius < tk.full:
+            # still nobody: a lone cell is the whole view (the costliest there is) and
+            # can only say "widen"; widen first, compute once someone is known
+            tk.inner, tk.radius = tk.radius, min(tk.full, 2.0 * tk.radius)
+            self._discover(tk, now)
+            return
         self._compute(tk)
 
     def _close_tick(self, now: float) -> None:

@@ -112,26 +112,29 @@ _NEXT = (np.arange(DIRECTIONS) + 1) % DIRECTIONS
 
 class Support:
     """An announcement: support samples with the wedge apexes between them, computed
-    once (a pair is evaluated every tick against the same announcement)."""
+    once (a pair is evaluated every tick against the same announcement). One small
+    array: a swarm holds thousands of these."""
 
-    __slots__ = ("h", "ax", "ay", "norm", "angle", "hmax", "hmin")
+    __slots__ = ("tab", "hmax", "hmin")
 
     def __init__(self, samples):
         h = as_samples(samples)
         hn = h[_NEXT]
-        self.h = h
         ax = (h * _SIN_B - hn * _SIN_A) / _SIN_ALPHA
         ay = (hn * _COS_A - h * _COS_B) / _SIN_ALPHA
         norm = np.hypot(ax, ay)
-        self.ax, self.ay, self.norm = ax.tolist(), ay.tolist(), norm.tolist()
-        self.angle = np.mod(np.arctan2(ay, ax), _TWO_PI).tolist()
+        self.tab = np.stack([h, ax, ay, norm, np.mod(np.arctan2(ay, ax), _TWO_PI)])
         self.hmax = float(norm.max())     # no bound anywhere exceeds this
         self.hmin = float(h.min())        # and none is below this (a + b >= 1 in a gap)
+
+    @property
+    def h(self) -> np.ndarray:
+        return self.tab[0]
 
     def bound(self, theta: float) -> float:
         theta %= _TWO_PI
         k = min(int(theta / _ALPHA), DIRECTIONS - 1)
-        return self.ax[k] * math.cos(theta) + self.ay[k] * math.sin(theta)
+        return float(self.tab[1, k]) * math.cos(theta) + float(self.tab[2, k]) * math.sin(theta)
 
     def bound_max(self, theta0: float, theta1: float) -> float:
         if theta1 - theta0 >= _TWO_PI:
@@ -143,10 +146,10 @@ class Support:
         while k * _ALPHA < end:
             lo, hi = max(start, k * _ALPHA), min(end, (k + 1) * _ALPHA)
             j = k % DIRECTIONS
-            phi = self.angle[j]
+            phi = float(self.tab[4, j])
             # the apex's own direction, if it lies in this piece, is where the bound peaks
             if lo <= phi <= hi or lo <= phi + _TWO_PI <= hi or lo <= phi - _TWO_PI <= hi:
-                best = max(best, self.norm[j])
+                best = max(best, float(self.tab[3, j]))
             k += 1
         return best
 

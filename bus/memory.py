@@ -232,16 +232,28 @@ class MemoryBus:
             self._tokens[key] = n - 1
 
     def _live_event(self, key: str, alive: bool) -> None:
+        # one queue item fans out on delivery (in subscription order): with N agents
+        # watching each other, N items instead of N^2 waiting in the queue at start
         for expr, callbacks in self._live_subs.items():   # few distinct expressions
             if keyexpr_matches(expr, key):
-                self.queue.extend((cb, key, alive) for cb in callbacks)
+                self.queue.append((self._fan_out, tuple(callbacks), key, alive))
+
+    @staticmethod
+    def _fan_out(callbacks, key: str, alive: bool) -> None:
+        for cb in callbacks:
+            cb(key, alive)
+
+    @staticmethod
+    def _history(callback, keys) -> None:
+        for key in keys:
+            callback(key, True)
 
     def subscribe_liveliness(self, expr: str, callback: Callable[[str, bool], None]) -> None:
         """With history: the tokens that exist now are delivered first."""
         self._live_subs.setdefault(expr, []).append(callback)
-        for key in sorted(self._tokens):
-            if keyexpr_matches(expr, key):
-                self.queue.append((callback, key, True))
+        keys = tuple(k for k in sorted(self._tokens) if keyexpr_matches(expr, k))
+        if keys:
+            self.queue.append((self._history, callback, keys))
 
     def tokens(self, expr: str) -> frozenset[str]:
         return frozenset(k for k in self._tokens if keyexpr_matches(expr, k))

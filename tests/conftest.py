@@ -18,3 +18,14 @@ def write_scenario(tmp_path):
         p.write_text(data if isinstance(data, str) else json.dumps(data))
         return p
     return _write
+
+
+#: Fixtures that record a real distributed run: a test using one is an integration test.
+_RUN_FIXTURES = {"recorded", "lockstep_runs", "small_mcap"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """``pytest -m "not integration"`` is the fast subset: no routers, no processes."""
+    for item in items:
+        if _RUN_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.integration)

@@ -1,5 +1,7 @@
 """The distributed benchmark's bookkeeping (its speeds are printed, never asserted)."""
 
+import pytest
+
 from viscover.benchmarks.bench_run import _targets, bench_n
 
 
@@ -13,6 +15,7 @@ def test_targets_say_met_or_missed_from_the_measured_numbers():
         "target: agent RSS <= 60 MB: 59 MB, met"]
 
 
+@pytest.mark.integration
 def test_a_small_distributed_benchmark_counts_what_the_mcap_holds(tmp_path):
     r = bench_n(4, 5, tmp_path, repeat=2)
     assert r["ticks"] == 6 and r["repeats"] == 2

@@ -15,6 +15,9 @@ from viscover.control.problem import parse_scenario
 from viscover.tools.scenegen import swarm_scenario
 
 
+pytestmark = pytest.mark.integration  # starts routers and processes
+
+
 def _run(tmp_path, d, **kw):
     path = tmp_path / "s.json"
     path.write_text(json.dumps(d))

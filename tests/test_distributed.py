@@ -23,6 +23,9 @@ from viscover.tools.scenegen import swarm_scenario
 from viscover.worldsim.simulate import simulate
 
 
+pytestmark = pytest.mark.integration  # starts routers and processes
+
+
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory):
     out = {}

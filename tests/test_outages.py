@@ -27,6 +27,9 @@ from viscover.control.problem import parse_scenario
 from viscover.tools.scenegen import swarm_scenario
 
 
+pytestmark = pytest.mark.integration  # starts routers and processes
+
+
 def start_router(*endpoints, config=None, netns_exec=()):
     cmd = [*netns_exec, sys.executable, "-m", "viscover", "router"]
     for ep in endpoints:
@@ -88,7 +91,7 @@ def test_router_kill9_holds_the_run_and_it_resumes_in_step(tmp_path):
             assert killed.wait(timeout=180)
             router.wait(timeout=10)
             t_kill = time.monotonic()
-            time.sleep(2.0)
+            time.sleep(2.0)  # the fault: the router stays dead for 2 s
             router = start_router(ep)
             t_back = time.monotonic()
             code = launch.wait_world(timeout=300)
@@ -133,8 +136,14 @@ def test_a_router_that_never_returns_ends_the_run_after_the_router_timeout(tmp_p
                     os.kill(launch.agents[0].pid, signal.SIGSTOP)
                     killed.set()
             on_tick(launch, fn)
+            seen21 = threading.Event()
+            pos_sub = launch.observer().declare_subscriber(
+                f"{launch.keys.prefix}/pos/0/*",
+                lambda smp: b'"tick":21,' in smp.payload.to_bytes() and seen21.set())
             assert killed.wait(timeout=180)
-            time.sleep(0.5)  # tick 21: the others sent their positions and wait for 0's
+            # tick 21: the others sent their positions and wait for 0's
+            assert seen21.wait(timeout=60)
+            pos_sub.undeclare()
             os.kill(router.pid, signal.SIGKILL)
             t_kill = time.monotonic()
             code = launch.wait_world(timeout=timeout + 30)
@@ -235,7 +244,7 @@ def test_partitioned_agent_holds_is_dropped_and_rejoins(tmp_path, netns):
             while "down" not in marks and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert "down" in marks
-            time.sleep(6.0)
+            time.sleep(6.0)  # the fault: the link stays down for 6 s
             _ip("link", "set", host_if, "up")
             marks["up"] = (time.monotonic(), None)
             # a fixed tick count raced the reconnection on a fast machine (the others

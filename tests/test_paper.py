@@ -11,6 +11,11 @@ from viscover.control.problem import load_scenario
 from viscover.worldsim.simulate import simulate
 
 
+pytestmark = pytest.mark.integration  # runs every controller over zenoh
+
+
+@pytest.mark.integration
+@pytest.mark.integration
 @pytest.mark.parametrize("controller", ["vlvc", "lloyd", "projected"])
 def test_each_controller_runs_on_a_small_scene(controller):
     pb = load_scenario(ROOT / "scenarios" / "scene_a_convex.json")

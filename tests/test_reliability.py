@@ -148,6 +148,7 @@ def _on_tick(launch, fn):
     return launch.observer().declare_subscriber(launch.keys.tick(), cb)
 
 
+@pytest.mark.integration
 def test_rogue_client_is_dropped_and_counted(tmp_path):
     launch, mcap, d = _launch(tmp_path, steps=300)
     stop = threading.Event()
@@ -168,7 +169,9 @@ def test_rogue_client_is_dropped_and_counted(tmp_path):
                        b"x" * 100_000]
             pubs = [s.declare_publisher(k.pos(0, 1)), s.declare_publisher(k.cmd(2)),
                     s.declare_publisher(k.state(3)), s.declare_publisher(k.pos(2, 1))]
-            time.sleep(0.3)  # let the publishers find their subscribers
+            until = time.monotonic() + 10.0  # the publishers find their subscribers
+            while not all(p.matching_status.matching for p in pubs) and time.monotonic() < until:
+                time.sleep(0.01)
             deadline = time.monotonic() + 3.0
             while not stop.is_set() and time.monotonic() < deadline:
                 for p in pubs:
@@ -194,6 +197,7 @@ def test_rogue_client_is_dropped_and_counted(tmp_path):
     assert dropped > 0
 
 
+@pytest.mark.integration
 def test_worldsim_kill9_agents_exit_and_log_is_recovered(tmp_path):
     launch, mcap, d = _launch(tmp_path, name="forest", steps=2000)
     launch.opts.agent_args = {i: ["--world-timeout", "2"] for i in range(len(d["agents"]))}
@@ -216,6 +220,7 @@ def test_worldsim_kill9_agents_exit_and_log_is_recovered(tmp_path):
     assert ticks[-1] >= 5
 
 
+@pytest.mark.integration
 def test_restarted_agent_rejoins_and_is_certified(tmp_path):
     launch, mcap, d = _launch(tmp_path, steps=400)
     events = []
@@ -255,6 +260,7 @@ def test_restarted_agent_rejoins_and_is_certified(tmp_path):
             assert np.abs(np.array(c["centroid"]) - central.centroid).max() <= 1e-9
 
 
+@pytest.mark.integration
 def test_slow_agent_slows_lockstep_but_never_desynchronises(tmp_path):
     from viscover.worldsim.simulate import simulate
     from viscover.control.problem import parse_scenario
@@ -271,6 +277,7 @@ def test_slow_agent_slows_lockstep_but_never_desynchronises(tmp_path):
     assert np.abs(np.array(summary["trajectory"]) - np.array(ref.positions)).max() <= 1e-9
 
 
+@pytest.mark.integration
 def test_slow_agent_in_realtime_mode_does_not_hold_the_others(tmp_path):
     d = scenario_dict("scene_a_convex")
     launch, mcap, _ = _launch(tmp_path, name="scene_a_convex", steps=150, mode="realtime",

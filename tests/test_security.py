@@ -14,7 +14,8 @@ from viscover.bus import free_port, open_router
 from conftest import ROOT, scenario_dict
 from runtime_helpers import run
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
+pytestmark = [pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl"),
+              pytest.mark.integration]  # starts routers and processes
 
 N = 5  # scene_a_convex
 
@@ -116,20 +117,23 @@ def test_acl_stops_an_agent_publishing_as_another(secure):
         with zenoh.open(_client(secure, "observer", "pw-observer", ep)) as obs, \
                 zenoh.open(_client(secure, "agent1", "pw-agent1", ep)) as a1:
             got = []
-            sub = obs.declare_subscriber("viscover/run/**", lambda s: got.append(str(s.key_expr)))
-            time.sleep(0.5)
+            sub = obs.declare_subscriber("viscover/run/**", lambda s: got.append(
+                (str(s.key_expr), s.payload.to_bytes())))
             own = a1.declare_publisher("viscover/run/pos/2/1")
             spoof = a1.declare_publisher("viscover/run/pos/2/0")
             world = a1.declare_publisher("viscover/run/state/1")
-            time.sleep(0.5)
+            deadline = time.monotonic() + 10
+            while not own.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
             for _ in range(3):
                 own.put(b"{}")
                 spoof.put(b"{}")
                 world.put(b"{}")
-            deadline = time.monotonic() + 3
-            while "viscover/run/pos/2/1" not in got and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(0.3)
+            own.put(b"last")  # after the spoofed ones on the same session: FIFO
+            while (("viscover/run/pos/2/1", b"last") not in got and
+                   time.monotonic() < deadline):
+                time.sleep(0.01)
             sub.undeclare()
+            got = [k for k, _ in got]
     assert "viscover/run/pos/2/1" in got
     assert "viscover/run/pos/2/0" not in got and "viscover/run/state/1" not in got

@@ -70,6 +70,7 @@ def test_sensed_mode_rejects_a_non_uniform_density(capsys):
     assert "uniform" in capsys.readouterr().err
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("name", UNIFORM)
 def test_distributed_sensed_cells_equal_known_map_every_tick(tmp_path, name):
     """Every shipped scene with a uniform density (scene_b_range's Gaussian is refused)."""

@@ -90,17 +90,34 @@ def test_simulate_cli_outputs(tmp_path, capsys):
 
 
 def test_cells_cli_json(tmp_path, capsys):
+    from viscover.geometry import compute_cell
+
     pos = tmp_path / "pos.json"
     pos.write_text(json.dumps([[1, 1], [1.5, 8.5], [6, 4], [14, 1]]))
     assert main(["cells", str(ROOT / "scenarios" / "scene_b.json"), "--positions", str(pos),
                  "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert len(rep["agents"]) == 4
+    pb = load_scenario(ROOT / "scenarios" / "scene_b.json")
+    P = np.array([a["position"] for a in rep["agents"]])
     for a in rep["agents"]:
         assert set(a) >= {"id", "area", "mass", "centroid", "neighbors", "rho"}
         assert a["area"] > 0 and a["rho"] > 0
-        for j in a["neighbors"]:
-            assert a["id"] in rep["agents"][j]["neighbors"] or True
+        # independently of the cell's labels: j is a neighbour iff an edge of i's cell
+        # boundary of positive length lies on the bisector of i and j (VLVC neighbours
+        # need not be mutual)
+        i = a["id"]
+        ring = np.asarray(compute_cell(pb.env, P[i], np.delete(P, i, 0)).outline().exterior.coords)
+        edges = np.stack([ring[:-1], ring[1:]], 1)
+        expect = []
+        for j in range(len(P)):
+            if j == i:
+                continue
+            mid, d = (P[i] + P[j]) / 2, (P[j] - P[i]) / np.hypot(*(P[j] - P[i]))
+            on = np.abs((edges - mid) @ d).max(axis=1) <= 1e-9
+            if (np.hypot(*(edges[:, 1] - edges[:, 0]).T)[on] > 1e-9).any():
+                expect.append(j)
+        assert a["neighbors"] == expect, (i, a["neighbors"], expect)
     assert rep["H_vis"] > 0
     # bad positions file: one line, exit 2
     pos.write_text(json.dumps([[1, 1], [4, 4], [6, 4], [14, 1]]))
