@@ -1,8 +1,17 @@
-# One image for worldsim and every agent (docker-compose.yml picks the command).
-FROM python:3.11-slim
+# One image for worldsim, every agent and (where no registry is reachable) the router;
+# docker-compose.yml picks the command.
+# BASE: any image with Python >= 3.10 whose `pip` installs into an environment on PATH.
+# The default is the official slim image; .ci/containers_test.py builds a local stand-in
+# (Debian minbase + python3-venv, `pip` from /opt/venv) where no registry can be reached.
+ARG BASE=python:3.11-slim
+FROM ${BASE}
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 WORKDIR /app
 COPY pyproject.toml README.md LICENSE ./
+# the dependencies first, in a layer of their own: a change to the source reuses it
+RUN python -c "import subprocess, sys, tomllib; \
+deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']; \
+subprocess.check_call([sys.executable, '-m', 'pip', 'install', '--no-cache-dir', *deps])"
 COPY protocol ./protocol
 COPY geometry ./geometry
 COPY control ./control

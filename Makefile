@@ -8,7 +8,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test bench bench-run bench-soak simulate-all clean
+.PHONY: demo test test-containers bench bench-run bench-soak simulate-all clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# Build the image and run docker-compose.yml (docker, else podman + podman-compose); check
+# the MCAP it leaves. Says so in one line and passes where no container can run.
+test-containers: $(VENV)/.installed
+	$(PY) .ci/containers_test.py
 
 bench: $(VENV)/.installed
 	$(PY) -m viscover.benchmarks.bench_cells

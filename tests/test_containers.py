@@ -1,4 +1,5 @@
-"""docker-compose.yml and Dockerfile, validated by parsing (no Docker engine here)."""
+"""docker-compose.yml and Dockerfile, validated by parsing. (`make test-containers` runs them
+for real: .ci/containers_test.py.)"""
 
 import re
 import shlex
@@ -7,16 +8,47 @@ from importlib.metadata import version
 import yaml
 
 from conftest import ROOT, scenario_dict
-from viscover.tools.compose import compose_yaml
+from viscover.tools.compose import (OWN_ROUTER_FILE, compose_yaml, interpolate, own_router_yaml,
+                                    split_command)
 
 
-def _load():
-    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+def _load(env=None):
+    """The compose file as compose sees it: ${VAR:-default} filled in from ``env``."""
+    return interpolate(yaml.safe_load((ROOT / "docker-compose.yml").read_text()), env)
 
 
 def test_compose_matches_generator():
     text = (ROOT / "docker-compose.yml").read_text()
     assert text.strip() == compose_yaml("scenarios/scene_b.json", 4).strip()
+    assert (ROOT / OWN_ROUTER_FILE).read_text().strip() == own_router_yaml().strip()
+
+
+def test_out_folder_and_router_port_come_from_the_environment():
+    doc = _load({"VISCOVER_OUT": "/tmp/x", "VISCOVER_ROUTER_PORT": "17447"})
+    assert doc["services"]["router"]["ports"] == ["17447:7447"]
+    assert "/tmp/x:/out" in doc["services"]["worldsim"]["volumes"]
+    doc = _load()
+    assert doc["services"]["router"]["ports"] == ["7447:7447"]
+    assert "./out:/out" in doc["services"]["agent0"]["volumes"]
+
+
+def test_own_router_override_runs_viscover_router_from_the_project_image():
+    from viscover.cli import build_parser
+
+    over = yaml.safe_load((ROOT / OWN_ROUTER_FILE).read_text())
+    router = over["services"]["router"]
+    assert router["image"] == _load()["services"]["worldsim"]["image"] == "viscover:latest"
+    cmd = split_command(router["command"])
+    assert cmd[0] == "viscover"
+    args = build_parser().parse_args(cmd[1:])
+    assert args.command == "router" and args.listen == ["tcp/0.0.0.0:7447"]
+    # the same, baked into a generated file instead of an override
+    doc = yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, router_image="viscover:latest"))
+    assert doc["services"]["router"]["command"] == router["command"]
+    sec = yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, secure=True,
+                                      router_image="viscover:latest"))
+    args = build_parser().parse_args(sec["services"]["router"]["command"][1:])
+    assert args.router_config == "/secure/router.json5" and args.listen == ["tls/0.0.0.0:7447"]
 
 
 def test_compose_services_images_commands_env():
@@ -26,8 +58,9 @@ def test_compose_services_images_commands_env():
     assert set(services) == {"router", "worldsim", *(f"agent{i}" for i in range(n))}
     router = services["router"]
     assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
-    assert "--no-multicast-scouting" in router["command"]
-    assert any(re.fullmatch(r"tcp/0\.0\.0\.0:7447", a) for a in router["command"])
+    cmd = split_command(router["command"])
+    assert "--no-multicast-scouting" in cmd
+    assert any(re.fullmatch(r"tcp/0\.0\.0\.0:7447", a) for a in cmd)
     ids = set()
     for name, svc in services.items():
         if name == "router":
@@ -39,6 +72,7 @@ def test_compose_services_images_commands_env():
         scen = cmd[cmd.index("--scenario") + 1]
         assert scen == "/app/scenarios/scene_b.json"
         assert "./scenarios:/app/scenarios:ro" in svc["volumes"]
+        assert "./out:/out" in svc["volumes"]
         run = cmd[cmd.index("--run") + 1]
         assert run == "compose"
         if name == "worldsim":
@@ -65,7 +99,9 @@ def test_commands_parse_with_the_real_parsers():
 def test_dockerfile_installs_the_project_with_console_scripts():
     text = (ROOT / "Dockerfile").read_text()
     lines = [l.strip() for l in text.splitlines() if l.strip() and not l.startswith("#")]
-    assert lines[0].startswith("FROM python:3.") or lines[0].startswith("ARG BASE")
+    # the base image is a build argument whose default is the official slim image
+    assert re.fullmatch(r"ARG BASE=python:3\.1\d-slim", lines[0]), lines[0]
+    assert lines[1] == "FROM ${BASE}"
     assert any(l.startswith("RUN pip install") and l.endswith(".") for l in lines)
     copied = {shlex.split(l)[1] for l in lines if l.startswith("COPY")}
     import tomllib
