@@ -229,11 +229,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench run: runs per N; speeds are their medians (default 3)")
     b.set_defaults(func=cmd_bench)
 
-    from viscover.tools import log_cli, paper, run_cli
+    from viscover.tools import export, log_cli, paper, run_cli
 
     run_cli.add_commands(sub)
     log_cli.add_commands(sub)
     paper.add_commands(sub)
+    export.add_commands(sub)
     return p
 
 
