@@ -1,4 +1,6 @@
-"""``viscover replay`` and ``viscover commload``: tools over recorded runs (MCAP)."""
+"""``viscover replay`` and ``viscover commload``: tools over recorded runs (MCAP).
+
+``replay --foxglove [HOST:]PORT`` serves a run to Foxglove (tools/foxglove_view.py)."""
 
 from __future__ import annotations
 
@@ -38,8 +40,14 @@ def cmd_replay(args) -> int:
     from viscover.tools.fileio import atomic_output
 
     run = _load(args.mcap)
+    if args.publish and args.foxglove:
+        from viscover.tools.fileio import CliError
+
+        raise CliError("--publish and --foxglove: choose one")
     if args.publish:
         return _publish(run, args)
+    if args.foxglove:
+        return _foxglove(run, args)
     rep = analysis.summary(run)
     if args.verify:
         rep["verify"] = analysis.verify(run)
@@ -159,6 +167,33 @@ def _publish(run, args) -> int:
     return 0
 
 
+def _foxglove(run, args) -> int:
+    """Serve the recording over Foxglove's WebSocket protocol (foxglove-sdk)."""
+    from viscover.tools.fileio import CliError
+
+    try:
+        from viscover.tools.foxglove_view import parse_hostport, serve_recording
+        import foxglove  # noqa: F401
+    except ImportError:
+        raise CliError("--foxglove needs foxglove-sdk: pip install 'viscover[foxglove]'") from None
+    try:
+        host, port = parse_hostport(args.foxglove)
+    except ValueError as exc:
+        raise CliError(f"--foxglove: {exc}") from None
+    if not args.speed > 0:
+        raise CliError(f"--speed must be > 0, got {args.speed}")
+    if not run.ticks:
+        raise CliError(f"{args.mcap}: the run has no tick to show")
+    try:
+        serve_recording(run, host, port, speed=args.speed,
+                        announce=lambda line: print(line, flush=True))
+    except RuntimeError as exc:  # foxglove-sdk: the address is taken or cannot be bound
+        raise CliError(f"--foxglove {args.foxglove}: {str(exc).splitlines()[0]}") from None
+    except KeyboardInterrupt:
+        print("stopped", flush=True)
+    return 0
+
+
 def cmd_commload(args) -> int:
     from viscover.tools import analysis
     from viscover.tools.fileio import atomic_output
@@ -226,7 +261,8 @@ def add_commands(sub) -> None:
     r = sub.add_parser("replay", help="summarise, plot, animate, verify or re-publish a recorded run",
                        description="Read a run's MCAP (also one truncated by a crash) and print "
                                    "its summary; optionally plot, animate, verify the agents' "
-                                   "cells, or re-publish its traffic onto zenoh.")
+                                   "cells, re-publish its traffic onto zenoh, or serve it to "
+                                   "Foxglove over WebSocket.")
     r.add_argument("mcap", metavar="RUN.mcap")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--plot", metavar="RUN.png", help="environment, trajectories, final cells, H_vis")
@@ -234,7 +270,12 @@ def add_commands(sub) -> None:
     r.add_argument("--verify", action="store_true",
                    help="recompute each agent's cell from what it received; report the deviation")
     r.add_argument("--publish", action="store_true", help="re-publish the recorded traffic")
-    r.add_argument("--speed", type=float, default=1.0, help="--publish: time scale (2 = twice as fast)")
+    r.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="serve the run to Foxglove over WebSocket (foxglove-sdk) on HOST:PORT "
+                        "(default host 127.0.0.1; 0.0.0.0 exposes it to the network): waits "
+                        "for a client, plays, then holds the last tick until Ctrl-C")
+    r.add_argument("--speed", type=float, default=1.0,
+                   help="--publish, --foxglove: time scale (2 = twice as fast)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="--publish: router to publish to (default: an embedded one)")
     r.add_argument("--wait", type=float, default=0.0,
