@@ -12,12 +12,12 @@ from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from conftest import SCENARIOS  # noqa: E402
+from runtime_helpers import run as record  # noqa: E402
 from viscover.cli import main  # noqa: E402
 from viscover.tools.analysis import load_run  # noqa: E402
 from viscover.tools.export import (CELLS, ENVIRONMENT, POSES, agent_topic, export_rosbag2,  # noqa: E402
                                    rings, tick_time)
 from viscover.tools.fileio import CliError  # noqa: E402
-from viscover.tools.launcher import RunOptions, run_distributed  # noqa: E402
 
 pytestmark = pytest.mark.integration
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -26,11 +26,8 @@ TS = get_typestore(Stores.ROS2_JAZZY)
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("export")
-    mcap = d / "run.mcap"
-    s = run_distributed(RunOptions(scenario=str(SCENARIOS / "scene_b.json"), record=str(mcap),
-                                   steps=15), timeout=120)
-    assert s.get("worldsim_exit") == 0, s
-    return mcap, load_run(mcap)
+    record(d, SCENARIOS / "scene_b.json", steps=15, timeout=120)
+    return d / "run.mcap", load_run(d / "run.mcap")
 
 
 def _read(bag):
@@ -155,3 +152,24 @@ def test_empty_folder_is_filled_and_a_failure_leaves_nothing(recorded, tmp_path,
     with pytest.raises(RuntimeError):
         export_rosbag2(run, tmp_path / "half")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
+def test_an_independent_ros2_decoder_reads_every_message(recorded, tmp_path):
+    """The bag's MCAP decoded by the mcap project's ROS 2 support (ros2msg schemas, CDR),
+    not by rosbags: every message, the profile and the schema encodings."""
+    mcap_ros2 = pytest.importorskip("mcap_ros2.decoder")
+    from mcap.reader import make_reader
+
+    mcap, run = recorded
+    bag = tmp_path / "bag"
+    export_rosbag2(run, bag)
+    with open(bag / "bag.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[mcap_ros2.DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        poses = [dec for _, ch, _, dec in reader.iter_decoded_messages() if ch.topic == POSES]
+    assert len(poses) == len(run.ticks)
+    last = run.states[run.ticks[-1]]
+    assert [(p.position.x, p.position.y) for p in poses[-1].poses] == [
+        tuple(last[i].position) for i in sorted(last)]

@@ -21,10 +21,10 @@ pytest.importorskip("google.protobuf")
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 
 from conftest import SCENARIOS  # noqa: E402
+from runtime_helpers import run as record  # noqa: E402
 from viscover.protocol import messages as m  # noqa: E402
 from viscover.tools import foxglove_view as fv  # noqa: E402
 from viscover.tools.analysis import load_run  # noqa: E402
-from viscover.tools.launcher import RunOptions, run_distributed  # noqa: E402
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
@@ -32,11 +32,8 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("fox")
-    mcap = d / "run.mcap"
-    s = run_distributed(RunOptions(scenario=str(SCENARIOS / "scene_b.json"), record=str(mcap),
-                                   steps=12), timeout=120)
-    assert s.get("worldsim_exit") == 0, s
-    return mcap, load_run(mcap)
+    record(d, SCENARIOS / "scene_b.json", steps=12, timeout=120)
+    return d / "run.mcap", load_run(d / "run.mcap")
 
 
 def _records(run):
