@@ -1,7 +1,7 @@
 """``viscover export RUN.mcap --rosbag2 DIR``: a recorded run as a ROS 2 bag.
 
-The bag is rosbag2 (format version 8, MCAP storage, CDR serialization, message
-definitions of ROS 2 Jazzy), written in pure Python with ``rosbags`` (the ``ros`` extra),
+The bag is rosbag2 (format version 8, MCAP storage with zstd chunks, CDR serialization,
+message definitions of ROS 2 Jazzy), written in pure Python with ``rosbags`` (the ``ros`` extra),
 so no ROS installation is needed to write it; ``ros2 bag info``/``ros2 bag play``, RViz
 and Foxglove read it. Topics (all in frame ``map``, z = 0, identity orientation):
 
@@ -138,13 +138,17 @@ def _qos(*, latched: bool):
 
 
 def _write_bag(run, path: Path) -> dict:
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
     ros = _Ros()
     ticks = run.ticks
     ids = sorted({i for t in ticks for i in run.states[t]})
     counts: dict[str, int] = {}
-    with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+    w = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
+    # zstd chunks inside the MCAP (what ros2 bag's zstd storage presets write): readers
+    # decompress them transparently, the metadata says no rosbag2-level compression
+    w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with w:
         def conn(topic, msgtype, *, latched=False):
             return w.add_connection(topic, msgtype, typestore=ros.ts,
                                     offered_qos_profiles=_qos(latched=latched))
