@@ -7,11 +7,13 @@ ARG BASE=python:3.11-slim
 FROM ${BASE}
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 WORKDIR /app
-COPY pyproject.toml README.md LICENSE ./
-# the dependencies first, in a layer of their own: a change to the source reuses it
+# the dependencies first, in a layer that only pyproject.toml invalidates: a change to
+# the source or the README rebuilds in seconds
+COPY pyproject.toml ./
 RUN python -c "import subprocess, sys, tomllib; \
 deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']; \
 subprocess.check_call([sys.executable, '-m', 'pip', 'install', '--no-cache-dir', *deps])"
+COPY README.md LICENSE ./
 COPY protocol ./protocol
 COPY geometry ./geometry
 COPY control ./control

@@ -279,9 +279,11 @@ def main() -> int:
         out.mkdir()
         env = {**engine.env, "VISCOVER_OUT": str(out), "VISCOVER_ROUTER_PORT": str(free_port())}
         build_args = ["--build-arg", f"BASE={base}"] if base else []
+        # one service is enough: every service but the router shares the image by name, and
+        # podman-compose would build each one at once (five pip installs on two cores)
         say("building the image from the Dockerfile")
         t = time.monotonic()
-        run([*engine.compose, "-p", project, *fargs, "build", *build_args],
+        run([*engine.compose, "-p", project, *fargs, "build", *build_args, "worldsim"],
             timeout=BUILD_TIMEOUT, env=env)
         say(f"built in {time.monotonic() - t:.1f} s")
         import yaml
@@ -290,7 +292,7 @@ def main() -> int:
         agents = sorted(s for s in services if s.startswith("agent"))
         say(f"starting router, worldsim and {len(agents)} agents (project {project})")
         t = time.monotonic()
-        run([*engine.compose, "-p", project, *fargs, "up", "-d"], timeout=180, env=env)
+        run([*engine.compose, "-p", project, *fargs, "up", "-d", "--no-build"], timeout=180, env=env)
         deadline = time.monotonic() + RUN_TIMEOUT
         last = None
         while True:

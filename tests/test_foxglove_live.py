@@ -355,3 +355,21 @@ def _late_viewer(late, run):
     assert late_seen == [last]
     env = {e.id for e in got[fv.ENVIRONMENT_TOPIC].entities}
     assert env == {"environment", "q_delta"}
+
+
+@pytest.mark.integration
+def test_replay_foxglove_bad_address_is_one_line(recorded, capsys):
+    import socket
+
+    from viscover.cli import main
+
+    mcap, _ = recorded
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["replay", str(mcap), "--foxglove", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Address already in use" in err, err
+    assert main(["replay", str(mcap), "--foxglove", "127.0.0.1:notaport"]) == 2
+    assert "expected [HOST:]PORT" in capsys.readouterr().err

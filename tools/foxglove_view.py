@@ -326,8 +326,8 @@ class McapSceneWriter:
                                                             schema_id=sid)
         self._seq = 0
         self.count = 0
-        self._put(ENVIRONMENT_TOPIC, environment_update(problem, start_ns or time.time_ns()),
-                  start_ns or time.time_ns())
+        t0 = start_ns or time.time_ns()
+        self._put(ENVIRONMENT_TOPIC, environment_update(problem, t0), t0)
 
     def _put(self, topic: str, msg, ns: int) -> None:
         self._seq += 1
