@@ -51,7 +51,8 @@ from viscover.protocol import messages as m
 
 __all__ = ["SCENE_TOPIC", "AGENTS_TOPIC", "ENVIRONMENT_TOPIC", "FRAME", "Frame", "SceneState",
            "environment_update", "scene_update", "agents_poses", "frame_messages",
-           "McapSceneWriter", "FoxgloveBridge", "serve_recording", "parse_hostport"]
+           "schemas", "McapSceneWriter", "write_scene_mcap", "FoxgloveBridge", "serve_recording",
+           "parse_hostport", "TRAIL"]
 
 log = logging.getLogger("viscover.foxglove")
 
@@ -408,6 +409,9 @@ class FoxgloveBridge:
     thread (a zenoh callback: it only enqueues); a thread of its own converts and logs.
     A client that subscribes gets the environment and the latest tick at once.
     :meth:`close` shows what is still open, then stops the server.
+
+    ``on_frame(frame)``: called on the bridge's thread after each tick is shown.
+    Raises RuntimeError (foxglove-sdk's) when the address cannot be bound.
     """
 
     def __init__(self, problem, host: str = "127.0.0.1", port: int = 8765, *,
