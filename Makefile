@@ -8,7 +8,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test bench bench-peer bench-run bench-soak simulate-all clean
+.PHONY: demo test test-containers bench bench-peer bench-run bench-soak bench-swarm simulate-all clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
+# Build the image and run docker-compose.yml (docker, else podman + podman-compose); check
+# the MCAP it leaves. Says so in one line and passes where no container can run.
+test-containers: $(VENV)/.installed
+	$(PY) .ci/containers_test.py
+
 bench: $(VENV)/.installed
 	$(PY) -m viscover.benchmarks.bench_cells
 
@@ -34,6 +39,9 @@ bench-peer: $(VENV)/.installed
 
 bench-run: $(VENV)/.installed
 	$(VENV)/bin/viscover bench run
+
+bench-swarm: $(VENV)/.installed
+	$(VENV)/bin/viscover bench swarm
 
 bench-soak: $(VENV)/.installed
 	$(PY) -m viscover.benchmarks.bench_soak --agents 64 --steps 1000
