@@ -238,11 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     run_cli.add_commands(sub)
     log_cli.add_commands(sub)
     paper.add_commands(sub)
-<<<<<<< HEAD
     grad_cli.add_commands(sub)
-=======
     export.add_commands(sub)
->>>>>>> eco
     return p
 
 
