@@ -51,6 +51,7 @@ from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Livelin
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode, OptionError, density_from_spec
 from viscover.protocol import messages as m
+from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
 
 from .compute import CellJob, CellResult
@@ -147,11 +148,12 @@ class AgentCore:
     router_zid : str or None, keyword-only. The router the session is linked to.
     wall_ns : int, keyword-only. Wall-clock ns since the epoch at ``now`` (message
         stamps are ``wall_ns + (t - now) * 1e9``).
+    codec : protocol.codec.Codec, keyword-only: how messages become bytes and back.
     """
 
     def __init__(self, problem, agent_id: int, keys: RunKeys, *, config: AgentConfig = AgentConfig(),
                  now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
-                 wall_ns: int = 0):
+                 wall_ns: int = 0, codec: Codec = PLAIN):
         if config.map_mode is MapMode.SENSED and not problem.density.is_uniform:
             raise ValueError("--map sensed needs a uniform density: an agent without a map "
                              "cannot integrate phi over regions it has not seen")
@@ -159,6 +161,7 @@ class AgentCore:
         self.id = int(agent_id)
         self.keys = keys
         self.cfg = config
+        self.codec = codec
         self._wall0 = int(wall_ns) - int(now * 1e9)
         self.r = problem.scenario.sensing_range
         self.know = Knowledge(sensing_range=self.r)
@@ -325,29 +328,30 @@ class AgentCore:
 
     def _send_stats(self, tick: int, now: float) -> None:
         snap = self.counters.snapshot(self.id, tick, self._stamp(now))
-        self._put(self.keys.stats(self.id), m.encode(snap), count=False)
+        key = self.keys.stats(self.id)
+        self._put(key, self.codec.encode(snap, key=key), count=False)
 
     # -- messages --------------------------------------------------------------------------
     def _on_message(self, key: str, payload: bytes, now: float) -> None:
         kind = self.keys.kind(key)
         if kind == "state":
-            self._on_state(payload, now)
+            self._on_state(key, payload, now)
         elif kind == "pos":
             self._on_position(key, payload)
         elif kind == "world":
-            self._on_world(payload, now)
+            self._on_world(key, payload, now)
         elif kind == "density":
             try:
-                msg = m.decode(payload, m.DensityUpdate)
+                msg = self.codec.decode(payload, m.DensityUpdate, key=key)
                 self.density = density_from_spec(msg.density)
             except (m.DecodeError, OptionError):
                 self.counters.drop()
         else:
             self.counters.drop()
 
-    def _on_world(self, payload: bytes, now: float) -> None:
+    def _on_world(self, key: str, payload: bytes, now: float) -> None:
         try:
-            msg = m.decode(payload, m.World)
+            msg = self.codec.decode(payload, m.World, key=key)
         except m.DecodeError:
             self.counters.drop()
             return
@@ -360,7 +364,7 @@ class AgentCore:
     def _on_position(self, key: str, payload: bytes) -> None:
         sender = self.keys.last_int(key)
         try:
-            msg = m.decode(payload, m.Position)
+            msg = self.codec.decode(payload, m.Position, key=key)
         except m.DecodeError:
             self.counters.drop()
             return
@@ -387,9 +391,9 @@ class AgentCore:
             self.rt_seen[sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                     self._now)
 
-    def _on_state(self, payload: bytes, now: float) -> None:
+    def _on_state(self, key: str, payload: bytes, now: float) -> None:
         try:
-            st = m.decode(payload, m.State)
+            st = self.codec.decode(payload, m.State, key=key)
         except m.DecodeError:
             self.counters.drop()
             return
@@ -434,9 +438,10 @@ class AgentCore:
         done = False
         log.info("resending tick %d", tick)
         if self.last_sent is not None and self.last_sent[0] == tick:
-            _, data, contacts = self.last_sent
+            _, body, contacts = self.last_sent
             for k in contacts:
-                self._put(self.keys.pos(k, self.id), data, peer=k)
+                key = self.keys.pos(k, self.id)
+                self._put(key, self.codec.seal(body, key=key), peer=k)
             done = True
         if self.last_cmd is not None and self.last_cmd[0] == tick:
             self._put(self.keys.cmd(self.id), self.last_cmd[1])
@@ -495,10 +500,11 @@ class AgentCore:
         self.open = tk
         msg = m.Position(sender=self.id, tick=t, position=(float(p[0]), float(p[1])),
                          listen=[float(a) for a in tk.ann], stamp_ns=self._stamp(now))
-        data = m.encode(msg)  # the same bytes go to every contact
+        body = self.codec.body(msg)  # serialised once, sealed per contact
         for k in contacts:
-            self._put(self.keys.pos(k, self.id), data, peer=k)
-        self.last_sent = (t, data, list(contacts))
+            key = self.keys.pos(k, self.id)
+            self._put(key, self.codec.seal(body, key=key), peer=k)
+        self.last_sent = (t, body, list(contacts))
         if self.cfg.map_mode is MapMode.SENSED and st.scan is None:
             log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
         self.phase = Phase.EXCHANGE
@@ -614,7 +620,8 @@ class AgentCore:
                        radius=tk.radius, inner=tk.inner,
                        listen=[float(a) for a in self.know.announce], stamp_ns=self._stamp(now))
         tk.query = _Query(request=self._request(), tick=tk.t, p=tk.p, radius=tk.radius,
-                          inner=tk.inner, tiles=tiles, keys=tuple(keys), payload=m.encode(q))
+                          inner=tk.inner, tiles=tiles, keys=tuple(keys),
+                          payload=self.codec.encode(q, key=self.keys.discovery()))
         self._ask(tk.query, now)
 
     def _steady_at(self) -> float:
@@ -650,7 +657,7 @@ class AgentCore:
         if q is None:
             return
         try:
-            f = m.decode(payload, m.Found)
+            f = self.codec.decode(payload, m.Found, key=self.keys.discovery())
         except m.DecodeError:
             self.counters.drop()
             return
@@ -680,7 +687,8 @@ class AgentCore:
         rec = m.DiscoveryRecord(sender=self.id, tick=q.tick, radius=q.radius, tiles=q.tiles,
                                 found=ids, positions=[q.found[k].position for k in ids],
                                 stamp_ns=self._stamp(now))
-        self._put(self.keys.disc(self.id), m.encode(rec), count=True)
+        key = self.keys.disc(self.id)
+        self._put(key, self.codec.encode(rec, key=key), count=True)
         if self.cfg.mode is Mode.REALTIME:
             self._rt_found(q, now)
             return
@@ -738,12 +746,12 @@ class AgentCore:
                             position=(float(p[0]), float(p[1])), mass=res.mass, rho=res.rho,
                             certified=bool(certified), known=ids, neighbors=list(res.neighbors),
                             cell=list(res.outline), stamp_ns=self._stamp(now))
-        return m.encode(out)
+        return self.codec.encode(out, key=self.keys.cmd(self.id))
 
     # -- discovery queries from others ---------------------------------------------------------
     def _on_query(self, handle, key: str, payload: bytes, now: float) -> None:
         try:
-            msg = m.decode(payload, m.Discover)
+            msg = self.codec.decode(payload, m.Discover, key=self.keys.discovery())
         except m.DecodeError:
             self.counters.drop()
             self._out.append(Finalize(handle))
@@ -783,7 +791,7 @@ class AgentCore:
         if msg.inner < d <= msg.radius or (msg.inner == 0 and d == 0):
             found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
                             listen=[float(a) for a in ann], stamp_ns=0)
-            data = m.encode(found)
+            data = self.codec.encode(found, key=self.keys.discovery())
             # the querier is our partner at that tick from now on
             if msg.tick in (self.closed_tick, self.know.tick):
                 self.know.record(msg.sender, msg.position, as_samples(msg.listen), ann, tick=msg.tick)
@@ -974,9 +982,10 @@ class AgentCore:
             targets = sorted(k for k, (q, a, _) in fresh.items()
                              if np.hypot(*(q - p)) <= cap and
                              self.know.pair_needed(p, q, ann, a, slack, slack))
-        data = m.encode(msg)
+        body = self.codec.body(msg)
         for k in targets:
-            self._put(self.keys.pos(k, self.id), data, peer=k)
+            key = self.keys.pos(k, self.id)
+            self._put(key, self.codec.seal(body, key=key), peer=k)
         self.rt_known = {k: v[0] for k, v in fresh.items()}
         self.rt_p = p
         self.rt_busy = True
@@ -1008,7 +1017,8 @@ class AgentCore:
                                stamp_ns=self._stamp(now))
                 self.rt_query = _Query(request=self._request(), tick=self.rt_n, p=self.rt_p,
                                        radius=self.rt_query_radius, inner=0.0, tiles=tiles,
-                                       keys=keys, payload=m.encode(q))
+                                       keys=keys,
+                                       payload=self.codec.encode(q, key=self.keys.discovery()))
                 self._ask(self.rt_query, now)
                 if self.rt_query.began is not None:
                     return  # the command goes out when the answers are in

@@ -78,6 +78,11 @@ class RunKeys:
     def tile_unplaced_query(self) -> str:
         return f"{self.prefix}/tile/u/u/*"
 
+    def discovery(self) -> str:
+        """The key discovery queries and their answers are sealed with (they travel to
+        several tiles at once; see ``protocol.codec``)."""
+        return f"{self.prefix}/tile"
+
     def disc(self, agent: int) -> str:
         return f"{self.prefix}/disc/{agent}"
 

@@ -37,6 +37,7 @@ from viscover.bus.events import (Exit, Liveliness, LivelinessGet, LinkPoll, Mess
                                  QueryDone, Stop, Timer)
 from viscover.control.options import Mode
 from viscover.protocol import messages as m
+from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
 
 from .dynamics import count_collisions, integrate
@@ -96,14 +97,15 @@ class WorldCore:
     spawns : {id: (x, y)}, keyword-only: agents that may join later (ids after the
         scenario's, consecutive).
     schedule : protocol.scenario.DensitySchedule or None, keyword-only.
-    now, routerless, router_zid, wall_ns : as for :class:`agentd.core.AgentCore`.
+    now, routerless, router_zid, wall_ns, codec : as for :class:`agentd.core.AgentCore`.
     """
 
     def __init__(self, problem, keys: RunKeys, *, config: WorldConfig = WorldConfig(),
                  spawns: dict[int, tuple[float, float]] | None = None, schedule=None,
                  now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
-                 wall_ns: int = 0):
+                 wall_ns: int = 0, codec: Codec = PLAIN):
         self.pb = problem
+        self.codec = codec
         self.keys = keys
         self.cfg = config
         scn = problem.scenario
@@ -220,7 +222,7 @@ class WorldCore:
         return self._wall0 + int(now * 1e9)
 
     def _put(self, key: str, msg) -> None:
-        self._out.append(Put(key, m.encode(msg)))
+        self._out.append(Put(key, self.codec.encode(msg, key=key)))
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_message(self, key: str, payload: bytes, now: float) -> None:
@@ -229,7 +231,7 @@ class WorldCore:
             return  # the recorder sees everything; the core only commands and counters
         sender = self.keys.last_int(key)
         try:
-            msg = m.decode(payload, m.Command if kind == "cmd" else m.Stats)
+            msg = self.codec.decode(payload, m.Command if kind == "cmd" else m.Stats, key=key)
         except m.DecodeError:
             self.dropped += 1
             return
