@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Sequence
 
 __all__ = ["WorkerPool", "default_workers", "check_workers"]
@@ -42,7 +43,11 @@ def check_workers(value) -> int:
 
 
 def _init(key):
-    _STATE["context"] = _STATE.pop(("pending", key))
+    # the parent owns Ctrl-C and SIGTERM (and the handlers it inherited would raise in
+    # a worker): a worker stops when the parent closes or terminates the pool
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _STATE["context"] = _STATE[("pending", key)]
 
 
 def _call(args):
@@ -71,7 +76,7 @@ class WorkerPool:
             _STATE[("pending", key)] = context
             ctx = multiprocessing.get_context("fork")
             self._pool = ctx.Pool(self.workers, initializer=_init, initargs=(key,))
-            _STATE.pop(("pending", key), None)
+            self._key = key
 
     def map(self, fn: Callable, items: Sequence) -> list:
         items = list(items)
@@ -80,15 +85,20 @@ class WorkerPool:
         chunk = max(1, len(items) // (self.workers * 4))
         return self._pool.map(_call, [(fn, it) for it in items], chunksize=chunk)
 
-    def close(self) -> None:
+    def close(self, *, now: bool = False) -> None:
+        """Let the workers finish and exit (``now``: stop them at once)."""
         if self._pool is not None:
-            self._pool.terminate()
+            if now:
+                self._pool.terminate()
+            else:
+                self._pool.close()
             self._pool.join()
             self._pool = None
+            _STATE.pop(("pending", self._key), None)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        self.close(now=exc_type is not None)
         return False

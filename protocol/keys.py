@@ -18,7 +18,6 @@ key                                        meaning
 ``viscover/<run>/world``                   worldsim -> all: run status (start, done)
 ``viscover/<run>/tick``                    worldsim -> launcher/viewers: tick summary
 ``viscover/<run>/density``                 worldsim -> all: density changes
-``viscover/<run>/foxglove/scene``          foxglove.SceneUpdate for the 3D panel
 =========================================  =========================================
 
 Positions are addressed per recipient so that zenoh routes each one only to the agent
@@ -107,9 +106,6 @@ class RunKeys:
 
     def density(self) -> str:
         return f"{self.prefix}/density"
-
-    def foxglove_scene(self) -> str:
-        return f"{self.prefix}/foxglove/scene"
 
     def everything(self) -> str:
         return f"{self.prefix}/**"

@@ -23,7 +23,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # 
 from conftest import SCENARIOS  # noqa: E402
 from runtime_helpers import run as record  # noqa: E402
 from viscover.protocol import messages as m  # noqa: E402
-from viscover.tools import foxglove_view as fv  # noqa: E402
+from viscover.worldsim import foxglove as fv  # noqa: E402
 from viscover.tools.analysis import load_run  # noqa: E402
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -373,3 +373,38 @@ def test_replay_foxglove_bad_address_is_one_line(recorded, capsys):
     assert len(err.splitlines()) == 1 and "Address already in use" in err, err
     assert main(["replay", str(mcap), "--foxglove", "127.0.0.1:notaport"]) == 2
     assert "expected [HOST:]PORT" in capsys.readouterr().err
+
+
+@pytest.mark.integration
+def test_a_live_run_serves_foxglove_while_it_runs():
+    """viscover run --foxglove: a viewer connected mid-run sees the agents move."""
+    proc = subprocess.Popen([sys.executable, "-m", "viscover", "run", "forest", "--foxglove",
+                             "127.0.0.1:0", "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        line = b""
+        while b"ws://" not in line and time.monotonic() < deadline:
+            r, _, _ = select.select([proc.stderr], [], [], 0.2)
+            if r:
+                line = proc.stderr.readline()
+        url = line.decode().split("open ", 1)[1].split()[0]
+        with Client(url) as client:
+            chans = client.read_advertisement([fv.SCENE_TOPIC, fv.AGENTS_TOPIC])
+            Poses = _check_advertised(chans[fv.AGENTS_TOPIC], "foxglove.PosesInFrame")
+            client.subscribe(chans[fv.AGENTS_TOPIC], 1)
+            frames = []
+            for _, log_time, data in client.messages(lambda *a: len(frames) >= 5, timeout=60):
+                frames.append(Poses.FromString(data))
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.communicate(timeout=30)
+    n = len(load_scenario_agents())
+    assert all(len(f.poses) == n for f in frames)
+    first = [(p.position.x, p.position.y) for p in frames[0].poses]
+    last = [(p.position.x, p.position.y) for p in frames[-1].poses]
+    assert first != last  # live: the agents moved between the frames the viewer got
+
+
+def load_scenario_agents():
+    return json.loads((SCENARIOS / "forest.json").read_text())["agents"]

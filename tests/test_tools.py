@@ -14,7 +14,6 @@ from PIL import Image
 
 from viscover.bus import client_config, open_router
 from conftest import ROOT, scenario_dict
-from viscover.protocol.foxglove import SCENE_UPDATE_SCHEMA
 from runtime_helpers import run
 from viscover.cli import main
 from viscover.tools.mcap_io import read_run
@@ -138,23 +137,33 @@ def test_bad_files_one_line_exit_2(tmp_path, capsys):
     assert "not an MCAP" in err[0] and "cannot read" in err[1] and "no viscover channels" in err[2]
 
 
-def test_foxglove_scene_updates_validate(recorded):
-    path, _, log = recorded
-    scenes = [r for r in log.records if r.topic.endswith("/foxglove/scene")]
-    assert len(scenes) >= 9  # static + one every 5 ticks
-    validator = jsonschema.Draft202012Validator(SCENE_UPDATE_SCHEMA)
-    for r in scenes:
-        validator.validate(json.loads(r.data))
-    ids = {e["id"] for r in scenes for e in json.loads(r.data)["entities"]}
-    assert {"environment", "q_delta", "agent0", "agent3"} <= ids
+def test_the_recording_carries_the_typed_foxglove_scene(recorded):
+    """The SDK's canonical schemas on stable topics, one scene per tick, decodable by the
+    schema the MCAP itself carries (no viscover code on the reading side)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
     from mcap.reader import make_reader
 
-    with open(path, "rb") as f:
-        for schema, ch, _ in make_reader(f).iter_messages(topics=[scenes[0].topic]):
-            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
-            assert json.loads(schema.data)["title"] == "foxglove.SceneUpdate"
-            break
-
+    _, summary, log = recorded
+    counts, first = {}, {}
+    with open(log.path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic.startswith("/viscover/"):
+                assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                first.setdefault(channel.topic, (schema, message.data))
+    ticks = summary["ticks"] + 1
+    assert counts["/viscover/environment"] == 1
+    assert counts["/viscover/scene"] == ticks and counts["/viscover/agents"] == ticks
+    schema, data = first["/viscover/scene"]
+    assert schema.name == "foxglove.SceneUpdate"
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    scene = cls.FromString(data)
+    ids = {e.id for e in scene.entities}
+    n = len(summary["final_positions"])
+    assert all(any(str(i) in e for e in ids) for i in range(n)), ids
 
 def test_publish_replays_traffic_with_timing(recorded):
     path, _, log = recorded

@@ -22,6 +22,7 @@ tick goes out; ``--retire`` stops an agent the same way, as the launcher does.
 from __future__ import annotations
 
 import logging
+import sys
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -38,8 +39,7 @@ from viscover.control.pool import WorkerPool
 from viscover.control.problem import load_scenario
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
-from viscover.worldsim.core import Scene, WorldConfig, WorldCore
-from viscover.worldsim.foxglove import ScenePublisher
+from viscover.worldsim.core import WorldConfig, WorldCore
 from viscover.worldsim.recorder import Recorder, run_metadata
 
 __all__ = ["run_in_memory", "MemoryRun"]
@@ -62,7 +62,8 @@ class _Node:
 class MemoryRun:
     """A run of the cores over an in-memory bus (see the module docstring)."""
 
-    def __init__(self, opts, *, workers: int | None = None, progress=None, on_tick=None):
+    def __init__(self, opts, *, workers: int | None = None, progress=None, on_tick=None,
+                 tap=None):
         if Mode(opts.mode) is not Mode.LOCKSTEP:
             raise ValueError("--transport memory runs lockstep only (realtime is wall-clock "
                              "behaviour: use --transport zenoh)")
@@ -96,12 +97,14 @@ class MemoryRun:
         if opts.record:
             meta = run_metadata(scn, self.keys, mode="lockstep", steps=self.steps,
                                 extra={"scenario_file": opts.scenario})
-            extra = ScenePublisher.schemas() if opts.foxglove else None
-            self.recorder = Recorder(opts.record, self.keys, metadata=meta, extra_schemas=extra)
+            self.recorder = Recorder(opts.record, self.keys, metadata=meta,
+                                     problem=self.pb if opts.foxglove else None)
             self.bus.subscribe(self.keys.everything(),
                                lambda key, data: self.recorder.put(key, data, time.time_ns()))
-        self.scene = ScenePublisher(self.bus.put, self.keys, self.pb) if opts.foxglove else None
         self.bus.subscribe(self.keys.tick(), self._on_tick)
+        if tap is not None:  # e.g. the live Foxglove view: every message of the run
+            self.bus.subscribe(self.keys.everything(),
+                               lambda key, data: tap(key, data, time.time_ns()))
         self.world = WorldCore(self.pb, self.keys, config=self.world_cfg, spawns=spawns,
                                schedule=schedule, now=self.now, routerless=True,
                                wall_ns=self.wall0)
@@ -175,13 +178,6 @@ class MemoryRun:
                             key, lambda h, expr, data: self._handle(node, QueryArrived(h, expr, data)))
                 case Compute():
                     self.computes.append((node, a))
-                case Scene(tick=tick, positions=pos, commands=cmds, alive=alive, static=static):
-                    if self.scene is not None:
-                        stamp = self.wall0 + int(self.now * 1e9)
-                        if static:
-                            self.scene.publish_static(stamp)
-                        else:
-                            self.scene.publish(tick, pos, cmds, alive, stamp)
                 case Exit(code=code):
                     self._exit(node, code)
 
@@ -256,7 +252,7 @@ class MemoryRun:
             self.bus.run_queue()
             if self.recorder is not None:
                 self.recorder.close()
-            self.pool.close()
+            self.pool.close(now=sys.exc_info()[0] is not None)
         summary = self.world.summary()
         summary["wall_time_s"] = time.monotonic() - self.started
         summary["worldsim_exit"] = self.nodes["world"].exited
@@ -266,6 +262,8 @@ class MemoryRun:
         return summary
 
 
-def run_in_memory(opts, *, workers: int | None = None, progress=None, on_tick=None) -> dict:
-    """Run a scenario over the in-memory bus; returns the run's summary."""
-    return MemoryRun(opts, workers=workers, progress=progress, on_tick=on_tick).run()
+def run_in_memory(opts, *, workers: int | None = None, progress=None, on_tick=None,
+                  tap=None) -> dict:
+    """Run a scenario over the in-memory bus; returns the run's summary. ``tap(key,
+    payload, log_time_ns)`` sees every message of the run."""
+    return MemoryRun(opts, workers=workers, progress=progress, on_tick=on_tick, tap=tap).run()

@@ -62,6 +62,7 @@ class RunOptions:
     sensor_range: float | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
     router_timeout: float | None = None  # None: the daemons' default (300 s)
+    foxglove_view: tuple[str, int] | None = None  # serve a live Foxglove view on (host, port)
     transport: str = "zenoh"             # "memory": the same cores in this process
     workers: int | None = None           # memory transport: cell jobs on this many cores
 
@@ -231,6 +232,13 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
                                      f"{opts.transport}]",
                    unit="tick", file=sys.stderr, leave=False)
     lock = threading.Lock()
+    bridge = None
+    if opts.foxglove_view is not None:
+        from viscover.worldsim.foxglove import FoxgloveBridge
+
+        bridge = FoxgloveBridge(pb, *opts.foxglove_view)  # RuntimeError: cannot bind
+        print(f"Foxglove: open {bridge.url} (Open connection -> Foxglove WebSocket)",
+              file=sys.stderr, flush=True)
     if opts.transport == "memory":
         from viscover.tools.inmemory import run_in_memory
 
@@ -242,10 +250,13 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
             if on_tick is not None:
                 on_tick(msg)
         try:
-            return run_in_memory(opts, workers=opts.workers, progress=_show)
+            return run_in_memory(opts, workers=opts.workers, progress=_show,
+                                 tap=bridge.on_record if bridge is not None else None)
         finally:
             if bar is not None:
                 bar.close()
+            if bridge is not None:
+                bridge.close()
 
     def _tick(sample: zenoh.Sample):
         try:
@@ -281,6 +292,12 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
     try:
         with launch:
             sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick_and_act)
+            view = None
+            if bridge is not None:
+                view = launch.observer().declare_subscriber(
+                    launch.keys.everything(), zenoh.handlers.Callback(
+                        lambda smp: bridge.on_record(str(smp.key_expr), smp.payload.to_bytes(),
+                                                     time.time_ns()), indirect=False))
             code = None
             deadline = None if timeout is None else time.monotonic() + timeout
             try:
@@ -298,6 +315,8 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
                         break
             finally:
                 sub.undeclare()
+                if view is not None:
+                    view.undeclare()
             launch.wait_agents(timeout=10.0)
         summary = launch.summary() or {}
         summary["worldsim_exit"] = code
@@ -308,4 +327,6 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
     finally:
         if bar is not None:
             bar.close()
+        if bridge is not None:
+            bridge.close()
         launch.cleanup()

@@ -1,6 +1,6 @@
 """``viscover replay`` and ``viscover commload``: tools over recorded runs (MCAP).
 
-``replay --foxglove [HOST:]PORT`` serves a run to Foxglove (tools/foxglove_view.py)."""
+``replay --foxglove [HOST:]PORT`` serves a run to Foxglove (worldsim/foxglove.py)."""
 
 from __future__ import annotations
 
@@ -172,7 +172,7 @@ def _foxglove(run, args) -> int:
     from viscover.tools.fileio import CliError
 
     try:
-        from viscover.tools.foxglove_view import parse_hostport, serve_recording
+        from viscover.worldsim.foxglove import parse_hostport, serve_recording
         import foxglove  # noqa: F401
     except ImportError:
         raise CliError("--foxglove needs foxglove-sdk: pip install 'viscover[foxglove]'") from None

@@ -43,10 +43,15 @@ class Record:
 @dataclass
 class RunLog:
     path: str
-    records: list[Record] = field(default_factory=list)
+    records: list[Record] = field(default_factory=list)     # the run's bus traffic
+    views: list[Record] = field(default_factory=list)       # derived (the Foxglove scene)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False
     run_id: str = ""
+
+    def add(self, rec: Record) -> None:
+        """File a record: bus traffic (``viscover/<run>/...``) or a derived view."""
+        (self.records if rec.topic.startswith("viscover/") else self.views).append(rec)
 
     def by_kind(self, kind: str) -> list[Record]:
         return [r for r in self.records if r.kind == kind]
@@ -70,11 +75,12 @@ def read_run(path) -> RunLog:
     try:
         reader = make_reader(io.BytesIO(raw))
         for _schema, channel, msg in reader.iter_messages(log_time_order=False):
-            log.records.append(Record(channel.topic, msg.log_time, msg.publish_time, msg.data))
+            log.add(Record(channel.topic, msg.log_time, msg.publish_time, msg.data))
         for md in reader.iter_metadata():
             log.metadata[md.name] = dict(md.metadata)
     except (McapError, EOFError, ValueError, KeyError, AssertionError, Exception):  # noqa: BLE001
         log.records.clear()
+        log.views.clear()
         log.metadata.clear()
         log.truncated = True
         _read_stream(raw, log)
@@ -93,7 +99,7 @@ def _read_stream(raw: bytes, log: RunLog) -> None:
     try:
         # file order: sorting by log time would read to the (missing) end first
         for _schema, channel, msg in reader.iter_messages(log_time_order=False):
-            log.records.append(Record(channel.topic, msg.log_time, msg.publish_time, msg.data))
+            log.add(Record(channel.topic, msg.log_time, msg.publish_time, msg.data))
     except Exception:  # noqa: BLE001 - the tail of a crashed file is garbage by nature
         pass
     try:

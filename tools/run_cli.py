@@ -76,6 +76,17 @@ def _retires(items, pb, n_spawned: int):
     return [(r.tick, r.agent) for r in retires]
 
 
+def _hostport(text):
+    import argparse
+
+    from viscover.worldsim.foxglove import parse_hostport
+
+    try:
+        return parse_hostport(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _workers(text):
     import argparse
 
@@ -130,10 +141,15 @@ def cmd_run(args) -> int:
                       spawn=spawns, retire=_retires(args.retire, pb, len(spawns)),
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
-                      transport=args.transport, workers=args.workers)
+                      transport=args.transport, workers=args.workers,
+                      foxglove_view=args.foxglove)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
+    except RuntimeError as exc:
+        if args.foxglove is None:
+            raise
+        raise CliError(f"--foxglove {args.foxglove[0]}:{args.foxglove[1]}: {exc}") from None
     except KeyboardInterrupt:
         print("viscover: interrupted; all processes stopped"
               + (f", MCAP finished at {args.record}" if args.record else ""), file=sys.stderr)
@@ -272,6 +288,10 @@ def add_commands(sub) -> None:
     r.add_argument("--json-out", metavar="SUMMARY.json",
                    help="final_positions, ticks, converged, violations, per-agent counts")
     r.add_argument("--plot", metavar="RUN.png", help="trajectories, final cells, H_vis")
+    r.add_argument("--foxglove", metavar="[HOST:]PORT", type=_hostport, default=None,
+                   help="serve a live Foxglove view for the whole run (foxglove-sdk's WebSocket "
+                        "server; host 127.0.0.1 unless given: 0.0.0.0 exposes the run's scene "
+                        "to the network). In Foxglove: Open connection -> ws://HOST:PORT")
     r.add_argument("--transport", choices=["zenoh", "memory"], default="zenoh",
                    help="zenoh: a router, worldsim and one process per agent (default); "
                         "memory: the same agent and world cores in this process over an "

@@ -2,8 +2,9 @@
 
 :class:`WorldCore` is worldsim without its I/O. Fed the agents' commands and counters,
 their liveliness and the router link (``handle(event, now)``, :mod:`bus.events`), it
-returns what to publish (states, run status, tick summaries, density changes) and when
-to draw the scene, and says when it next needs to be woken (``deadline()``). It never
+returns what to publish (states, run status, tick summaries, density changes), and says
+when it next needs to be woken (``deadline()``). (The Foxglove scene is derived from
+the recorded traffic: ``worldsim.foxglove``.) It never
 computes an agent's control, never sleeps and never reads a clock. The zenoh daemon
 (``worldsim.daemon``) and the in-memory transport (``tools.inmemory``) drive it.
 
@@ -42,7 +43,7 @@ from viscover.protocol.keys import RunKeys
 
 from .dynamics import count_collisions, integrate
 
-__all__ = ["WorldConfig", "WorldCore", "WorldPhase", "Scene", "EXIT_OK", "EXIT_ROUTER_GONE",
+__all__ = ["WorldConfig", "WorldCore", "WorldPhase", "EXIT_OK", "EXIT_ROUTER_GONE",
            "EXIT_NO_AGENTS"]
 
 log = logging.getLogger("worldsim")
@@ -71,19 +72,7 @@ class WorldConfig:
     beams: int = 360
     sensor_range: float | None = None
     router_timeout: float = 300.0
-    scene_every: int = 5              # the 3D view needs no more (~25 % of a tick at N=16)
     collect_for: float = 1.0          # seconds to collect the last counters after "done"
-
-
-@dataclass(frozen=True)
-class Scene:
-    """Draw the scene (the driver's Foxglove publisher): positions, commands, who is up."""
-
-    tick: int
-    positions: np.ndarray
-    commands: dict
-    alive: frozenset
-    static: bool = False
 
 
 class WorldCore:
@@ -343,7 +332,6 @@ class WorldCore:
                 len(self.alive & set(range(self.n0))) < self.n0:
             return
         self.phase = WorldPhase.RUNNING
-        self._out.append(Scene(-1, self.pos.copy(), {}, frozenset(self.alive), static=True))
         self._put(self.keys.world(), m.World(status="running", live=sorted(self.alive),
                                              stamp_ns=self._stamp(now)))
         self.run_began = now
@@ -387,8 +375,6 @@ class WorldCore:
         self._open(t + 1, now)
 
     def _tick_done(self, t: int, now: float) -> None:
-        if t % self.cfg.scene_every == 0:
-            self._out.append(Scene(t, self.pos.copy(), dict(self.cmds), frozenset(self.alive)))
         self._put(self.keys.tick(), m.TickSummary(tick=t, max_error=min(self.max_error, 1e9),
                                                   live=len(self.alive), violations=self.violations,
                                                   stamp_ns=self._stamp(now)))

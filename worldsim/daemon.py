@@ -4,7 +4,7 @@ A thin shell around :class:`worldsim.core.WorldCore` (the barrier, the integrato
 safety check and every other decision live there), run over a zenoh client session by
 the shared driver (:class:`bus.driver.ZenohDriver`). It adds the two things that are
 pure I/O: the MCAP recorder, which subscribes to ``viscover/<run>/**`` and writes every
-message it sees, and the Foxglove scene publisher.
+message it sees (and, derived from them, the typed Foxglove scene: worldsim.foxglove).
 
 Exit status: 0 at the end of the run (or on SIGTERM/SIGINT, with a finished MCAP),
 2 on bad arguments, 3 when the router stayed away longer than ``--router-timeout``,
@@ -24,7 +24,7 @@ from viscover.control.options import (Mode, OptionError, check_spawns, load_dens
 from viscover.control.problem import ScenarioError, load_scenario
 from viscover.protocol.keys import RunKeys
 
-from .core import Scene, WorldConfig, WorldCore
+from .core import WorldConfig, WorldCore
 
 __all__ = ["main", "build_parser"]
 
@@ -73,7 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="realtime integration rate")
     ap.add_argument("--time-scale", type=_number("--time-scale", minimum=0), default=1.0,
                     help="realtime: simulated seconds per wall-clock second")
-    ap.add_argument("--no-foxglove", action="store_true", help="do not publish SceneUpdates")
+    ap.add_argument("--no-foxglove", action="store_true",
+                    help="record no Foxglove scene (/viscover/scene, /viscover/agents, "
+                         "/viscover/environment) in the MCAP")
     ap.add_argument("--spawn", action="append", default=[], metavar="TICK:X,Y",
                     help="an agent that may join at TICK at (X, Y); ids continue after the "
                          "scenario's, in the order given")
@@ -119,7 +121,6 @@ def main(argv=None) -> int:
     from viscover.bus.driver import ZenohDriver
     from viscover.bus.link import router_zid
 
-    from .foxglove import ScenePublisher
     from .recorder import Recorder, run_metadata
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="world",
@@ -128,37 +129,16 @@ def main(argv=None) -> int:
         core = WorldCore(pb, keys, config=config, spawns=spawns, schedule=schedule,
                          now=time.monotonic(), router_zid=router_zid(session),
                          wall_ns=time.time_ns())
-        scene = None
-        if not args.no_foxglove:
-            pub = session.declare_publisher(keys.foxglove_scene(),
-                                            congestion_control=zenoh.CongestionControl.DROP)
-            scene = ScenePublisher(lambda key, data: pub.put(data), keys, pb)
         recorder = None
         if args.record:
             meta = run_metadata(pb.scenario, keys, mode=config.mode.value, steps=core.steps,
                                 extra={"scenario_file": args.scenario})
             recorder = Recorder(args.record, keys, metadata=meta,
-                                extra_schemas=scene.schemas() if scene else None)
-
-        def draw(a: Scene) -> None:
-            """Visualisation must never stop the physics: errors are logged and skipped."""
-            nonlocal scene
-            if scene is None:
-                return
-            try:
-                if a.static:
-                    scene.publish_static()
-                else:
-                    scene.publish(a.tick, a.positions, a.commands, a.alive)
-            except Exception:  # noqa: BLE001
-                log.exception("could not publish the Foxglove scene; disabling it")
-                scene = None
-
+                                problem=None if args.no_foxglove else pb)
         driver = ZenohDriver(
             session, core, token=keys.alive_world(),
             subscriptions=[keys.cmd_all(), f"{keys.prefix}/stats/*"],
             liveliness=[keys.alive_agents()], publisher_wait=("/state/",),
-            handlers={Scene: draw},
             raw={keys.everything(): recorder.put} if recorder is not None else None)
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())

@@ -49,7 +49,7 @@ class Recorder:
     """Thread-safe MCAP recorder: ``put`` from callbacks, a writer thread does the I/O."""
 
     def __init__(self, path, keys: RunKeys, *, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = 32 * 1024, extra_schemas: dict[str, tuple[str, dict]] | None = None):
+                 chunk_size: int = 32 * 1024, problem=None):
         self.keys = keys
         self._fh = open(path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -58,7 +58,12 @@ class Recorder:
             self._w.add_metadata(name, data)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._extra = extra_schemas or {}
+        # the typed Foxglove scene (worldsim.foxglove), derived from what is recorded
+        self._scene = None
+        if problem is not None:
+            from viscover.worldsim.foxglove import McapSceneWriter
+
+            self._scene = McapSceneWriter(self._w, problem)
         self._seq = 0
         self._q: queue.Queue = queue.Queue()
         self._closed = False
@@ -71,9 +76,7 @@ class Recorder:
             self._q.put((key, data, log_time or time.time_ns()))
 
     def _schema_id(self, kind: str | None) -> int:
-        if kind in self._extra:
-            name, schema = self._extra[kind]
-        elif kind in SCHEMA_FOR_KIND:
+        if kind in SCHEMA_FOR_KIND:
             model = SCHEMA_FOR_KIND[kind]
             name, schema = f"viscover.{model.__name__}", model.model_json_schema()
         else:
@@ -89,8 +92,6 @@ class Recorder:
         cid = self._channels.get(key)
         if cid is None:
             kind = self.keys.kind(key)
-            if key.startswith(self.keys.prefix + "/foxglove/"):
-                kind = "foxglove"
             cid = self._w.register_channel(topic=key, message_encoding="json",
                                            schema_id=self._schema_id(kind))
             self._channels[key] = cid
@@ -110,6 +111,12 @@ class Recorder:
         self._w.add_message(self._channel(key), log_time=log_time, data=data,
                             publish_time=max(publish, 0), sequence=self._seq)
         self.count += 1
+        if self._scene is not None:
+            try:
+                self._scene.on_record(key, data, log_time)
+            except Exception:  # noqa: BLE001 - the view must never stop the recording
+                log.exception("could not write the Foxglove scene; leaving it out")
+                self._scene = None
 
     def _loop(self) -> None:
         last_flush = time.monotonic()
@@ -137,6 +144,11 @@ class Recorder:
         self._q.put(StopIteration)
         self._thread.join(timeout=30)
         try:
+            if self._scene is not None:
+                try:
+                    self._scene.close()
+                except Exception:  # noqa: BLE001
+                    log.exception("could not finish the Foxglove scene")
             self._w.finish()
         finally:
             self._fh.close()
