@@ -141,7 +141,7 @@ def _write_profile(path, driver, core) -> None:
     callbacks that enqueue) and the rest of the main thread (the core: decode, decide,
     encode), with the ticks they were spent on."""
 
-    from viscover.tools.fileio import atomic_write_json
+    from viscover.control.fileio import atomic_write_json
 
     atomic_write_json(path, {
         "agent": core.id, "ticks": core.closed_tick + 1 if core.closed_tick >= 0 else 0,

@@ -50,7 +50,7 @@ from shapely.geometry.polygon import orient
 
 from viscover.geometry import (Cell, Density, Environment, OutsideFreeSpaceError, compute_cell,
                                region_moments, visibility_polygon)
-from viscover.geometry.environment import _polygons
+from viscover.geometry.environment import polygons as _polygons
 from viscover.geometry.sensing import environment_of_region
 
 from .law import Command

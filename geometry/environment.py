@@ -26,7 +26,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
-__all__ = ["Environment", "build_environment", "contract", "DEFAULT_ARC_SEGMENTS"]
+__all__ = ["Environment", "build_environment", "contract", "polygons", "DEFAULT_ARC_SEGMENTS"]
 
 #: Segments per quarter circle on the arcs of Q_delta (GEOS ``quad_segs``).
 DEFAULT_ARC_SEGMENTS = 8
@@ -34,6 +34,11 @@ DEFAULT_ARC_SEGMENTS = 8
 INDEX_MIN_EDGES = 128
 #: A convex Q_delta of at most this many edges is clipped against directly (convex_walls).
 CONVEX_MAX_EDGES = 64
+
+
+def polygons(geom) -> list[Polygon]:
+    """The polygons of a (multi)polygon or collection, empty parts left out."""
+    return _polygons(geom)
 
 
 def _polygons(geom) -> list[Polygon]:

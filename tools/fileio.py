@@ -1,42 +1,12 @@
-"""Small file helpers: atomic writes, so a failed command leaves nothing half-written."""
+"""The CLI's error type, and the atomic writes it uses (from ``control.fileio``)."""
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
-from collections.abc import Callable
-from pathlib import Path
+from viscover.control.fileio import (OutputError, atomic_output, atomic_write_json,
+                                     atomic_write_text)
 
-__all__ = ["atomic_write_text", "atomic_write_json", "atomic_output", "CliError"]
+__all__ = ["atomic_write_text", "atomic_write_json", "atomic_output", "CliError", "OutputError"]
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
-
-
-def atomic_output(path, writer: Callable[[str], None]) -> None:
-    """Call ``writer(tmp_path)`` then rename onto ``path``; remove the temp on failure."""
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        raise CliError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent or ".")
-    os.close(fd)
-    try:
-        writer(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path, text: str) -> None:
-    atomic_output(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
-
-
-def atomic_write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")

@@ -53,7 +53,7 @@ def _vec(v) -> str:
 
 
 def cmd_grad(args) -> int:
-    from viscover.cli import _load, _positions
+    from viscover.tools.inputs import load_positions as _positions, load_problem as _load
 
     pb = _load(args.scenario)
     pos = (_positions(args.positions, pb) if args.positions

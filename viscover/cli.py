@@ -14,45 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from viscover.tools.inputs import load_positions as _positions
+from viscover.tools.inputs import load_problem as _load
+
 __all__ = ["main", "build_parser"]
 
 log = logging.getLogger("viscover")
-
-
-def _load(path):
-    from viscover.control.problem import load_scenario
-
-    return load_scenario(path)
-
-
-def _positions(path, problem):
-    from viscover.geometry.checks import InputError, check_agents
-    from viscover.tools.fileio import CliError
-
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise CliError(f"{path}: not valid JSON: {exc}") from None
-    try:
-        pos = np.asarray(data, dtype=float)
-    except (TypeError, ValueError):
-        raise CliError(f"{path}: positions must be a JSON list of [x, y]") from None
-    if pos.ndim != 2 or pos.shape[1] != 2 or len(pos) == 0:
-        raise CliError(f"{path}: positions must be a non-empty JSON list of [x, y]")
-    if not np.all(np.isfinite(pos)):
-        i = int(np.flatnonzero(~np.all(np.isfinite(pos), axis=1))[0])
-        raise CliError(f"{path}: positions[{i}]: must be finite numbers")
-    uniq, inv, counts = np.unique(pos, axis=0, return_inverse=True, return_counts=True)
-    if (counts > 1).any():
-        dup = np.flatnonzero(counts[inv.ravel()] > 1)[:2]
-        raise CliError(f"{path}: positions[{dup[1]}]: same point as positions[{dup[0]}]")
-    try:
-        check_agents(problem.env, pos)
-    except InputError as exc:
-        raise CliError(f"{path}: {str(exc).replace('agents[', 'positions[')}") from None
-    return pos
 
 
 def cmd_validate(args) -> int:
@@ -244,8 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from viscover.tools.fileio import CliError
     from viscover.control.problem import ScenarioError
+    from viscover.tools.fileio import CliError, OutputError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -259,7 +226,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (ScenarioError, CliError) as exc:
+    except (ScenarioError, CliError, OutputError) as exc:
         print(f"viscover: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

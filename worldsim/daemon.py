@@ -148,7 +148,7 @@ def main(argv=None) -> int:
             if recorder is not None:
                 recorder.close()
         if args.summary:
-            from viscover.tools.fileio import atomic_write_json
+            from viscover.control.fileio import atomic_write_json
 
             atomic_write_json(args.summary, core.summary())
         return code
