@@ -71,6 +71,9 @@ class WorkerPool:
         self.min_batch = min_batch
         self._pool = None
         if self.workers > 1:
+            env = getattr(context, "env", None)
+            if env is not None and hasattr(env, "warm"):
+                env.warm()  # the spatial index is built once, then shared copy-on-write
             WorkerPool._count += 1
             key = (os.getpid(), WorkerPool._count)
             _STATE[("pending", key)] = context

@@ -147,6 +147,15 @@ class Environment:
             self._cache["convex"] = walls
         return self._cache["convex"]
 
+    def warm(self) -> "Environment":
+        """Build the lazy caches now (the reflex flags, the convex walls, the edge index):
+        a process about to fork workers does it once instead of once per worker."""
+        _ = self.edge_reflex, self.convex_walls
+        if self.n_edges:
+            a, b = self.edge_a[0], self.edge_a[0]
+            self.edges_in_box(float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+        return self
+
     def edges_in_box(self, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
         """Indices (ascending) of the edges whose bounding box meets [x0, x1] x [y0, y1].
 

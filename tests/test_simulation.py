@@ -123,3 +123,14 @@ def test_cells_cli_json(tmp_path, capsys):
     pos.write_text(json.dumps([[1, 1], [4, 4], [6, 4], [14, 1]]))
     assert main(["cells", str(ROOT / "scenarios" / "scene_b.json"), "--positions", str(pos)]) == 2
     assert "positions[1]" in capsys.readouterr().err
+
+
+def test_simulate_on_two_workers_is_bit_identical_to_one():
+    from viscover.tools.scenegen import swarm_scenario
+
+    pb = parse_scenario(swarm_scenario(48, layout="strip", seed=2))
+    a = simulate(pb, steps=4, workers=1)
+    b = simulate(pb, steps=4, workers=2)
+    assert len(a.positions) == len(b.positions) == 5
+    assert all(np.array_equal(x, y) for x, y in zip(a.positions, b.positions))
+    assert a.H_vis == b.H_vis and a.errors == b.errors

@@ -102,7 +102,8 @@ def cmd_simulate(args) -> int:
     show = sys.stderr.isatty() and not args.quiet
     update, close = _progress(steps, pb.scenario.name, show)
     try:
-        res = simulate(pb, steps=steps, progress=update, controller=args.controller)
+        res = simulate(pb, steps=steps, progress=update, controller=args.controller,
+                       workers=args.workers)
     finally:
         close()
     out = res.to_json()
@@ -139,6 +140,15 @@ def cmd_bench(args) -> int:
     from viscover.benchmarks import bench_run
 
     return bench_run.main(args)
+
+
+def _workers_arg(text):
+    from viscover.control.pool import check_workers
+
+    try:
+        return check_workers(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _version() -> str:
@@ -180,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
     s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+                   help="compute each step's cells on W processes (default: the machine's "
+                        "cores); the result is the same bit for bit as with 1")
     s.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
                    default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines; "

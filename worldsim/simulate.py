@@ -56,12 +56,33 @@ class SimResult:
         }
 
 
+def _commands_of(problem: Problem, task) -> list:
+    """The commands of a slice of agents (a pool task: module level, so it pickles)."""
+    positions, lo, hi, hold_outside, controller = task
+    scn = problem.scenario
+    out = []
+    for i in range(lo, hi):
+        others = np.delete(positions, i, axis=0)
+        try:
+            out.append(control(problem.env, positions[i], others, density=problem.density,
+                               gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
+                               controller=controller))
+        except OutsideFreeSpaceError:
+            if not hold_outside:
+                raise
+            out.append(None)
+    return out
+
+
 def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False,
-             controller: str = "vlvc"):
+             controller: str = "vlvc", pool=None):
     """Every agent's command at the given configuration (central computation).
 
     With ``hold_outside`` an agent outside Q_delta (a Theorem 1 violation, which the
-    simulation reports) gets ``None`` instead of raising: it holds still.
+    simulation reports) gets ``None`` instead of raising: it holds still. With ``pool``
+    (a ``control.pool.WorkerPool`` over this problem) the agents are split into slices
+    computed on its workers; the commands are the same bit for bit (``exact`` and
+    ``lu``, which couple the agents' cells, run here either way).
     """
     scn = problem.scenario
     if controller == "exact":
@@ -76,28 +97,34 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
         return lu_commands(problem.env, positions, density=problem.density, gain=scn.gain,
                            dt=scn.dt, sensing_range=scn.sensing_range,
                            hold_outside=hold_outside)
-    cmds = []
-    for i in range(len(positions)):
-        others = np.delete(positions, i, axis=0)
-        try:
-            cmds.append(control(problem.env, positions[i], others, density=problem.density,
-                                gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
-                                controller=controller))
-        except OutsideFreeSpaceError:
-            if not hold_outside:
-                raise
-            cmds.append(None)
-    return cmds
+    n = len(positions)
+    if pool is None or pool.workers == 1 or n < 2 * pool.workers:
+        return _commands_of(problem, (positions, 0, n, hold_outside, controller))
+    # a few slices per worker: an uneven slice (a big cell) does not hold the others up
+    cuts = np.linspace(0, n, 4 * pool.workers + 1).astype(int)
+    tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
+             if hi > lo]
+    return [c for part in pool.map(_commands_of, tasks) for c in part]
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
              progress: Callable[[int, float], None] | None = None,
-             controller: str = "vlvc") -> SimResult:
+             controller: str = "vlvc", workers: int | None = 1) -> SimResult:
     """Run the control law until max |c - p| < tolerance or ``steps`` steps.
 
     Every configuration is checked against Theorem 1 with the *true* delta (clearance to
-    dQ >= delta - 1e-9); violations are counted, never clamped.
+    dQ >= delta - 1e-9); violations are counted, never clamped. ``workers``: the cells
+    of a step are computed on this many processes (``None``: the machine's cores); the
+    result is the same bit for bit.
     """
+    from viscover.control.pool import WorkerPool
+
+    with WorkerPool(problem, workers) as pool:
+        return _simulate(problem, steps=steps, positions=positions, progress=progress,
+                         controller=controller, pool=pool)
+
+
+def _simulate(problem: Problem, *, steps, positions, progress, controller, pool) -> SimResult:
     scn = problem.scenario
     env = problem.env
     limit = scn.max_steps if steps is None else steps
@@ -109,7 +136,7 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
         for i in np.flatnonzero(~ok):
             res.violations += 1
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
-        cmds = step_all(problem, pos, hold_outside=True, controller=controller)
+        cmds = step_all(problem, pos, hold_outside=True, controller=controller, pool=pool)
         cells = [c.cell for c in cmds if c is not None]
         err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
