@@ -137,8 +137,19 @@ def cmd_bench(args) -> int:
         else:
             print(bench_cells.format_report(rep))
         return 0
+    if args.what == "swarm":
+        from viscover.benchmarks import bench_swarm
+
+        ns = [int(x) for x in (args.agents or "64,256,1024").split(",")]
+        rows = bench_swarm.run_bench(ns, args.steps, workers=args.workers,
+                                     sensing_range=args.sensing_range)
+        if args.json:
+            print(json.dumps(rows, indent=1))
+        return 0
     from viscover.benchmarks import bench_run
 
+    if args.agents is None:
+        args.agents = "4,8,16,32"
     return bench_run.main(args)
 
 
@@ -202,13 +213,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",
                        description="'bench cells SCENARIO': time per agent-cell. "
-                                   "'bench run': distributed vs in-process steps per second.")
-    b.add_argument("what", choices=["cells", "run"])
+                                   "'bench run': distributed vs in-process steps per second, "
+                                   "an agent's CPU per tick, the bus's floor. "
+                                   "'bench swarm': the cores at N = 64..1,024 in memory: "
+                                   "messages and queries per agent-tick, wall time, memory.")
+    b.add_argument("what", choices=["cells", "run", "swarm"])
     b.add_argument("scenario", nargs="?", default="scene_b")
     b.add_argument("--repeat", type=int, default=20, metavar="N", help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
-    b.add_argument("--agents", default="4,8,16,32", help="bench run: agent counts")
-    b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
+    b.add_argument("--agents", default=None,
+                   help="agent counts (bench run: 4,8,16,32; bench swarm: 64,256,1024)")
+    b.add_argument("--steps", type=int, default=30, help="bench run, swarm: ticks per run")
+    b.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+                   help="bench swarm: cell jobs on W processes (default: the cores)")
+    b.add_argument("--range", type=float, default=None, dest="sensing_range",
+                   help="bench swarm: sensing range r (default unlimited)")
     b.add_argument("--runs", type=int, default=3, metavar="K",
                    help="bench run: runs per N; speeds are their medians (default 3)")
     b.set_defaults(func=cmd_bench)
