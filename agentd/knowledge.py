@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -154,6 +155,22 @@ class Support:
         return best
 
 
+@lru_cache(maxsize=8192)
+def _support_of(values: tuple) -> Support:
+    return Support(values)
+
+
+def support_of(values) -> Support:
+    """The Support of an announcement, built once per distinct announcement (they are
+    immutable; a tick's announcement reaches all its partners, which in one process -
+    the in-memory transport - then share it)."""
+    if isinstance(values, Support):
+        return values
+    if isinstance(values, np.ndarray):
+        return _support_of(tuple(values.reshape(-1).tolist()))
+    return _support_of(tuple(values))  # a list of floats, as the wire model gives it
+
+
 def support_bound(h, theta: float) -> float:
     """An upper bound of the support function at angle ``theta`` from its samples."""
     return Support(h).bound(theta)
@@ -187,9 +204,10 @@ class Knowledge:
         self._max_step = 0.0                    # s into this tick
         self._step_before = 0.0                 # s into the previous tick
         self.announce = np.zeros(DIRECTIONS)    # support samples carried by this tick's messages
-        self._announce_support = Support(self.announce)
+        self._announce_support = support_of(self.announce)
         self._position_prev: np.ndarray | None = None
         self.position: np.ndarray | None = None
+        self._spans: dict = {}
         self.tick: int | None = None
         self.closed_tick: int | None = None
 
@@ -201,8 +219,7 @@ class Knowledge:
 
     def pair_needed(self, me, them, ann_mine, ann_theirs, s1: float, s2: float) -> bool:
         """The symmetric exchange rule of a pair (both sides compute the same value)."""
-        mine = ann_mine if isinstance(ann_mine, Support) else Support(ann_mine)
-        theirs = ann_theirs if isinstance(ann_theirs, Support) else Support(ann_theirs)
+        mine, theirs = support_of(ann_mine), support_of(ann_theirs)
         dx, dy = float(them[0]) - float(me[0]), float(them[1]) - float(me[1])
         d = math.hypot(dx, dy)
         if d > self._cap(s2):
@@ -226,6 +243,7 @@ class Knowledge:
         """Start tick ``tick`` at ``position``; returns the contacts (sorted ids)."""
         self.tick = tick
         self.position = np.asarray(position, dtype=float)
+        self._spans = {}
         self._step_before = self._max_step
         self._max_step = float(max_step)
         s1, s2 = self._step_before, self._max_step
@@ -249,7 +267,17 @@ class Knowledge:
 
     # -- ghosts and completeness ----------------------------------------------------------------
     def _ghost_span(self, q, u: float) -> tuple[float, float, float]:
-        """Lower bound on a ghost's distance, and the angles its disc (q, u) spans."""
+        """Lower bound on a ghost's distance, and the angles its disc (q, u) spans
+        (cached while this agent stays where it is: a tick asks it many times)."""
+        key = (id(q), u)
+        hit = self._spans.get(key)
+        if hit is not None and hit[0] is q:
+            return hit[1]
+        out = self._ghost_span_uncached(q, u)
+        self._spans[key] = (q, out)
+        return out
+
+    def _ghost_span_uncached(self, q, u: float) -> tuple[float, float, float]:
         rel = np.asarray(q, float) - self.position
         dist = float(math.hypot(rel[0], rel[1]))
         lower = dist - u
@@ -308,18 +336,20 @@ class Knowledge:
         """
         table = self.previous if (tick is not None and tick == self.closed_tick) else self.current
         pos = np.asarray(position, dtype=float)
-        theirs = ann_theirs if isinstance(ann_theirs, Support) else Support(ann_theirs)
+        theirs = support_of(ann_theirs)
         if ann_mine is None or ann_mine is self.announce:
             mine = self._announce_support  # what this agent announces this tick
         else:
-            mine = ann_mine if isinstance(ann_mine, Support) else Support(ann_mine)
+            mine = support_of(ann_mine)
         old = table.get(peer)
         if old is None:
             table[peer] = Partner(pos, theirs, mine)
         else:
             old.position = pos
-            old.ann_theirs = Support(np.maximum(old.ann_theirs.h, theirs.h))
-            old.ann_mine = Support(np.maximum(old.ann_mine.h, mine.h))
+            if theirs is not old.ann_theirs:
+                old.ann_theirs = support_of(np.maximum(old.ann_theirs.h, theirs.h))
+            if mine is not old.ann_mine:
+                old.ann_mine = support_of(np.maximum(old.ann_mine.h, mine.h))
         if table is self.current and peer in self.ghosts:
             del self.ghosts[peer]
 
@@ -350,7 +380,7 @@ class Knowledge:
         sup = None
         for q, u in self.ghosts.values():
             lower, a, b = self._ghost_span(q, u)
-            sup = sup or Support(samples)
+            sup = sup or support_of(samples)
             if 2.0 * sup.bound_max(a, b) > lower * tol:
                 return False
         return True
@@ -383,6 +413,6 @@ class Knowledge:
         self.previous = self.current
         self.current = {}
         self.announce = as_samples(samples).copy()
-        self._announce_support = Support(self.announce)
+        self._announce_support = support_of(self.announce)
         self._position_prev = self.position
         self.closed_tick = self.tick

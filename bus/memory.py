@@ -135,6 +135,7 @@ class MemoryBus:
     _tokens: dict[str, int] = field(default_factory=dict)
     _live_subs: dict[str, list[Callable[[str, bool], None]]] = field(default_factory=dict)
     _queries: dict[int, _Pending] = field(default_factory=dict)
+    _matching: dict[str, tuple] = field(default_factory=dict)   # expr -> its tokens
     _next_query: int = 0
     puts: int = 0
 
@@ -220,12 +221,14 @@ class MemoryBus:
     def declare_token(self, key: str) -> None:
         self._tokens[key] = self._tokens.get(key, 0) + 1
         if self._tokens[key] == 1:
+            self._matching.clear()
             self._live_event(key, True)
 
     def undeclare_token(self, key: str) -> None:
         n = self._tokens.get(key, 0)
         if n <= 1:
             self._tokens.pop(key, None)
+            self._matching.clear()
             if n == 1:
                 self._live_event(key, False)
         else:
@@ -251,7 +254,10 @@ class MemoryBus:
     def subscribe_liveliness(self, expr: str, callback: Callable[[str, bool], None]) -> None:
         """With history: the tokens that exist now are delivered first."""
         self._live_subs.setdefault(expr, []).append(callback)
-        keys = tuple(k for k in sorted(self._tokens) if keyexpr_matches(expr, k))
+        keys = self._matching.get(expr)
+        if keys is None:  # subscribers of one expression in a row share the scan
+            keys = self._matching[expr] = tuple(k for k in sorted(self._tokens)
+                                                if keyexpr_matches(expr, k))
         if keys:
             self.queue.append((self._history, callback, keys))
 
