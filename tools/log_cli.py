@@ -175,7 +175,8 @@ def _foxglove(run, args) -> int:
         from viscover.worldsim.foxglove import parse_hostport, serve_recording
         import foxglove  # noqa: F401
     except ImportError:
-        raise CliError("--foxglove needs foxglove-sdk: pip install 'viscover[foxglove]'") from None
+        raise CliError("--foxglove needs foxglove-sdk (a dependency of viscover): "
+                       "pip install 'foxglove-sdk>=0.30,<0.31'") from None
     try:
         host, port = parse_hostport(args.foxglove)
     except ValueError as exc:
