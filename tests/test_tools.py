@@ -194,3 +194,34 @@ def test_animation_mp4_with_bundled_ffmpeg(recorded, tmp_path, capsys):
     out = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-i", str(mp4)], capture_output=True,
                          text=True).stderr
     assert "Video: h264" in out
+
+
+def test_mcap_warnings_say_what_was_found_and_where(recorded, tmp_path, capsys):
+    """A flipped byte costs one chunk (named by offset), not the rest of the file; two
+    recordings concatenated are trailing data; a cut file is truncated at an offset."""
+    path, _, log = recorded
+    raw = path.read_bytes()
+    from viscover.tools.mcap_io import read_run
+
+    flipped = bytearray(raw)
+    flipped[len(raw) // 3] ^= 0xFF
+    (tmp_path / "flip.mcap").write_bytes(flipped)
+    got = read_run(tmp_path / "flip.mcap")
+    assert got.unreadable_chunks == 1 and not got.truncated
+    assert any("chunk at offset" in p for p in got.problems)
+    # the other chunks are read: most of the run survives one bad byte
+    assert len(got.records) > 0.6 * len(log.records)
+    assert got.missing_messages == len(log.records) + len(log.views) - \
+        len(got.records) - len(got.views)
+
+    (tmp_path / "cat.mcap").write_bytes(raw + raw)
+    got = read_run(tmp_path / "cat.mcap")
+    assert got.trailing_bytes == len(raw) and len(got.records) == len(log.records)
+    assert any("trailing data after the footer" in p for p in got.problems)
+
+    (tmp_path / "cut.mcap").write_bytes(raw[: len(raw) // 2])
+    got = read_run(tmp_path / "cut.mcap")
+    assert got.truncated and any(p.startswith("truncated at offset") for p in got.problems)
+    assert main(["replay", str(tmp_path / "cut.mcap")]) == 0
+    err = capsys.readouterr().err
+    assert "truncated at offset" in err and "Traceback" not in err

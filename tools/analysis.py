@@ -133,6 +133,8 @@ def summary(run: Run) -> dict:
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
         "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
         "invalid_records": run.invalid, "truncated": run.log.truncated,
+        "file_problems": run.log.problems, "unreadable_chunks": run.log.unreadable_chunks,
+        "missing_messages": run.log.missing_messages, "trailing_bytes": run.log.trailing_bytes,
     }
 
 

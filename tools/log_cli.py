@@ -20,10 +20,11 @@ def _load(path):
         run = load_run(path)
     except NotAnMcap as exc:
         raise CliError(str(exc)) from None
-    if run.log.truncated:
-        n = len(run.log.records)
-        print(f"viscover: warning: {path} is truncated (no summary; worldsim was probably "
-              f"killed); read {n} messages up to the last readable record", file=sys.stderr)
+    for problem in run.log.problems:  # what was found, and where
+        print(f"viscover: warning: {path}: {problem}", file=sys.stderr)
+    if run.log.problems:
+        print(f"viscover: warning: {path}: read {len(run.log.records)} messages of the run"
+              + (f", {run.invalid} of them invalid" if run.invalid else ""), file=sys.stderr)
     return run
 
 
@@ -97,6 +98,11 @@ def _print_summary(rep):
     print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents")
     print(f"  ticks        {rep['ticks']} in {rep.get('wall_time_s', 0):.1f} s"
           + ("  (TRUNCATED log)" if rep.get("truncated") else ""))
+    if rep.get("invalid_records") or rep.get("file_problems"):
+        print(f"  invalid      {rep.get('invalid_records', 0)} records failed validation; "
+              f"{rep.get('unreadable_chunks', 0)} chunks unreadable, "
+              f"{rep.get('missing_messages', 0)} messages lost, "
+              f"{rep.get('trailing_bytes', 0)} bytes of trailing data")
     if "converged" in rep:
         err = rep["final_max_error"]
         print(f"  converged    {'yes' if rep['converged'] else 'no'} "
