@@ -21,7 +21,7 @@ import numpy as np
 
 from .density import Density, Moments, region_moments
 from .environment import Environment
-from .local import OBSTACLE, local_ring
+from .local import OBSTACLE, coincident_radius, local_ring
 from .visibility import _checked_point, visibility_polygon
 
 __all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
@@ -178,7 +178,9 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     -------
     Cell. ``neighbor_index`` lists the indices (into ``neighbors``) whose bisector bounds
     the cell along an edge of positive length. A neighbour at exactly ``position`` is
-    ignored (the scenario forbids coincident agents).
+    ignored, and so is one within ``geometry.local.coincident_radius`` of it (a sliver a few
+    ulps wide is no cell; the scenario forbids coincident starts, but exact's projection
+    can bring two agents onto one vertex of Q_delta).
 
     Raises
     ------
@@ -204,11 +206,12 @@ def _brute_force_ring(env, p, nb, r):
     labels = np.full(len(ring), OBSTACLE, dtype=int)
     rel = nb - p
     dist = np.hypot(rel[:, 0], rel[:, 1])
+    same = coincident_radius(env.free.bounds)
     rad = float(np.hypot(ring[:, 0], ring[:, 1]).max(initial=0.0))
     if r is not None:
         rad = min(rad, r)
     for j in np.argsort(dist, kind="stable"):
-        if dist[j] == 0:
+        if dist[j] <= same:
             continue
         if dist[j] >= 2.0 * rad:
             break  # sorted by distance: nobody farther can cut the cell

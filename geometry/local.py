@@ -28,13 +28,23 @@ import numpy as np
 from .environment import Environment
 from .visibility import OutsideFreeSpaceError, _dedupe_keep, _sweep, _wedges_at
 
-__all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
-           "convex_room_ring", "swept_ring", "local_ring"]
+__all__ = ["OBSTACLE", "COINCIDENT", "LocalWalls", "coincident_radius", "voronoi_polygon",
+           "local_walls", "convex_ring", "convex_room_ring", "swept_ring", "local_ring"]
 
 #: Edge label of a visibility (environment or shadow) edge, and of the polygon's box.
 OBSTACLE = -1
 #: Neighbours sorted in full only when the nearest ones leave doubt (see voronoi_polygon).
 _NEAREST_FIRST = 24
+# Neighbours closer than this fraction of Q_delta's box are taken to stand on the agent:
+# their bisector would cut a sliver a few ulps wide (or, with two on either side, nothing
+# at all), so they are ignored as an exactly coincident one is, by every construction.
+COINCIDENT = 1e-12
+
+
+def coincident_radius(bounds) -> float:
+    """Distance under which a neighbour counts as standing on the agent (see COINCIDENT)."""
+    minx, miny, maxx, maxy = bounds
+    return COINCIDENT * max(maxx - minx, maxy - miny)
 
 
 def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
@@ -56,7 +66,7 @@ def voronoi_polygon(p, rel, bounds):
     Parameters
     ----------
     p : (2,) the agent's position.
-    rel : (n, 2) the neighbours relative to p; one at distance 0 is ignored.
+    rel : (n, 2) the neighbours relative to p; one within ``coincident_radius(bounds)`` is ignored.
     bounds : (minx, miny, maxx, maxy) of Q_delta; the box is padded by 1 % of its
         shorter side (a strip's box stays thin), so it never cuts Q_delta.
 
@@ -92,10 +102,11 @@ def voronoi_polygon(p, rel, bounds):
         order = np.argsort(d2, kind="stable")
         rest = math.inf
     rad2 = max(x * x + y * y for x, y in poly)
+    same2 = coincident_radius(bounds) ** 2
     while True:
         stop = False
         for j, (nx, ny), dj in zip(order.tolist(), rel[order].tolist(), d2[order].tolist()):
-            if dj == 0.0:
+            if dj <= same2:
                 continue
             if dj >= 4.0 * rad2:
                 stop = True  # sorted by distance: nobody farther can cut the polygon
