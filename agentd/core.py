@@ -65,8 +65,10 @@ log = logging.getLogger("agentd")
 
 EXIT_OK = 0
 EXIT_GONE = 3  # worldsim or the router gone for longer than allowed
-#: The controllers an agent can run from its neighbours' positions alone.
-RUNTIME_CONTROLLERS = ("vlvc", "lloyd", "projected")
+#: The controllers an agent can run over the bus (exact and lu with a second exchange).
+RUNTIME_CONTROLLERS = ("vlvc", "lloyd", "projected", "exact", "lu")
+#: Controllers that need a second exchange per tick (agentd.compute: two phases).
+TWO_PHASE = ("exact", "lu")
 
 
 class Phase(enum.Enum):
@@ -74,6 +76,7 @@ class Phase(enum.Enum):
     EXCHANGE = "exchange"
     COMPUTE = "compute"
     DISCOVER = "discover"
+    FRONTIER = "frontier"   # exact, lu: the second exchange (bisector pieces, views)
     STOPPED = "stopped"
 
 
@@ -115,6 +118,11 @@ class _Tick:
     radius: float = 0.0
     searched: bool = False
     query: "_Query | None" = None
+    # exact, lu: the second exchange
+    phase1: object | None = None        # agentd.compute.Phase1
+    frontier_wait: frozenset = frozenset()
+    phase2: bool = False
+    announce: tuple | None = None       # the certified region's support (exact, lu)
 
 
 @dataclass
@@ -157,6 +165,14 @@ class AgentCore:
         if config.map_mode is MapMode.SENSED and not problem.density.is_uniform:
             raise ValueError("--map sensed needs a uniform density: an agent without a map "
                              "cannot integrate phi over regions it has not seen")
+        if config.controller.value in TWO_PHASE:
+            name = config.controller.value
+            if config.mode is Mode.REALTIME:
+                raise ValueError(f"--controller {name} runs lockstep only: its second "
+                                 "exchange pairs the cells of one tick")
+            if config.map_mode is MapMode.SENSED:
+                raise ValueError(f"--controller {name} needs the map (--map known): its "
+                                 "terms are integrals over Q_delta's walls")
         self.pb = problem
         self.id = int(agent_id)
         self.keys = keys
@@ -208,6 +224,11 @@ class AgentCore:
         self.rt_known: dict[int, np.ndarray] = {}
         self.rt_queried = False
         self.rt_query: _Query | None = None
+        # exact, lu: what arrived per tick, what was sent (for resends and late replies)
+        self.extra_inbox: dict[int, dict[int, object]] = {}
+        self.extra_sent: dict[int, dict[int, bytes]] = {}
+        self.views: dict[int, tuple[object, frozenset]] = {}   # lu: tick -> (view, sent to)
+        self.view_asked: dict[int, set[int]] = {}                # lu: asked before we had one
         self._now = now
         self._out: list = []
 
@@ -257,7 +278,7 @@ class AgentCore:
         if self.link.offline_since is not None:
             times.append(self.link.offline_since + self.cfg.router_timeout)
         tk = self.open
-        if tk is not None and self.phase is Phase.EXCHANGE:
+        if tk is not None and self.phase in (Phase.EXCHANGE, Phase.FRONTIER):
             times.append(tk.deadline)
         if tk is not None and tk.query is not None and tk.query.began is None:
             times.append(self._steady_at())
@@ -340,6 +361,8 @@ class AgentCore:
             self._on_position(key, payload)
         elif kind == "world":
             self._on_world(key, payload, now)
+        elif kind in ("frontier", "view"):
+            self._on_extra(kind, key, payload)
         elif kind == "density":
             try:
                 msg = self.codec.decode(payload, m.DensityUpdate, key=key)
@@ -442,6 +465,11 @@ class AgentCore:
             for k in contacts:
                 key = self.keys.pos(k, self.id)
                 self._put(key, self.codec.seal(body, key=key), peer=k)
+            done = True
+        if tick in self.extra_sent:
+            kind = "frontier" if self.cfg.controller is Controller.EXACT else "view"
+            for j, data in self.extra_sent[tick].items():
+                self._put(getattr(self.keys, kind)(j, self.id), data, count=False)
             done = True
         if self.last_cmd is not None and self.last_cmd[0] == tick:
             self._put(self.keys.cmd(self.id), self.last_cmd[1])
@@ -565,6 +593,10 @@ class AgentCore:
         tk = self.open
         if tk is None or self.phase is not Phase.COMPUTE:
             return
+        if tk.phase2:  # exact, lu: the command from what the second exchange brought
+            tk.result = result
+            self._close_tick(now)
+            return
         if not result.ok:
             log.error("own position outside Q_delta (%s); holding still", result.error)
         self._on_computed_tick(tk, result, now)
@@ -577,12 +609,12 @@ class AgentCore:
             return
         if self.cfg.comm is Comm.BROADCAST:
             tk.certified = True
-            self._close_tick(now)
+            self._cell_done(tk, now)
             return
         support = np.asarray(result.support)
         tk.certified = self.know.certified(support, result.rho)
         if tk.certified or (tk.searched and tk.radius >= tk.full):
-            self._close_tick(now)
+            self._cell_done(tk, now)
             return
         if not tk.searched:
             self._start_search(tk, result.rho)
@@ -591,6 +623,138 @@ class AgentCore:
         tk.inner, tk.radius = tk.radius, min(tk.full, max(
             2.0 * tk.radius, self.know.query_radius(result.rho, tk.max_step)))
         self._discover(tk, now)
+
+    def _cell_done(self, tk: _Tick, now: float) -> None:
+        """The cell is as certified as it gets: command, or the second exchange first."""
+        if tk.result.phase1 is None:
+            self._close_tick(now)
+        else:
+            self._start_frontier(tk, now)
+
+    # -- exact, lu: the second exchange ---------------------------------------------------
+    def _start_frontier(self, tk: _Tick, now: float) -> None:
+        """Send what the others need of this cell and wait for what we need of theirs.
+
+        ``exact``: each Voronoi neighbour gets this cell's boundary on their bisector
+        (possibly none), and is waited for: every piece the agent can need lies on a
+        Voronoi edge, and Voronoi neighbours are mutual. ``lu``: every agent it knows
+        gets its view and is waited for; one that did not know it answers with its own
+        (``View.reply``), so each side gets the views it needs (agentd.compute)."""
+        ph = tk.result.phase1
+        tk.phase1 = ph
+        tk.announce = tk.result.support  # partners must cover what was certified
+        t = tk.t
+        sent: dict[int, bytes] = {}
+        if self.cfg.controller is Controller.EXACT:
+            send = sorted(set(ph.voronoi_neighbors) | set(ph.pieces))
+            for j in send:
+                piece = ph.pieces.get(j)
+                segs = [] if piece is None else [
+                    (tuple(a), tuple(b)) for a, b in piece.segments.tolist()]
+                msg = m.Frontier(sender=self.id, tick=t, owner=(float(tk.p[0]), float(tk.p[1])),
+                                 segments=segs, stamp_ns=self._stamp(now))
+                key = self.keys.frontier(j, self.id)
+                sent[j] = self.codec.encode(msg, key=key)
+            tk.frontier_wait = frozenset(ph.voronoi_neighbors)
+        else:
+            view = self._view_msg(t, ph.view, reply=False, now=now)
+            for j in ph.neighbor_ids:
+                key = self.keys.view(j, self.id)
+                sent[j] = self.codec.seal(view, key=key)
+            tk.frontier_wait = frozenset(ph.neighbor_ids)
+            self.views[t] = (ph.view, frozenset(ph.neighbor_ids))
+            for old in [k for k in self.views if k < t - 2]:
+                del self.views[old]
+            for j in sorted(self.view_asked.pop(t, set()) - set(ph.neighbor_ids)):
+                self._reply_view(t, j, now)
+        kind = "frontier" if self.cfg.controller is Controller.EXACT else "view"
+        for j, data in sent.items():
+            self._put(getattr(self.keys, kind)(j, self.id), data, count=False)
+            self.counters.extra(len(data))
+        self.extra_sent = {t: sent}
+        self.phase = Phase.FRONTIER
+        tk.deadline = now + self.cfg.tick_timeout if self.link.up else None
+        self._frontier_progress()
+
+    def _view_msg(self, t: int, view, *, reply: bool, now: float) -> bytes:
+        poly = [(float(x), float(y)) for x, y in np.asarray(view.polygon, float).reshape(-1, 2)]
+        return self.codec.body(m.View(sender=self.id, tick=t, owner=tuple(map(float, view.owner)),
+                                      polygon=poly, reply=reply, stamp_ns=self._stamp(now)))
+
+    def _reply_view(self, t: int, j: int, now: float) -> None:
+        view = self.views.get(t)
+        if view is None:
+            return
+        key = self.keys.view(j, self.id)
+        data = self.codec.seal(self._view_msg(t, view[0], reply=True, now=now), key=key)
+        self._put(key, data, count=False)
+        self.counters.extra(len(data))
+
+    def _frontier_missing(self) -> list[int]:
+        tk = self.open
+        box = self.extra_inbox.get(tk.t, {})
+        return sorted(j for j in tk.frontier_wait if j not in box and j not in self.dead)
+
+    def _frontier_progress(self) -> None:
+        tk = self.open
+        if self.phase is not Phase.FRONTIER or self._frontier_missing():
+            return
+        self._frontier_done(tk)
+
+    def _frontier_done(self, tk: _Tick) -> None:
+        from .compute import FrontierJob
+
+        box = self.extra_inbox.pop(tk.t, {})
+        for old in [k for k in self.extra_inbox if k < tk.t]:
+            del self.extra_inbox[old]
+        received = tuple(box[j] for j in sorted(box))
+        tk.phase2 = True
+        self.phase = Phase.COMPUTE
+        self._computing = self._request()
+        self._out.append(Compute(self._computing, FrontierJob(
+            self.cfg.controller.value, tk.phase1, received, self.density)))
+
+    def _on_extra(self, kind: str, key: str, payload: bytes) -> None:
+        """A bisector piece (exact) or a view (lu) from another agent."""
+        if self.cfg.controller.value not in TWO_PHASE or \
+                (kind == "frontier") != (self.cfg.controller is Controller.EXACT):
+            self.counters.drop()
+            return
+        sender = self.keys.last_int(key)
+        model = m.Frontier if kind == "frontier" else m.View
+        try:
+            msg = self.codec.decode(payload, model, key=key)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if sender is None or msg.sender != sender or sender == self.id or \
+                (self.latest_tick >= 0 and not (self.latest_tick - 2 <= msg.tick <= self.latest_tick + 2)) \
+                or not self._plausible(msg.owner):
+            self.counters.drop()
+            return
+        box = self.extra_inbox.setdefault(msg.tick, {})
+        if sender in box:
+            self.counters.drop()  # a second copy: keep the first
+            return
+        if kind == "frontier":
+            from viscover.geometry.gradient import BisectorPieces
+
+            box[sender] = BisectorPieces(owner=np.asarray(msg.owner, float),
+                                         segments=np.asarray(msg.segments, float).reshape(-1, 2, 2))
+        else:
+            from viscover.control.lu import AgentView
+
+            box[sender] = AgentView(owner=np.asarray(msg.owner, float),
+                                    polygon=np.asarray(msg.polygon, float).reshape(-1, 2))
+            if not msg.reply:  # it knows us: answer unless it gets our view anyway
+                mine = self.views.get(msg.tick)
+                if mine is None:
+                    self.view_asked.setdefault(msg.tick, set()).add(sender)
+                elif sender not in mine[1]:
+                    self._reply_view(msg.tick, sender, self._now)
+        tk = self.open
+        if tk is not None and self.phase is Phase.FRONTIER and msg.tick == tk.t:
+            self._frontier_progress()
 
     def _start_search(self, tk: _Tick, rho: float | None) -> None:
         """The expanding search: start at the radius we can already vouch for (or two
@@ -722,7 +886,8 @@ class AgentCore:
         data = self._command(tk.t, tk.p, res, tk.known, tk.certified, now)
         self.last_cmd = (tk.t, data)
         self._put(self.keys.cmd(self.id), data)
-        support = np.asarray(res.support) if res is not None and res.ok else np.zeros(DIRECTIONS)
+        support = np.asarray(tk.announce if tk.announce is not None else res.support) \
+            if res is not None and res.ok else np.zeros(DIRECTIONS)
         self.know.end_tick(support)
         self.closed_tick = tk.t
         if tk.t % self.cfg.stats_every == 0:  # cumulative; the last ones go out on exit
@@ -838,6 +1003,8 @@ class AgentCore:
         self.dead.add(k)
         self.know.forget(k)
         self._exchange_progress()
+        if self.open is not None and self.phase is Phase.FRONTIER:
+            self._frontier_progress()
 
     def _on_link(self, zid: str | None, now: float) -> None:
         change = self.link.poll(zid, now)
@@ -881,6 +1048,11 @@ class AgentCore:
             log.warning("tick %d: no position from %s after %.0fs; going on without",
                         tk.t, self._missing(), self.cfg.tick_timeout)
             self._exchange_done()
+        if tk is not None and self.phase is Phase.FRONTIER and tk.deadline is not None \
+                and now >= tk.deadline:
+            log.warning("tick %d: nothing from %s for the second exchange after %.0fs; going "
+                        "on without", tk.t, self._frontier_missing(), self.cfg.tick_timeout)
+            self._frontier_done(tk)
         if tk is not None and tk.query is not None and tk.query.began is None and \
                 self.link.up_for(now) >= outage.STEADY_LINK:
             self._ask(tk.query, now)

@@ -26,6 +26,8 @@ class Counters:
     queries: int = 0
     query_replies: int = 0
     dropped: int = 0
+    extra_msgs: int = 0    # exact, lu: bisector pieces and views sent
+    extra_bytes: int = 0
 
     def sent(self, peer: int | None, nbytes: int, count: int = 1) -> None:
         self.sent_msgs += count
@@ -43,6 +45,12 @@ class Counters:
             c[2] += 1
             c[3] += nbytes
 
+    def extra(self, nbytes: int) -> None:
+        self.sent_msgs += 1
+        self.sent_bytes += nbytes
+        self.extra_msgs += 1
+        self.extra_bytes += nbytes
+
     def drop(self) -> None:
         self.dropped += 1
 
@@ -51,5 +59,6 @@ class Counters:
             sender=sender, tick=tick, stamp_ns=stamp_ns, sent_msgs=self.sent_msgs,
             sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
             queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,
+            extra_msgs=self.extra_msgs, extra_bytes=self.extra_bytes,
             per_peer={str(k): m.PeerCount(sent_msgs=v[0], sent_bytes=v[1], recv_msgs=v[2],
                                           recv_bytes=v[3]) for k, v in sorted(self.per_peer.items())})

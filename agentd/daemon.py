@@ -19,7 +19,7 @@ import sys
 import time
 
 from viscover.agentd.compute import run_job
-from viscover.agentd.core import RUNTIME_CONTROLLERS, AgentConfig, AgentCore
+from viscover.agentd.core import RUNTIME_CONTROLLERS, TWO_PHASE, AgentConfig, AgentCore
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode
 from viscover.control.problem import ScenarioError, load_scenario
@@ -124,7 +124,8 @@ def main(argv=None) -> int:
         driver = ZenohDriver(
             session, core, token=keys.alive_agent(args.id),
             subscriptions=[keys.state(args.id), keys.pos_inbox(args.id), keys.world(),
-                           keys.density()],
+                           keys.density()] + ([keys.frontier_inbox(args.id), keys.view_inbox(args.id)]
+                                              if args.controller in TWO_PHASE else []),
             liveliness=[keys.alive_agents(), keys.alive_world()],
             compute=lambda job: run_job(pb, job), publisher_wait=("/pos/", "/cmd/"),
             compute_delay=args.delay_ms / 1000.0)

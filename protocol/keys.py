@@ -8,6 +8,10 @@ key                                        meaning
 ``viscover/<run>/cmd/<I>``                 agent I -> worldsim: velocity command
 ``viscover/<run>/pos/<J>/<I>``             agent I -> agent J: I's position, for J only.
                                            J subscribes to ``viscover/<run>/pos/<J>/*``
+``viscover/<run>/frontier/<J>/<I>``        agent I -> agent J (``exact``): I's cell boundary
+                                           on their bisector (J: ``frontier/<J>/*``)
+``viscover/<run>/view/<J>/<I>``            agent I -> agent J (``lu``): I's visibility
+                                           polygon (J: ``view/<J>/*``)
 ``viscover/<run>/tile/<ix>/<iy>/<I>``      queryable of agent I on a spatial tile;
                                            discovery queries ``tile/<ix>/<iy>/*`` only
                                            for the tiles meeting the query disc
@@ -62,6 +66,18 @@ class RunKeys:
 
     def pos_inbox(self, to: int) -> str:
         return f"{self.prefix}/pos/{to}/*"
+
+    def frontier(self, to: int, sender: int) -> str:
+        return f"{self.prefix}/frontier/{to}/{sender}"
+
+    def frontier_inbox(self, to: int) -> str:
+        return f"{self.prefix}/frontier/{to}/*"
+
+    def view(self, to: int, sender: int) -> str:
+        return f"{self.prefix}/view/{to}/{sender}"
+
+    def view_inbox(self, to: int) -> str:
+        return f"{self.prefix}/view/{to}/*"
 
     def tile(self, ix: int, iy: int, agent: int) -> str:
         return f"{self.prefix}/tile/{ix}/{iy}/{agent}"

@@ -17,13 +17,16 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 __all__ = [
     "Scan", "PROTOCOL_VERSION", "MAX_PAYLOAD", "State", "Position", "Command", "Stats", "Discover",
-    "Found", "DiscoveryRecord", "World", "TickSummary", "DensityUpdate", "Message", "decode",
+    "Found", "DiscoveryRecord", "World", "TickSummary", "DensityUpdate", "Frontier", "View",
+    "Message", "decode",
     "encode", "DecodeError", "MODELS",
 ]
 
 PROTOCOL_VERSION = 1
-#: Payloads larger than this are dropped before parsing (bytes).
+#: Payloads larger than this are dropped before parsing (bytes). A visibility polygon
+#: (``View``, the lu controller) may be larger: VIEW_PAYLOAD.
 MAX_PAYLOAD = 64 * 1024
+VIEW_PAYLOAD = 1024 * 1024
 
 _WIRE = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -133,6 +136,9 @@ class Stats(_Msg):
     queries: int
     query_replies: int
     dropped: int
+    extra_msgs: int = Field(default=0, ge=0, description="exact, lu: bisector pieces and "
+                            "views sent (the second exchange)")
+    extra_bytes: int = Field(default=0, ge=0)
     per_peer: Annotated[dict[str, PeerCount], Field(max_length=4096)] = Field(default_factory=dict)
 
 
@@ -193,6 +199,35 @@ class TickSummary(_Msg):
     H_vis: float | None = None
 
 
+Segment = tuple[Vec2, Vec2]
+
+
+class Frontier(_Msg):
+    """agent J -> agent I (``exact`` controller): the pieces of J's cell boundary on the
+    bisector of J and I, for I's exact gradient (the (9c) term of the paper; see
+    ``geometry.gradient.BisectorPieces``). Sent to every Voronoi neighbour each tick,
+    possibly with no segment, so that each knows whom to wait for."""
+
+    kind: Literal["frontier"] = "frontier"
+    sender: AgentId
+    tick: Tick
+    owner: Vec2
+    segments: Annotated[list[Segment], Field(max_length=4096)] = Field(default_factory=list)
+
+
+class View(_Msg):
+    """agent J -> agent I (``lu`` controller): J's visibility polygon at ``tick``, which
+    Lu et al.'s visibility-based partition needs (``control.lu.AgentView``)."""
+
+    kind: Literal["view"] = "view"
+    sender: AgentId
+    tick: Tick
+    owner: Vec2
+    polygon: Annotated[list[Vec2], Field(max_length=20_000)]
+    reply: bool = Field(default=False, description="an answer to a view the sender did not "
+                        "expect (the other agent knew it first)")
+
+
 class DensityUpdate(_Msg):
     """worldsim -> all: a new density (same format as the scenario's ``density``)."""
 
@@ -202,11 +237,12 @@ class DensityUpdate(_Msg):
 
 
 Message = Annotated[Union[State, Position, Command, Stats, Discover, Found, DiscoveryRecord,
-                          World, TickSummary, DensityUpdate], Field(discriminator="kind")]
+                          World, TickSummary, DensityUpdate, Frontier, View],
+                    Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 MODELS = {m.model_fields["kind"].default: m for m in
           (State, Position, Command, Stats, Discover, Found, DiscoveryRecord, World,
-           TickSummary, DensityUpdate)}
+           TickSummary, DensityUpdate, Frontier, View)}
 
 
 class DecodeError(ValueError):
@@ -219,8 +255,9 @@ def decode(payload: bytes, expected: type[_Msg] | None = None):
     Oversized payloads are refused before parsing; a wrong protocol version or a kind
     other than ``expected`` is refused too.
     """
-    if len(payload) > MAX_PAYLOAD:
-        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    limit = VIEW_PAYLOAD if expected is View else MAX_PAYLOAD
+    if len(payload) > limit:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {limit}")
     try:
         msg = _ADAPTER.validate_json(payload)
     except ValidationError as exc:

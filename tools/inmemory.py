@@ -28,7 +28,7 @@ import uuid
 from dataclasses import dataclass, field
 
 from viscover.agentd.compute import run_job
-from viscover.agentd.core import AgentConfig, AgentCore
+from viscover.agentd.core import TWO_PHASE, AgentConfig, AgentCore
 from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Liveliness,
                                  LivelinessGet, Message, Put, QueryArrived, QueryDone,
                                  QueryReply, Reply, SetQueryables, Stop, Timer)
@@ -129,7 +129,9 @@ class MemoryRun:
         node = _Node(core, i, self.keys.alive_agent(i))
         self.nodes[i] = node
         k = self.keys
-        for expr in (k.state(i), k.pos_inbox(i), k.world(), k.density()):
+        extra = (k.frontier_inbox(i), k.view_inbox(i)) if self.agent_cfg.controller.value \
+            in TWO_PHASE else ()
+        for expr in (k.state(i), k.pos_inbox(i), k.world(), k.density(), *extra):
             node.subs.append(self.bus.subscribe(expr, self._deliver_message(node)))
         self.bus.subscribe_liveliness(k.alive_agents(), self._deliver_live(node))
         self.bus.subscribe_liveliness(k.alive_world(), self._deliver_live(node))

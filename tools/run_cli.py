@@ -127,6 +127,12 @@ def cmd_run(args) -> int:
     if args.transport == "memory" and args.mode != "lockstep":
         raise CliError("--transport memory runs lockstep only (realtime is wall-clock "
                        "behaviour: use --transport zenoh)")
+    if args.controller in ("exact", "lu") and args.mode != "lockstep":
+        raise CliError(f"--controller {args.controller} runs lockstep only (its second "
+                       "exchange pairs the cells of one tick)")
+    if args.controller in ("exact", "lu") and args.map == "sensed":
+        raise CliError(f"--controller {args.controller} needs --map known (its terms are "
+                       "integrals over Q_delta's walls)")
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
     spawns = _spawns(args.spawn, pb)
@@ -317,7 +323,8 @@ def add_commands(sub) -> None:
     r.add_argument("--time-scale", type=float, default=1.0,
                    help="realtime: simulated seconds per wall-clock second")
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
-    r.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
+    r.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
+                   default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines")
     r.add_argument("--map", choices=["known", "sensed"], default="known",
                    help="known: agents load the map; sensed: agents see only their scans")

@@ -32,7 +32,7 @@ log = logging.getLogger("worldsim.recorder")
 SCHEMA_FOR_KIND = {
     "state": m.State, "cmd": m.Command, "pos": m.Position, "stats": m.Stats,
     "disc": m.DiscoveryRecord, "world": m.World, "tick": m.TickSummary,
-    "density": m.DensityUpdate,
+    "density": m.DensityUpdate, "frontier": m.Frontier, "view": m.View,
 }
 
 
