@@ -170,7 +170,7 @@ def _clipped_support(points: np.ndarray, r: float | None) -> tuple[np.ndarray, f
 def _phase1(problem, job: CellJob) -> CellResult:
     from viscover.geometry import compute_cell
     from viscover.geometry.gradient import bisector_pieces
-    from viscover.geometry.local import voronoi_polygon
+    from viscover.geometry.local import coincident_radius, voronoi_polygon
 
     scn = problem.scenario
     env = problem.env
@@ -204,8 +204,9 @@ def _phase1(problem, job: CellJob) -> CellResult:
         lengths = np.hypot(*(np.roll(pts, -1, axis=0) - pts).T)
         touching |= {k for k, ln in zip(labs, lengths) if k >= 0 and ln > 0.0}
         # a Voronoi edge carries pieces only where it is within r of both agents
-        vn = sorted(ids[k] for k in touching
-                    if r is None or np.hypot(*nb[k] - p) <= 2.0 * r)
+        same = coincident_radius(env.free.bounds)  # one on us has no bisector with us
+        vn = sorted(ids[k] for k in touching if same < np.hypot(*(nb[k] - p)) and
+                    (r is None or np.hypot(*(nb[k] - p)) <= 2.0 * r))
         pieces = {ids[k]: msg for k, msg in bisector_pieces(cell).items()}
         extra = Phase1(cell, tuple(ids), nb, pieces, tuple(vn))
     else:

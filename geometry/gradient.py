@@ -55,6 +55,7 @@ import numpy as np
 from .cell import OBSTACLE, Cell, compute_cell
 from .density import Density
 from .environment import Environment
+from .local import coincident_radius
 from .objective import coverage_cost, free_space_mass
 
 __all__ = [
@@ -477,7 +478,10 @@ def local_gradient(env: Environment, cell: Cell, neighbors,
     eps = 1e-12 * env.scale
     by_owner: dict[int, list[BisectorPieces]] = {}
     unknown: list[BisectorPieces] = []
+    same = coincident_radius(env.free.bounds)
     for msg in received:
+        if np.hypot(*(msg.owner - p)) <= same:
+            continue  # on this agent: no bisector, and the cell ignored it
         if len(nb):
             dist = np.hypot(*(nb - msg.owner).T)
             k = int(np.argmin(dist))
@@ -488,6 +492,8 @@ def local_gradient(env: Environment, cell: Cell, neighbors,
     labels = set(int(k) for k in np.unique(cell.seg_labels[cell.seg_labels >= 0]))
     for k in sorted(labels | set(by_owner)):
         q = nb[k]
+        if np.hypot(*(q - p)) <= same:
+            continue
         own_seg = np.stack([cell.seg_a + p, cell.seg_b + p], 1)[cell.seg_labels == k]
         theirs = [m.segments.reshape(-1, 2, 2) for m in by_owner.get(k, [])]
         their_seg = np.concatenate(theirs) if theirs else np.zeros((0, 2, 2))

@@ -307,3 +307,13 @@ def test_near_coincident_agents_are_ignored_by_each_other_and_both_are_waited_fo
             assert k in _phase1_of(pb, j, Q, "exact").voronoi_neighbors, (k, j)
         if k not in (1, 4) and 1 in ph.voronoi_neighbors:
             assert 4 in ph.voronoi_neighbors
+
+
+def test_the_run_summary_carries_the_second_exchange_per_agent(runs):
+    s, log = runs["scene_b_range", "lu"]
+    sent = {}
+    for rec in log.by_kind("view"):
+        k = rec.json()["sender"]
+        sent[k] = sent.get(k, 0) + 1
+    for k, a in s["agents"].items():
+        assert a["extra_msgs"] == sent.get(int(k), 0) and a["extra_msgs"] <= a["sent_msgs"]

@@ -510,7 +510,8 @@ class WorldCore:
             agents[str(i)] = ({"sent_msgs": st.sent_msgs, "sent_bytes": st.sent_bytes,
                                "recv_msgs": st.recv_msgs, "recv_bytes": st.recv_bytes,
                                "queries": st.queries, "query_replies": st.query_replies,
-                               "dropped": st.dropped} if st else None)
+                               "dropped": st.dropped, "extra_msgs": st.extra_msgs,
+                               "extra_bytes": st.extra_bytes} if st else None)
         wall = max(self.finished_at - self.run_began, 0.0) if self.phase is not WorldPhase.WAITING \
             else 0.0
         return {"scenario": self.pb.scenario.name, "run": self.keys.run, "mode": self.cfg.mode.value,
