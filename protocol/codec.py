@@ -15,6 +15,9 @@ from . import messages as m
 
 __all__ = ["Codec", "PLAIN"]
 
+#: The key under which ``Codec.open`` reports who wrote a plain payload: nobody proves it.
+UNPROVEN = None
+
 
 class Codec:
     """Plain JSON, validated on receipt (``protocol.messages``).
@@ -28,13 +31,19 @@ class Codec:
         """The message's JSON (the same for every key)."""
         return m.encode(msg)
 
-    def seal(self, body: bytes, *, key: str) -> bytes:
-        """The bytes that go out on ``key`` for this body."""
+    def seal(self, body: bytes, *, key: str, to=None) -> bytes:
+        """The bytes that go out on ``key`` for this body (``to``: the one recipient, an
+        agent id, where the key does not name it)."""
         return body
 
-    def encode(self, msg, *, key: str) -> bytes:
+    def encode(self, msg, *, key: str, to=None) -> bytes:
         """The bytes of ``msg`` as they go out on ``key``."""
-        return self.seal(self.body(msg), key=key)
+        return self.seal(self.body(msg), key=key, to=to)
+
+    def open(self, payload: bytes, *, key: str) -> tuple[bytes, str | None]:
+        """(body, who wrote it) of a payload received on ``key``, without parsing the
+        body; the plain codec proves nobody (``None``)."""
+        return payload, UNPROVEN
 
     def decode(self, payload: bytes, model, *, key: str):
         """The message of ``model`` in ``payload`` received on ``key``; raises

@@ -1,0 +1,430 @@
+"""Authenticated codecs: every message of a run carries a tag that its receiver checks.
+
+A run has *principals*: worldsim (``"w"``) and the agents that may exist (``"0"`` ..
+``"n-1"``: the scenario's and the ones worldsim may spawn, the run's *roster*). The
+launcher makes the run's secrets (:class:`RunSecrets`) and gives each process a key file
+with what that process may hold (:meth:`RunSecrets.file_for`); ``agentd --key-file`` and
+``worldsim --key-file`` read it (:func:`load_keyring`). Two schemes:
+
+``run`` (one shared run key)
+    Every process holds the same 32 random bytes K. Each message carries
+    HMAC-SHA256(K, context): an outsider cannot make or change a message, but any holder
+    of K can claim to be any principal.
+
+``agent`` (per-agent keys, the default)
+    Each principal a holds a *pair key* K(a, b) with every other principal b, derived
+    by the launcher as HMAC-SHA256(M, "viscover pair key/1" | run | a | b) from a master
+    secret M that only the launcher and worldsim hold, plus its own Ed25519 signing key
+    and every principal's public key. A message for one recipient (``state/I``,
+    ``cmd/I``, ``pos/J/I``, ``stats/I``, ``disc/I``, a discovery reply) carries
+    HMAC-SHA256(K(sender, recipient), context); a message for many (``world``,
+    ``tick``, ``density``, discovery queries) an Ed25519 signature. Sound because a pair
+    key is known to its two ends only (and to worldsim, which is the physics and can
+    move anybody anyway): a receiver that did not write a message itself knows the other
+    end did; a signature is checked with the public key of the principal it names.
+    An agent holding its own keys can speak only as itself.
+
+The tag binds the *context*: the scheme, the zenoh key the message travels on (which
+names the run, the kind and the addresses: ``pos/J/I`` is I's position for J only), the
+principal who wrote it, the recipient, and the body. So a tag is valid on one key of one
+run only; and the body holds the tick, so an old message replayed is a message of an
+old tick, which receivers drop (``agentd.core``, ``worldsim.core``).
+
+Wire format: the body's JSON with one more member at its end, ``"auth"``::
+
+    {...body...,"auth":"<scheme><principal>:<tag, base64url>"}
+
+scheme ``r`` (run key HMAC), ``p`` (pair key HMAC) or ``s`` (Ed25519), e.g.
+``"p3:Qm9v..."``. The receiver cuts the member off, checks the tag over the body's
+bytes exactly as they came, then parses that body strictly: what is checked is what is
+read. A sealed payload stays JSON (a plain ``json.loads`` reads it, with an extra key).
+
+Failures raise :class:`AuthError` (a :class:`protocol.messages.DecodeError`, which the
+cores already drop and count) and are counted in :attr:`AuthCodec.rejected`.
+
+Key material never leaves the key file and the process: :class:`Keyring` and
+:class:`RunSecrets` print as ``<redacted>``; recordings hold bodies (``open``), no tags
+and no keys.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import hmac
+import json
+import os
+import secrets
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import messages as m
+from .codec import Codec
+from .keys import RunKeys
+
+__all__ = ["AuthCodec", "AuthError", "Keyring", "RunSecrets", "KeyFileError", "load_keyring",
+           "WORLD", "SCHEMES", "MAX_SEALED", "strip"]
+
+WORLD = "w"
+#: "agent": pair keys + Ed25519 (an agent speaks only for itself); "run": one shared key.
+SCHEMES = ("agent", "run")
+_FORMAT = "viscover-keys/1"
+_MARK = b',"auth":"'
+#: Sealed payloads larger than this are refused before anything else is done.
+MAX_SEALED = m.MAX_PAYLOAD + 256
+_DOMAIN = b"viscover auth/1\0"
+
+
+class AuthError(m.DecodeError):
+    """A payload whose tag is missing, malformed, or does not verify."""
+
+
+class KeyFileError(ValueError):
+    """A key file that cannot be read or does not fit the run or the process."""
+
+
+def _b64(raw: bytes) -> bytes:
+    return base64.urlsafe_b64encode(raw).rstrip(b"=")
+
+
+def _unb64(text: bytes) -> bytes:
+    return base64.urlsafe_b64decode(text + b"=" * (-len(text) % 4))
+
+
+def strip(payload: bytes) -> bytes:
+    """The body of a sealed payload, **without checking its tag** (for viewers that trust
+    their router); a plain payload is returned as it is."""
+    i = payload.rfind(_MARK)
+    if i < 0 or not payload.endswith(b'"}'):
+        return payload
+    return payload[:i] + b"}"
+
+
+def _pair_key(master: bytes, run: str, a: str, b: str) -> bytes:
+    lo, hi = sorted((a, b))
+    return hmac.digest(master, b"viscover pair key/1\0" + run.encode() + b"\0" +
+                       lo.encode() + b"\0" + hi.encode(), "sha256")
+
+
+def _principal(who) -> str:
+    return WORLD if who in (WORLD, None) else str(int(who))
+
+
+def _ed25519():
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+
+    return ed25519
+
+
+@dataclass
+class Keyring:
+    """What one process holds. ``me``: its principal (``"w"``, an agent id as a string,
+    or ``"o"`` for an observer that only verifies). Prints as ``<redacted>``."""
+
+    scheme: str
+    run: str
+    me: str
+    ids: int                                   # the roster: agents 0..ids-1 may exist
+    run_key: bytes | None = None               # scheme "run"
+    master: bytes | None = None                # scheme "agent": worldsim and the launcher
+    pair: dict[str, bytes] = field(default_factory=dict)
+    signing: object | None = None              # Ed25519PrivateKey
+    public: dict[str, object] = field(default_factory=dict)  # principal -> Ed25519PublicKey
+
+    def __repr__(self) -> str:
+        return f"Keyring(scheme={self.scheme!r}, run={self.run!r}, me={self.me!r}, " \
+               f"ids={self.ids}, <redacted>)"
+
+    __str__ = __repr__
+
+    def pair_key(self, a: str, b: str) -> bytes | None:
+        """K(a, b), if this process may hold it."""
+        if self.master is not None:
+            k = self.pair.get(f"{a}\0{b}")
+            if k is None:
+                k = _pair_key(self.master, self.run, a, b)
+                self.pair[f"{a}\0{b}"] = self.pair[f"{b}\0{a}"] = k
+            return k
+        if a == self.me:
+            return self.pair.get(b)
+        if b == self.me:
+            return self.pair.get(a)
+        return None
+
+    def known(self, principal: str) -> bool:
+        if principal == WORLD:
+            return True
+        return principal.isdigit() and int(principal) < self.ids
+
+
+class RunSecrets:
+    """A run's secrets, made by the launcher (or ``viscover keys``) and never written
+    anywhere but the key files. Prints as ``<redacted>``."""
+
+    def __init__(self, run: str, ids: int, *, scheme: str = "agent"):
+        if scheme not in SCHEMES:
+            raise ValueError(f"key scheme must be one of {SCHEMES}, got {scheme!r}")
+        if ids < 0:
+            raise ValueError(f"the roster must be >= 0 agents, got {ids}")
+        RunKeys(run)  # a valid run id
+        self.run, self.ids, self.scheme = run, int(ids), scheme
+        self._secret = secrets.token_bytes(32)
+        self._seeds: dict[str, bytes] = {}
+        if scheme == "agent":
+            self._seeds = {p: secrets.token_bytes(32) for p in self.principals()}
+
+    def __repr__(self) -> str:
+        return f"RunSecrets(run={self.run!r}, ids={self.ids}, scheme={self.scheme!r}, <redacted>)"
+
+    def principals(self) -> list[str]:
+        return [WORLD] + [str(i) for i in range(self.ids)]
+
+    def _public_hex(self) -> dict[str, str]:
+        ed = _ed25519()
+        from cryptography.hazmat.primitives import serialization
+
+        raw = serialization.Encoding.Raw, serialization.PublicFormat.Raw
+        if not hasattr(self, "_pub"):
+            self._pub = {p: ed.Ed25519PrivateKey.from_private_bytes(s).public_key()
+                         .public_bytes(*raw).hex() for p, s in self._seeds.items()}
+        return self._pub
+
+    def file_for(self, who) -> dict:
+        """The key file of one process: ``who`` is an agent id, ``"w"`` (worldsim; it gets
+        the master, to check every message it records) or ``"o"`` (an observer: the master
+        and the public keys, no signing key)."""
+        me = "o" if who == "o" else _principal(who)
+        doc = {"format": _FORMAT, "run": self.run, "scheme": self.scheme, "self": me,
+               "ids": self.ids}
+        if self.scheme == "run":
+            doc["run_key"] = self._secret.hex()
+            return doc
+        doc["public"] = self._public_hex()
+        if me in (WORLD, "o"):
+            doc["master"] = self._secret.hex()
+        else:
+            doc["pair"] = {p: _pair_key(self._secret, self.run, me, p).hex()
+                           for p in self.principals() if p != me}
+        if me != "o":
+            doc["signing"] = self._seeds[me].hex()
+        return doc
+
+    def write(self, who, path) -> Path:
+        """Write ``who``'s key file, readable by its owner only (mode 0600)."""
+        path = Path(path)
+        data = json.dumps(self.file_for(who)).encode()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+        return path
+
+    def keyring(self, who) -> Keyring:
+        """``who``'s keyring without a file (the in-memory transport, tests)."""
+        return keyring_from_dict(self.file_for(who))
+
+
+def keyring_from_dict(doc: dict, *, run: str | None = None, me=None) -> Keyring:
+    """A keyring from a key file's contents; ``run``/``me``: what it must be for."""
+    try:
+        if doc.get("format") != _FORMAT:
+            raise KeyFileError(f"not a viscover key file (format {doc.get('format')!r})")
+        scheme, krun, kme, ids = doc["scheme"], doc["run"], doc["self"], int(doc["ids"])
+        if scheme not in SCHEMES:
+            raise KeyFileError(f"unknown key scheme {scheme!r}")
+        if run is not None and krun != run:
+            raise KeyFileError(f"the key file is for run {krun!r}, not {run!r}")
+        if me is not None and kme != ("o" if me == "o" else _principal(me)):
+            raise KeyFileError(f"the key file is for {kme!r}, not {_principal(me)!r}")
+        ring = Keyring(scheme=scheme, run=krun, me=kme, ids=ids)
+        if scheme == "run":
+            ring.run_key = bytes.fromhex(doc["run_key"])
+            return ring
+        ed = _ed25519()
+        ring.public = {p: ed.Ed25519PublicKey.from_public_bytes(bytes.fromhex(h))
+                       for p, h in doc["public"].items()}
+        if "master" in doc:
+            ring.master = bytes.fromhex(doc["master"])
+        ring.pair = {p: bytes.fromhex(h) for p, h in doc.get("pair", {}).items()}
+        if "signing" in doc:
+            ring.signing = ed.Ed25519PrivateKey.from_private_bytes(bytes.fromhex(doc["signing"]))
+        if ring.master is None and kme != "o" and len(ring.pair) < ids:
+            raise KeyFileError("the key file lacks pair keys")
+        return ring
+    except KeyFileError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        # never echo the content: it is key material
+        raise KeyFileError(f"malformed key file ({type(exc).__name__})") from None
+
+
+def load_keyring(path, *, run: str | None = None, me=None) -> Keyring:
+    """Read a key file (``--key-file``); raises :class:`KeyFileError` with a one-line
+    reason that names no key material."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror or exc}") from None
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        raise KeyFileError(f"{path}: not JSON") from None
+    if not isinstance(doc, dict):
+        raise KeyFileError(f"{path}: not a viscover key file")
+    try:
+        return keyring_from_dict(doc, run=run, me=me)
+    except KeyFileError as exc:
+        raise KeyFileError(f"{path}: {exc}") from None
+
+
+class AuthCodec(Codec):
+    """A :class:`protocol.codec.Codec` that seals with the tag of ``keyring``'s scheme
+    and opens only payloads whose tag verifies (see the module docstring).
+
+    Not thread-safe: one instance per thread (the recorder has its own)."""
+
+    authenticated = True
+
+    def __init__(self, keyring: Keyring):
+        self.ring = keyring
+        self.keys = RunKeys(keyring.run)
+        self._pre = self.keys.prefix + "/"
+        self._disc = self.keys.discovery()
+        self._me = keyring.me.encode()
+        #: payloads refused because of their tag (missing, malformed, wrong)
+        self.rejected = 0
+        #: messages sealed and opened (for the benchmark's per-message costs)
+        self.sealed = 0
+        self.opened = 0
+
+    @property
+    def proves_sender(self) -> bool:
+        """True when a verified tag proves who wrote it (per-agent keys)."""
+        return self.ring.scheme == "agent"
+
+    def __repr__(self) -> str:
+        return f"AuthCodec({self.ring!r})"
+
+    # -- who writes and reads what ---------------------------------------------------
+    def _route(self, key: str):
+        """(author, recipient) a key implies: author None if the body names it
+        (discovery), recipient None if it goes to many."""
+        if not key.startswith(self._pre):
+            return None, None
+        parts = key[len(self._pre):].split("/")
+        kind = parts[0]
+        if kind == "state" and len(parts) == 2:
+            return WORLD, parts[1]
+        if kind in ("cmd", "stats", "disc") and len(parts) == 2:
+            return parts[1], WORLD
+        if kind == "pos" and len(parts) == 3:
+            return parts[2], parts[1]
+        if kind in ("world", "tick", "density") and len(parts) == 1:
+            return WORLD, None
+        return None, None
+
+    def _context(self, scheme: bytes, key: str, author: bytes, to: bytes, body: bytes) -> bytes:
+        return b"".join((_DOMAIN, scheme, b"\0", key.encode(), b"\0", author, b"\0", to, b"\0",
+                         body))
+
+    # -- sealing ----------------------------------------------------------------------
+    def seal(self, body: bytes, *, key: str, to=None) -> bytes:
+        if not body.endswith(b"}"):
+            raise ValueError("only JSON objects can be sealed")
+        ring = self.ring
+        me = ring.me
+        _, recipient = self._route(key)
+        if to is not None:
+            recipient = _principal(to)
+        if ring.scheme == "run":
+            scheme, rec = b"r", b"*"
+            tag = hmac.digest(ring.run_key, self._context(scheme, key, self._me, rec, body), "sha256")
+        else:
+            k = ring.pair_key(me, recipient) if recipient is not None else None
+            if k is not None:
+                scheme = b"p"
+                tag = hmac.digest(k, self._context(scheme, key, self._me, recipient.encode(), body),
+                                  "sha256")
+            else:
+                if ring.signing is None:
+                    raise ValueError(f"{me!r} holds no signing key")
+                scheme = b"s"
+                tag = ring.signing.sign(self._context(scheme, key, self._me, b"*", body))
+        self.sealed += 1
+        return b"".join((body[:-1], _MARK, scheme, self._me, b":", _b64(tag), b'"}'))
+
+    def encode(self, msg, *, key: str, to=None) -> bytes:
+        return self.seal(self.body(msg), key=key, to=to)
+
+    # -- opening ----------------------------------------------------------------------
+    def _fail(self, why: str):
+        self.rejected += 1
+        return AuthError(why)
+
+    def open(self, payload: bytes, *, key: str) -> tuple[bytes, str]:
+        """(body, author) of a payload received on ``key`` whose tag verifies; raises
+        :class:`AuthError` otherwise. Does not parse the body."""
+        if len(payload) > MAX_SEALED:
+            raise self._fail(f"payload of {len(payload)} bytes exceeds {MAX_SEALED}")
+        i = payload.rfind(_MARK)
+        if i < 0 or not payload.endswith(b'"}'):
+            raise self._fail("no authentication tag")
+        body = payload[:i] + b"}"
+        tagstr = payload[i + len(_MARK):-2]
+        colon = tagstr.find(b":")
+        if colon < 2:
+            raise self._fail("malformed tag")
+        scheme, author = tagstr[:1], tagstr[1:colon].decode("ascii", "replace")
+        try:
+            tag = _unb64(tagstr[colon + 1:])
+        except (binascii.Error, ValueError):
+            raise self._fail("malformed tag") from None
+        ring = self.ring
+        if not ring.known(author):
+            raise self._fail(f"tag of an unknown principal {author!r}")
+        want, recipient = self._route(key)
+        if key != self._disc and want is None:
+            raise self._fail(f"no message is authenticated on {key}")
+        if want is not None and author != want:
+            raise self._fail(f"{author!r} may not write on {key}")
+        a = author.encode()
+        if ring.scheme == "run":
+            ok = scheme == b"r" and hmac.compare_digest(
+                tag, hmac.digest(ring.run_key, self._context(b"r", key, a, b"*", body), "sha256"))
+        elif scheme == b"p":
+            if recipient is None:  # a discovery reply: for the querier, us
+                recipient = ring.me
+            k = ring.pair_key(author, recipient)
+            ok = k is not None and hmac.compare_digest(
+                tag, hmac.digest(k, self._context(b"p", key, a, recipient.encode(), body), "sha256"))
+        elif scheme == b"s":
+            pub = ring.public.get(author)
+            ok = False
+            if pub is not None and len(tag) == 64:
+                from cryptography.exceptions import InvalidSignature
+
+                try:
+                    pub.verify(tag, self._context(b"s", key, a, b"*", body))
+                    ok = True
+                except InvalidSignature:
+                    ok = False
+        else:
+            ok = False
+        if not ok:
+            raise self._fail("tag does not verify")
+        self.opened += 1
+        return body, author
+
+    def decode(self, payload: bytes, model, *, key: str):
+        body, author = self.open(payload, key=key)
+        msg = m.decode(body, model)
+        # who the body says wrote it must be who the tag proves wrote it
+        sender = getattr(msg, "sender", None)
+        if sender is not None:
+            if author != str(sender):
+                raise self._fail(f"message of {sender} tagged by {author!r}")
+        elif author != WORLD:
+            raise self._fail(f"a {type(msg).__name__} tagged by {author!r}")
+        return msg
