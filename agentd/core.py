@@ -149,11 +149,15 @@ class AgentCore:
     wall_ns : int, keyword-only. Wall-clock ns since the epoch at ``now`` (message
         stamps are ``wall_ns + (t - now) * 1e9``).
     codec : protocol.codec.Codec, keyword-only: how messages become bytes and back.
+    roster : int or None, keyword-only. The agents that may exist in the run, ids
+        0..roster-1: the scenario's and those worldsim may spawn (``--spawn``). Messages,
+        queries and liveliness of any other id are ignored. Default: the codec's key
+        file's roster, else the scenario's agents (and this agent).
     """
 
     def __init__(self, problem, agent_id: int, keys: RunKeys, *, config: AgentConfig = AgentConfig(),
                  now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
-                 wall_ns: int = 0, codec: Codec = PLAIN):
+                 wall_ns: int = 0, codec: Codec = PLAIN, roster: int | None = None):
         if config.map_mode is MapMode.SENSED and not problem.density.is_uniform:
             raise ValueError("--map sensed needs a uniform density: an agent without a map "
                              "cannot integrate phi over regions it has not seen")
@@ -162,6 +166,12 @@ class AgentCore:
         self.keys = keys
         self.cfg = config
         self.codec = codec
+        if roster is None:
+            ring = getattr(codec, "ring", None)
+            roster = ring.ids if ring is not None else len(problem.scenario.agents)
+        self.roster = max(int(roster), self.id + 1)
+        self._density_tick = -1
+        self.rt_ticks: dict[int, int] = {}   # realtime: the newest tick heard per sender
         self._wall0 = int(wall_ns) - int(now * 1e9)
         self.r = problem.scenario.sensing_range
         self.know = Knowledge(sensing_range=self.r)
@@ -311,6 +321,10 @@ class AgentCore:
             return bool(shapely.intersects_xy(self.pb.env.region, x, y))
         return True
 
+    def _member(self, k) -> bool:
+        """An id that may exist in this run (the scenario's or a spawned one)."""
+        return k is not None and 0 <= k < self.roster
+
     def _offline(self) -> bool:
         """No router, or back on the same one after being cut off (about to rejoin)."""
         return not self.link.up or self.rejoin_wanted
@@ -327,7 +341,8 @@ class AgentCore:
         self._out.append(Exit(code, reason))
 
     def _send_stats(self, tick: int, now: float) -> None:
-        snap = self.counters.snapshot(self.id, tick, self._stamp(now))
+        snap = self.counters.snapshot(self.id, tick, self._stamp(now),
+                                      unauthenticated=self.codec.rejected)
         key = self.keys.stats(self.id)
         self._put(key, self.codec.encode(snap, key=key), count=False)
 
@@ -343,7 +358,10 @@ class AgentCore:
         elif kind == "density":
             try:
                 msg = self.codec.decode(payload, m.DensityUpdate, key=key)
+                if msg.tick < self._density_tick:
+                    raise m.DecodeError("an older density than the one in use")
                 self.density = density_from_spec(msg.density)
+                self._density_tick = msg.tick
             except (m.DecodeError, OptionError):
                 self.counters.drop()
         else:
@@ -359,7 +377,7 @@ class AgentCore:
             self._finish(EXIT_OK, "run done", now)
         elif msg.status == "running":
             # worldsim's view of who is up: makes broadcast mode agree from tick 0
-            self.alive |= set(msg.live) - {self.id}
+            self.alive |= {k for k in msg.live if self._member(k)} - {self.id}
 
     def _on_position(self, key: str, payload: bytes) -> None:
         sender = self.keys.last_int(key)
@@ -368,8 +386,9 @@ class AgentCore:
         except m.DecodeError:
             self.counters.drop()
             return
-        if sender is None or msg.sender != sender or sender == self.id:
-            self.counters.drop()  # spoofed or misaddressed
+        if sender is None or msg.sender != sender or sender == self.id or \
+                not self._member(sender):
+            self.counters.drop()  # spoofed, misaddressed, or nobody of this run
             return
         lockstep = self.cfg.mode is Mode.LOCKSTEP
         if lockstep and self.latest_tick >= 0 and \
@@ -382,12 +401,16 @@ class AgentCore:
         if lockstep and sender in self.inbox.get(msg.tick, {}):
             self.counters.drop()  # a second position for the same tick: keep the first
             return
+        if not lockstep and msg.tick < self.rt_ticks.get(sender, -1):
+            self.counters.drop()  # older than the newest we have from it: a replay
+            return
         self.counters.received(sender, len(payload))
         if lockstep:
             self.inbox.setdefault(msg.tick, {})[sender] = msg
             if self.phase is Phase.EXCHANGE and msg.tick == self.open.t:
                 self._exchange_progress()
         else:
+            self.rt_ticks[sender] = msg.tick
             self.rt_seen[sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                     self._now)
 
@@ -409,9 +432,19 @@ class AgentCore:
             if not (st.tick == self.closed_tick and self._resend(st.tick)):
                 self.counters.drop()  # a replayed or spoofed old tick
             return
+        # worldsim opens one tick at a time: a state beyond the next tick is plausible only
+        # when worldsim's own key vouches for it (it went on without us); else it is
+        # dropped, and one for the next tick while ours is open waits for ours to close
+        vouched = self.codec.proves_sender
         if self.phase is not Phase.IDLE:
             if st.tick == self.open.t:
                 self._resend(st.tick)  # worldsim resends a tick after the router came back
+                return
+            if not vouched:
+                if st.tick == self.open.t + 1 and self.stashed is None:
+                    self.stashed = st
+                else:
+                    self.counters.drop()
                 return
             # the run went on without us (we were cut off and dropped): rejoin it
             log.warning("tick %d abandoned: worldsim is at tick %d", self.open.t, st.tick)
@@ -420,6 +453,9 @@ class AgentCore:
             self._run_stashed(now)
             return
         if self.closed_tick >= 0 and st.tick > self.closed_tick + 1:
+            if not vouched:
+                self.counters.drop()
+                return
             log.warning("worldsim skipped from tick %d to %d: rejoining", self.closed_tick, st.tick)
             self.stashed = st
             self._rejoin(now)
@@ -430,7 +466,8 @@ class AgentCore:
     def _run_stashed(self, now: float) -> None:
         if self.stashed is not None and self.phase is Phase.IDLE:
             st, self.stashed = self.stashed, None
-            self._open_tick(st, now)
+            if self.closed_tick < 0 or st.tick == self.closed_tick + 1:
+                self._open_tick(st, now)
 
     def _resend(self, tick: int) -> bool:
         """Send this tick's position messages (and command) again: after a router
@@ -663,7 +700,8 @@ class AgentCore:
             return
         key_sender = self.keys.last_int(key)
         d = math.hypot(f.position[0] - q.p[0], f.position[1] - q.p[1])
-        if f.sender == self.id or key_sender != f.sender or f.tick != q.tick or \
+        if f.sender == self.id or key_sender != f.sender or not self._member(f.sender) or \
+                f.tick != q.tick or \
                 d > q.radius or d <= q.inner:
             self.counters.drop()
             return
@@ -756,7 +794,10 @@ class AgentCore:
             self.counters.drop()
             self._out.append(Finalize(handle))
             return
-        if msg.sender == self.id:
+        if msg.sender == self.id or not self._member(msg.sender) or \
+                not self._plausible(msg.position):
+            if msg.sender != self.id:
+                self.counters.drop()  # nobody of this run: never waited for, never told
             self._out.append(Finalize(handle))
             return
         if self.cfg.mode is Mode.REALTIME:
@@ -791,7 +832,7 @@ class AgentCore:
         if msg.inner < d <= msg.radius or (msg.inner == 0 and d == 0):
             found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
                             listen=[float(a) for a in ann], stamp_ns=0)
-            data = self.codec.encode(found, key=self.keys.discovery())
+            data = self.codec.encode(found, key=self.keys.discovery(), to=msg.sender)
             # the querier is our partner at that tick from now on
             if msg.tick in (self.closed_tick, self.know.tick):
                 self.know.record(msg.sender, msg.position, as_samples(msg.listen), ann, tick=msg.tick)
@@ -815,9 +856,10 @@ class AgentCore:
                 self.departures.deleted("world", now)
             return
         k = self.keys.last_int(key)
-        if k is None or k == self.id:
+        if k is None or k == self.id or not self._member(k):
             return
         if up:
+            self.rt_ticks.pop(k, None)  # a restarted agent counts its ticks from 0 again
             self.departures.returned(k)
             self.alive.add(k)
             self.dead.discard(k)

@@ -46,8 +46,11 @@ class Counters:
     def drop(self) -> None:
         self.dropped += 1
 
-    def snapshot(self, sender: int, tick: int, stamp_ns: int) -> m.Stats:
-        return m.Stats(
+    def snapshot(self, sender: int, tick: int, stamp_ns: int, *,
+                 unauthenticated: int = 0) -> m.Stats:
+        """The counters as a Stats message; ``unauthenticated``: how many of the dropped
+        messages had no valid tag (the codec counts them)."""
+        return m.Stats(unauthenticated=unauthenticated,
             sender=sender, tick=tick, stamp_ns=stamp_ns, sent_msgs=self.sent_msgs,
             sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
             queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,

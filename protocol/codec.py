@@ -25,7 +25,17 @@ class Codec:
     ``encode(msg, key=k)`` is ``seal(body(msg), key=k)``: a message that goes to several
     keys (an agent's position to each of its contacts) is serialised once and sealed per
     key. Discovery payloads travel to several tiles at once; they are sealed and opened
-    with the run's discovery key (``RunKeys.discovery()``)."""
+    with the run's discovery key (``RunKeys.discovery()``), and a reply names its one
+    recipient, the querier, with ``to``.
+
+    The authenticating codec is ``protocol.auth.AuthCodec``."""
+
+    #: True when every payload must carry a valid tag (``protocol.auth``).
+    authenticated = False
+    #: True when a valid tag proves which principal wrote the message (per-agent keys).
+    proves_sender = False
+    #: Payloads refused for their tag (always 0 here).
+    rejected = 0
 
     def body(self, msg) -> bytes:
         """The message's JSON (the same for every key)."""

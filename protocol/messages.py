@@ -133,6 +133,8 @@ class Stats(_Msg):
     queries: int
     query_replies: int
     dropped: int
+    unauthenticated: int = Field(default=0, ge=0, description="of the dropped: messages and "
+                                 "queries without a valid authentication tag")
     per_peer: Annotated[dict[str, PeerCount], Field(max_length=4096)] = Field(default_factory=dict)
 
 

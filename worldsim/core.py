@@ -228,11 +228,19 @@ class WorldCore:
             self.dropped += 1
             return
         if kind == "stats":
+            old = self.stats.get(sender)
+            if old is not None and msg.tick < old.tick:
+                self.dropped += 1  # older counters than the ones we have: a replay
+                return
             self.stats[sender] = msg
             return
         if self.phase is not WorldPhase.RUNNING:
             return
         if self.cfg.mode is Mode.REALTIME:
+            old = self.cmds.get(sender)
+            if old is not None and msg.tick < old.tick:
+                self.dropped += 1  # older than the command in force: a replay
+                return
             self.cmds[sender] = msg
             return
         if msg.tick != self.t:
@@ -250,6 +258,8 @@ class WorldCore:
             return
         if up:
             self.departures.returned(k)
+            if self.cfg.mode is Mode.REALTIME and k not in self.alive:
+                self.cmds.pop(k, None)  # a restarted agent counts its ticks from 0 again
             if self.phase is not WorldPhase.WAITING and k not in self.alive:
                 self.joins += 1  # tells agents to distrust their completeness radii
                 log.info("agent %d joined (epoch %d)", k, self.joins)
@@ -510,7 +520,8 @@ class WorldCore:
             agents[str(i)] = ({"sent_msgs": st.sent_msgs, "sent_bytes": st.sent_bytes,
                                "recv_msgs": st.recv_msgs, "recv_bytes": st.recv_bytes,
                                "queries": st.queries, "query_replies": st.query_replies,
-                               "dropped": st.dropped} if st else None)
+                               "dropped": st.dropped,
+                               "unauthenticated": st.unauthenticated} if st else None)
         wall = max(self.finished_at - self.run_began, 0.0) if self.phase is not WorldPhase.WAITING \
             else 0.0
         return {"scenario": self.pb.scenario.name, "run": self.keys.run, "mode": self.cfg.mode.value,
@@ -518,7 +529,10 @@ class WorldCore:
                 "converged": self.converged, "max_error": self.max_error,
                 "violations": self.violations, "unsafe_commands": self.unsafe,
                 "collisions": self.collisions,
-                "dropped_messages": self.dropped, "router_outages": self.outages,
+                "dropped_messages": self.dropped,
+                "authentication": (self.codec.ring.scheme if self.codec.authenticated else "off"),
+                "unauthenticated_messages": self.codec.rejected,
+                "router_outages": self.outages,
                 "router_gave_up": self.router_gave_up,
                 "live_agents": self.final_live if self.final_live is not None else sorted(self.alive),
                 "wall_time_s": wall, "agents": agents, "trajectory": self.trajectory}
