@@ -57,6 +57,7 @@ def _non_negative(name):
 def build_parser() -> argparse.ArgumentParser:
     from viscover import __version__
     from viscover.bus.config import add_zenoh_arguments
+    from viscover.protocol.auth import add_auth_arguments
 
     ap = argparse.ArgumentParser(
         prog="agentd",
@@ -69,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scenario JSON or a shipped scenario's name (the known map)")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     add_zenoh_arguments(ap)
+    add_auth_arguments(ap)
+    ap.add_argument("--spawned", type=int, default=None, metavar="K",
+                    help="agents worldsim may spawn (its --spawn list): ids up to the "
+                         "scenario's + K are of this run, any other is ignored (default: the "
+                         "key file's roster, else 0)")
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
     ap.add_argument("--comm", choices=[c.value for c in Comm], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
@@ -105,7 +111,19 @@ def main(argv=None) -> int:
                              map_mode=MapMode(args.map_mode),
                              controller=Controller(args.controller), hz=args.hz,
                              world_timeout=args.world_timeout, router_timeout=args.router_timeout)
-        AgentCore(pb, args.id, keys, config=config)  # refuses what cannot run, before zenoh
+        from viscover.protocol.auth import codec_from_args
+
+        if args.spawned is not None and args.spawned < 0:
+            raise ValueError(f"--spawned must be >= 0, got {args.spawned}")
+        roster = None if args.spawned is None else len(pb.scenario.agents) + args.spawned
+        codec = codec_from_args(args, run=args.run, me=args.id, roster=roster)
+        if roster is None:
+            roster = codec.ring.ids if codec.authenticated else len(pb.scenario.agents)
+        if args.id >= roster:
+            raise ValueError(f"--id {args.id} is not of this run: it has agents 0..{roster - 1} "
+                             "(the scenario's and --spawned)")
+        AgentCore(pb, args.id, keys, config=config, codec=codec, roster=roster)  # refuses
+        # what cannot run, before zenoh
     except (ScenarioError, ValueError) as exc:
         print(f"agentd: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -120,7 +138,8 @@ def main(argv=None) -> int:
                          ident=args.id)
     with zenoh.open(conf) as session:
         core = AgentCore(pb, args.id, keys, config=config, now=time.monotonic(),
-                         router_zid=router_zid(session), wall_ns=time.time_ns())
+                         router_zid=router_zid(session), wall_ns=time.time_ns(), codec=codec,
+                         roster=roster)
         driver = ZenohDriver(
             session, core, token=keys.alive_agent(args.id),
             subscriptions=[keys.state(args.id), keys.pos_inbox(args.id), keys.world(),

@@ -101,7 +101,7 @@ def soak(n: int, steps: int, warmup: int, tmp: Path, log_dir: Path) -> dict:
         with launch:
             def on_tick(sample):
                 try:
-                    msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+                    msg = launch.tick_summary(sample.payload.to_bytes())
                 except m.DecodeError:
                     return
                 ticks.append((time.monotonic(), msg.tick))

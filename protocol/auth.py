@@ -64,7 +64,8 @@ from .codec import Codec
 from .keys import RunKeys
 
 __all__ = ["AuthCodec", "AuthError", "Keyring", "RunSecrets", "KeyFileError", "load_keyring",
-           "WORLD", "SCHEMES", "MAX_SEALED", "strip"]
+           "WORLD", "SCHEMES", "MAX_SEALED", "strip", "keyring_from_dict", "add_auth_arguments",
+           "codec_from_args"]
 
 WORLD = "w"
 #: "agent": pair keys + Ed25519 (an agent speaks only for itself); "run": one shared key.
@@ -131,6 +132,8 @@ class Keyring:
     pair: dict[str, bytes] = field(default_factory=dict)
     signing: object | None = None              # Ed25519PrivateKey
     public: dict[str, object] = field(default_factory=dict)  # principal -> Ed25519PublicKey
+    #: derives K(me, b) on first use instead of a table (RunSecrets.keyring, in-process)
+    derive: object | None = field(default=None, repr=False)
 
     def __repr__(self) -> str:
         return f"Keyring(scheme={self.scheme!r}, run={self.run!r}, me={self.me!r}, " \
@@ -146,11 +149,14 @@ class Keyring:
                 k = _pair_key(self.master, self.run, a, b)
                 self.pair[f"{a}\0{b}"] = self.pair[f"{b}\0{a}"] = k
             return k
-        if a == self.me:
-            return self.pair.get(b)
         if b == self.me:
-            return self.pair.get(a)
-        return None
+            a, b = b, a
+        if a != self.me:
+            return None
+        k = self.pair.get(b)
+        if k is None and self.derive is not None and b != a and self.known(b):
+            k = self.pair[b] = self.derive(b)
+        return k
 
     def known(self, principal: str) -> bool:
         if principal == WORLD:
@@ -222,8 +228,27 @@ class RunSecrets:
         return path
 
     def keyring(self, who) -> Keyring:
-        """``who``'s keyring without a file (the in-memory transport, tests)."""
-        return keyring_from_dict(self.file_for(who))
+        """``who``'s keyring without a file (the in-memory transport, tests): what its key
+        file holds, with the pair keys derived on first use (a swarm of 1,024 in one
+        process would otherwise derive a million of them up front)."""
+        me = "o" if who == "o" else _principal(who)
+        ring = Keyring(scheme=self.scheme, run=self.run, me=me, ids=self.ids)
+        if self.scheme == "run":
+            ring.run_key = self._secret
+            return ring
+        ed = _ed25519()
+        if not hasattr(self, "_pubkeys"):
+            self._pubkeys = {p: ed.Ed25519PublicKey.from_public_bytes(bytes.fromhex(h))
+                             for p, h in self._public_hex().items()}
+        ring.public = self._pubkeys
+        if me in (WORLD, "o"):
+            ring.master = self._secret
+        else:
+            secret, run = self._secret, self.run
+            ring.derive = lambda b: _pair_key(secret, run, me, b)
+        if me != "o":
+            ring.signing = ed.Ed25519PrivateKey.from_private_bytes(self._seeds[me])
+        return ring
 
 
 def keyring_from_dict(doc: dict, *, run: str | None = None, me=None) -> Keyring:
@@ -428,3 +453,36 @@ class AuthCodec(Codec):
         elif author != WORLD:
             raise self._fail(f"a {type(msg).__name__} tagged by {author!r}")
         return msg
+
+
+# -- the daemons' command line ---------------------------------------------------------
+def add_auth_arguments(ap) -> None:
+    """``--key-file`` and ``--insecure``, shared by agentd and worldsim. The key itself is
+    never an argument: /proc/PID/cmdline is readable by every user of the host."""
+    ap.add_argument("--key-file", metavar="FILE",
+                    help="this process's key file (made by the launcher or `viscover keys`; "
+                         "in compose a secret): every message is tagged with it and only "
+                         "messages with a valid tag are used")
+    ap.add_argument("--insecure", action="store_true",
+                    help="no authentication: plain messages, anyone on the router can write "
+                         "them (for comparison)")
+
+
+def codec_from_args(args, *, run: str, me, roster: int | None = None):
+    """The codec the daemon's arguments ask for; raises KeyFileError (one line, no key
+    material) when they do not fit: neither or both of --key-file/--insecure, a file of
+    another run or process, or a roster that differs from ``roster``."""
+    from .codec import PLAIN
+
+    if args.insecure:
+        if args.key_file:
+            raise KeyFileError("--key-file and --insecure: choose one")
+        return PLAIN
+    if not args.key_file:
+        raise KeyFileError("--key-file FILE is required (messages are authenticated; "
+                           "--insecure runs without)")
+    ring = load_keyring(args.key_file, run=run, me=me)
+    if roster is not None and ring.ids != roster:
+        raise KeyFileError(f"{args.key_file}: the key file is for {ring.ids} agents, the run "
+                           f"has {roster} (the scenario's and the --spawn list)")
+    return AuthCodec(ring)

@@ -152,7 +152,7 @@ def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
         from viscover.protocol import messages as m
 
         def cb(sample):
-            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+            msg = launch.tick_summary(sample.payload.to_bytes())
             if msg.tick == 20 and not killed:
                 os.kill(launch.agents[1].pid, signal.SIGKILL)
                 killed.append(msg.tick)

@@ -51,7 +51,7 @@ def stop(proc):
 def on_tick(launch, fn):
     def cb(sample):
         try:
-            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+            msg = launch.tick_summary(sample.payload.to_bytes())
         except m.DecodeError:
             return
         fn(msg)

@@ -141,7 +141,7 @@ def _launch(tmp_path, name="scene_b", steps=400, **kw):
 def _on_tick(launch, fn):
     def cb(sample):
         try:
-            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+            msg = launch.tick_summary(sample.payload.to_bytes())
         except m.DecodeError:
             return
         fn(msg)

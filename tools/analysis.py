@@ -108,11 +108,28 @@ def H_series(run: Run, ticks) -> list[float]:
     return out
 
 
+def recorder_counts(run: Run) -> dict[str, int] | None:
+    """What the recorder recorded and dropped (junk channels, oversized, unauthenticated),
+    from the MCAP's ``recorder`` metadata; None for a file without it (a crash, or a
+    recording older than the counts)."""
+    md = run.log.metadata.get("recorder")
+    if not md:
+        return None
+    out = {}
+    for k, v in md.items():
+        try:
+            out[str(k)] = int(v)
+        except ValueError:
+            continue
+    return out
+
+
 def summary(run: Run) -> dict:
     pb = run.problem
     ticks = run.ticks
     if not ticks:
-        return {"scenario": pb.scenario.name, "agents": run.n, "ticks": 0, "truncated": run.log.truncated}
+        return {"scenario": pb.scenario.name, "agents": run.n, "ticks": 0, "truncated": run.log.truncated,
+                "recorder": recorder_counts(run)}
     last = ticks[-1]
     errs = [math.dist(c.centroid, c.position) for c in run.cmds.get(last, {}).values()]
     max_err = max(errs) if errs else None
@@ -133,6 +150,7 @@ def summary(run: Run) -> dict:
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
         "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
         "invalid_records": run.invalid, "truncated": run.log.truncated,
+        "recorder": recorder_counts(run),
     }
 
 

@@ -14,6 +14,10 @@ Scheduling, which is what makes it deterministic and fast:
 3. when nothing at all is pending, advance the virtual clock to the earliest deadline
    and wake the cores that asked for it (timeouts never race real time).
 
+Authentication as over zenoh: unless ``opts.insecure``, each core gets its own keyring
+of the run's secrets (``protocol.auth``) and seals and opens through the same codec, so
+the bus carries the same tagged bytes; the recorder checks them and records bodies.
+
 Lockstep only: realtime mode is wall-clock behaviour, which this transport does not
 imitate (use zenoh). Agents spawned with ``--spawn`` start when the tick summary of their
 tick goes out; ``--retire`` stops an agent the same way, as the launcher does.
@@ -77,6 +81,11 @@ class MemoryRun:
         self.now = 0.0
         self.wall0 = time.time_ns()
         self.bus = MemoryBus()
+        from viscover.tools.launcher import make_secrets, observer_codec
+
+        self.secrets = make_secrets(opts, self.run_id, self.n0)
+        self.roster = self.n0 + len(opts.spawn)
+        self._observer = observer_codec(self.secrets)
         # the pool forks before any thread exists (the recorder starts one)
         self.pool = WorkerPool(self.pb, workers)
         self.progress = progress
@@ -98,19 +107,38 @@ class MemoryRun:
             meta = run_metadata(scn, self.keys, mode="lockstep", steps=self.steps,
                                 extra={"scenario_file": opts.scenario})
             self.recorder = Recorder(opts.record, self.keys, metadata=meta,
-                                     problem=self.pb if opts.foxglove else None)
+                                     problem=self.pb if opts.foxglove else None,
+                                     codec=self._codec("w"), roster=self.roster)
             self.bus.subscribe(self.keys.everything(),
                                lambda key, data: self.recorder.put(key, data, time.time_ns()))
         self.bus.subscribe(self.keys.tick(), self._on_tick)
         if tap is not None:  # e.g. the live Foxglove view: every message of the run
-            self.bus.subscribe(self.keys.everything(),
-                               lambda key, data: tap(key, data, time.time_ns()))
+            self.bus.subscribe(self.keys.everything(), self._tap(tap))
         self.world = WorldCore(self.pb, self.keys, config=self.world_cfg, spawns=spawns,
                                schedule=schedule, now=self.now, routerless=True,
-                               wall_ns=self.wall0)
+                               wall_ns=self.wall0, codec=self._codec("w"))
         self.nodes: dict[object, _Node] = {}
         self.computes: list[tuple[_Node, Compute]] = []
         self.started = time.monotonic()
+
+    def _codec(self, who):
+        """``who``'s own codec (the plain one without authentication)."""
+        if self.secrets is None:
+            from viscover.protocol.codec import PLAIN
+
+            return PLAIN
+        from viscover.protocol.auth import AuthCodec
+
+        return AuthCodec(self.secrets.keyring(who))
+
+    def _tap(self, tap):
+        def cb(key, data):
+            try:  # the checked body, as a viewer on the zenoh bus gets it
+                body, _ = self._observer.open(data, key=key)
+            except m.DecodeError:
+                return
+            tap(key, body, time.time_ns())
+        return cb
 
     # -- nodes -----------------------------------------------------------------------------
     def _add_world(self) -> None:
@@ -125,7 +153,8 @@ class MemoryRun:
 
     def _add_agent(self, i: int) -> None:
         core = AgentCore(self.pb, i, self.keys, config=self.agent_cfg, now=self.now,
-                         routerless=True, wall_ns=self.wall0)
+                         routerless=True, wall_ns=self.wall0, codec=self._codec(i),
+                         roster=self.roster)
         node = _Node(core, i, self.keys.alive_agent(i))
         self.nodes[i] = node
         k = self.keys
@@ -192,7 +221,7 @@ class MemoryRun:
 
     def _on_tick(self, key, payload) -> None:
         try:
-            msg = m.decode(payload, m.TickSummary)
+            msg = self._observer.decode(payload, m.TickSummary, key=key)
         except m.DecodeError:
             return
         if self.progress is not None:
@@ -254,6 +283,8 @@ class MemoryRun:
                 self.recorder.close()
             self.pool.close(now=sys.exc_info()[0] is not None)
         summary = self.world.summary()
+        if self.recorder is not None:
+            summary["recorder"] = self.recorder.counts()
         summary["wall_time_s"] = time.monotonic() - self.started
         summary["worldsim_exit"] = self.nodes["world"].exited
         summary["agent_exits"] = {str(i): n.exited for i, n in self.nodes.items() if i != "world"}

@@ -5,6 +5,11 @@ scouting off) unless ``connect`` names an existing one. Children are plain OS pr
 (``python -m agentd.daemon`` ...) connected as zenoh clients. On any exit path, Ctrl-C
 included, worldsim gets SIGTERM first (it finishes the MCAP), then the agents; whatever is
 still alive after a grace period is killed. No process is left behind.
+
+Authentication (``protocol.auth``) is on unless ``RunOptions.insecure``: the launcher
+makes the run's secrets and writes each child its own key file (mode 0600, in the
+launch's private temporary folder, removed at the end); a child gets the file's path
+(``--key-file``), never a key on its command line.
 """
 
 from __future__ import annotations
@@ -65,6 +70,29 @@ class RunOptions:
     foxglove_view: tuple[str, int] | None = None  # serve a live Foxglove view on (host, port)
     transport: str = "zenoh"             # "memory": the same cores in this process
     workers: int | None = None           # memory transport: cell jobs on this many cores
+    insecure: bool = False               # no authentication (plain messages)
+    key_scheme: str = "agent"            # "agent": per-agent keys; "run": one shared key
+
+
+def make_secrets(opts: RunOptions, run_id: str, n_agents: int):
+    """The run's secrets (``protocol.auth.RunSecrets``) for the scenario's agents and the
+    spawned ones, or None when ``opts.insecure``."""
+    if opts.insecure:
+        return None
+    from viscover.protocol.auth import RunSecrets
+
+    return RunSecrets(run_id, n_agents + len(opts.spawn), scheme=opts.key_scheme)
+
+
+def observer_codec(secrets_):
+    """A codec that checks any message of the run (the launcher's view, the tests')."""
+    from viscover.protocol.codec import PLAIN
+
+    if secrets_ is None:
+        return PLAIN
+    from viscover.protocol.auth import AuthCodec
+
+    return AuthCodec(secrets_.keyring("o"))
 
 
 class Launch:
@@ -80,8 +108,32 @@ class Launch:
         self.endpoint: str | None = None
         self.world: subprocess.Popen | None = None
         self.agents: dict[int, subprocess.Popen] = {}
-        self._tmp = tempfile.TemporaryDirectory(prefix="viscover-")
+        self._tmp = tempfile.TemporaryDirectory(prefix="viscover-")  # mode 0700
         self.summary_path = Path(self._tmp.name) / "summary.json"
+        self.secrets = make_secrets(opts, self.run_id, n_agents)
+
+    # -- keys -----------------------------------------------------------------------
+    def _key_args(self, who) -> list[str]:
+        """``--key-file`` with this child's own key file (written once), or ``--insecure``."""
+        if self.secrets is None:
+            return ["--insecure"]
+        path = Path(self._tmp.name) / f"key-{who}.json"
+        if not path.exists():
+            self.secrets.write(who, path)
+        return ["--key-file", str(path)]
+
+    def codec(self):
+        """A new codec that checks every message of this run (one per thread)."""
+        return observer_codec(self.secrets)
+
+    def decode(self, payload: bytes, model, key: str):
+        """A message of the run as the launcher sees it (its tag checked); raises
+        ``protocol.messages.DecodeError``."""
+        return self.codec().decode(payload, model, key=key)
+
+    def tick_summary(self, payload: bytes) -> m.TickSummary:
+        """A tick summary from the bus; raises ``protocol.messages.DecodeError``."""
+        return self.decode(payload, m.TickSummary, self.keys.tick())
 
     # -- processes ------------------------------------------------------------------
     def _zenoh_args(self, role: str = "agent", ident: int | None = None) -> list[str]:
@@ -102,6 +154,7 @@ class Launch:
         return [sys.executable, "-m", "viscover.agentd.daemon", "--id", str(i), "--scenario", o.scenario,
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
+                "--spawned", str(len(o.spawn)), *self._key_args(i),
                 *self._zenoh_args("agent", i), *self._router_timeout_args(),
                 *o.agent_args.get(i, [])]
 
@@ -115,7 +168,7 @@ class Launch:
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
                "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
                "--time-scale", str(o.time_scale), "--log-level", o.log_level,
-               *self._zenoh_args("world"), *self._router_timeout_args()]
+               *self._key_args("w"), *self._zenoh_args("world"), *self._router_timeout_args()]
         if o.steps is not None:
             cmd += ["--steps", str(o.steps)]
         if o.record:
@@ -258,11 +311,14 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
             if bridge is not None:
                 bridge.close()
 
+    launch = Launch(opts, n)
+    tick_codec = launch.codec()  # the tick callbacks run on one zenoh thread
+
     def _tick(sample: zenoh.Sample):
         try:
-            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+            msg = tick_codec.decode(sample.payload.to_bytes(), m.TickSummary, key=launch.keys.tick())
         except m.DecodeError:
-            return
+            return None
         with lock:
             if bar is not None:
                 bar.n = msg.tick
@@ -270,8 +326,8 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
                 bar.refresh()
         if on_tick is not None:
             on_tick(msg)
+        return msg
 
-    launch = Launch(opts, n)
     import queue as _queue
 
     actions: _queue.Queue = _queue.Queue()
@@ -283,21 +339,26 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
             actions.put(pending.pop(0))
 
     def _tick_and_act(sample):
-        _tick(sample)
-        try:
-            _act(m.decode(sample.payload.to_bytes(), m.TickSummary))
-        except m.DecodeError:
-            pass
+        msg = _tick(sample)
+        if msg is not None:
+            _act(msg)
 
     try:
         with launch:
             sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick_and_act)
             view = None
             if bridge is not None:
+                view_codec = launch.codec()
+
+                def _view(smp):
+                    key = str(smp.key_expr)
+                    try:  # only the run's messages, as checked bodies
+                        body, _ = view_codec.open(smp.payload.to_bytes(), key=key)
+                    except m.DecodeError:
+                        return
+                    bridge.on_record(key, body, time.time_ns())
                 view = launch.observer().declare_subscriber(
-                    launch.keys.everything(), zenoh.handlers.Callback(
-                        lambda smp: bridge.on_record(str(smp.key_expr), smp.payload.to_bytes(),
-                                                     time.time_ns()), indirect=False))
+                    launch.keys.everything(), zenoh.handlers.Callback(_view, indirect=False))
             code = None
             deadline = None if timeout is None else time.monotonic() + timeout
             try:

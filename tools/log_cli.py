@@ -106,6 +106,11 @@ def _print_summary(rep):
         print("  position messages per agent (sent / received):")
         for i, v in rep["position_messages"].items():
             print(f"    agent {i:>3}: {v['sent']:>7} / {v['received']:>7}")
+    rc = rep.get("recorder")
+    if rc:
+        print(f"  recorder     {rc.get('recorded', 0)} recorded; dropped {rc.get('junk', 0)} on "
+              f"unknown channels, {rc.get('oversized', 0)} oversized, "
+              f"{rc.get('unauthenticated', 0)} without a valid tag")
     if "verify" in rep:
         v = rep["verify"]
         print(f"  verify       {v['checked']} cells recomputed from what each agent received: "

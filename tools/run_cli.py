@@ -142,7 +142,8 @@ def cmd_run(args) -> int:
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
-                      foxglove_view=args.foxglove)
+                      foxglove_view=args.foxglove, insecure=args.insecure,
+                      key_scheme=args.keys)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -331,6 +332,12 @@ def add_commands(sub) -> None:
                    help="stop agent ID cleanly at TICK (repeatable)")
     r.add_argument("--density-schedule", metavar="FILE",
                    help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
+    r.add_argument("--keys", choices=["agent", "run"], default="agent",
+                   help="message authentication: agent = per-agent keys, each agent can speak "
+                        "only for itself (default); run = one shared run key, which stops "
+                        "outsiders only (see README, Threat model)")
+    r.add_argument("--insecure", action="store_true",
+                   help="no message authentication (plain JSON; for comparison)")
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -52,6 +52,7 @@ def _number(name, *, minimum: float | None = None, strict: bool = True, integer:
 def build_parser() -> argparse.ArgumentParser:
     from viscover import __version__
     from viscover.bus.config import add_zenoh_arguments
+    from viscover.protocol.auth import add_auth_arguments
 
     ap = argparse.ArgumentParser(
         prog="worldsim",
@@ -62,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", required=True, help="scenario JSON or a shipped scenario's name")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     add_zenoh_arguments(ap)
+    add_auth_arguments(ap)
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
     ap.add_argument("--steps", type=_number("--steps", minimum=0, strict=False, integer=True),
                     help="tick limit (default: the scenario's max_steps)")
@@ -107,6 +109,10 @@ def main(argv=None) -> int:
         check_spawns(pb.env, spawn_list)
         spawns = {len(pb.scenario.agents) + k: s.position for k, s in enumerate(spawn_list)}
         schedule = load_density_schedule(args.density_schedule) if args.density_schedule else None
+        from viscover.protocol.auth import codec_from_args
+
+        roster = len(pb.scenario.agents) + len(spawns)
+        codec = codec_from_args(args, run=args.run, me="w", roster=roster)
     except (ScenarioError, OptionError, ValueError) as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -128,13 +134,15 @@ def main(argv=None) -> int:
     with zenoh.open(conf) as session:
         core = WorldCore(pb, keys, config=config, spawns=spawns, schedule=schedule,
                          now=time.monotonic(), router_zid=router_zid(session),
-                         wall_ns=time.time_ns())
+                         wall_ns=time.time_ns(), codec=codec)
         recorder = None
         if args.record:
             meta = run_metadata(pb.scenario, keys, mode=config.mode.value, steps=core.steps,
                                 extra={"scenario_file": args.scenario})
+            # its own codec: it checks every tag on the writer thread
             recorder = Recorder(args.record, keys, metadata=meta,
-                                problem=None if args.no_foxglove else pb)
+                                problem=None if args.no_foxglove else pb, roster=roster,
+                                codec=codec_from_args(args, run=args.run, me="w"))
         driver = ZenohDriver(
             session, core, token=keys.alive_world(),
             subscriptions=[keys.cmd_all(), f"{keys.prefix}/stats/*"],
@@ -150,7 +158,10 @@ def main(argv=None) -> int:
         if args.summary:
             from viscover.tools.fileio import atomic_write_json
 
-            atomic_write_json(args.summary, core.summary())
+            summary = core.summary()
+            if recorder is not None:
+                summary["recorder"] = recorder.counts()
+            atomic_write_json(args.summary, summary)
         return code
 
 

@@ -1,4 +1,13 @@
-"""Recording every message on the bus to MCAP.
+"""Recording the messages of a run to MCAP: its known channels, not the noise.
+
+Only the run's channels are recorded (the keys of ``protocol.keys``: ``state/<I>``,
+``cmd/<I>``, ``pos/<J>/<I>``, ``stats/<I>``, ``disc/<I>`` for ids of the run's roster,
+and ``world``, ``tick``, ``density``), only payloads up to the protocol's size limit, and
+with an authenticating codec only payloads whose tag verifies; what is recorded is the
+checked body (plain JSON: tags and keys stay out of the file). Everything else is
+dropped and counted (:meth:`Recorder.counts`: ``junk``, ``oversized``,
+``unauthenticated``); the counts go into the MCAP's ``recorder`` metadata when it is
+finished, and into worldsim's summary.
 
 One channel per zenoh key (topic = the key), JSON message encoding, the schema of the
 pydantic model for that kind of key (JSON Schema), zstd chunks. ``log_time`` is the
@@ -17,12 +26,14 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import re
 import threading
 import time
 
 from mcap.writer import CompressionType, Writer
 
 from viscover.protocol import messages as m
+from viscover.protocol.codec import PLAIN
 from viscover.protocol.keys import RunKeys
 
 __all__ = ["Recorder", "SCHEMA_FOR_KIND", "run_metadata"]
@@ -34,6 +45,9 @@ SCHEMA_FOR_KIND = {
     "disc": m.DiscoveryRecord, "world": m.World, "tick": m.TickSummary,
     "density": m.DensityUpdate,
 }
+
+_CHANNEL = re.compile(r"(?:(?:state|cmd|stats|disc)/(\d{1,9})|pos/(\d{1,9})/(\d{1,9})"
+                      r"|world|tick|density)")
 
 
 def run_metadata(scenario, keys: RunKeys, *, mode: str, steps: int,
@@ -49,8 +63,22 @@ class Recorder:
     """Thread-safe MCAP recorder: ``put`` from callbacks, a writer thread does the I/O."""
 
     def __init__(self, path, keys: RunKeys, *, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = 32 * 1024, problem=None):
+                 chunk_size: int = 32 * 1024, problem=None, codec=PLAIN,
+                 roster: int | None = None, max_payload: int | None = None):
+        """``codec``: checks each payload's tag (its own instance: it runs on the writer
+        thread); ``roster``: agent ids 0..roster-1 are of the run (None: any id);
+        ``max_payload``: the largest payload recorded (default: the protocol's limit,
+        plus the tag when authenticated)."""
         self.keys = keys
+        self._prefix = keys.prefix + "/"
+        self._codec = codec
+        self._roster = roster
+        if max_payload is None:
+            from viscover.protocol.auth import MAX_SEALED
+
+            max_payload = MAX_SEALED if codec.authenticated else m.MAX_PAYLOAD
+        self._max = max_payload
+        self._dropped = {"junk": 0, "oversized": 0, "unauthenticated": 0}
         self._fh = open(path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="viscover")
@@ -71,9 +99,33 @@ class Recorder:
         self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
         self._thread.start()
 
+    def known(self, key: str) -> bool:
+        """A channel of this run (``protocol.keys``), for an id of its roster."""
+        if not key.startswith(self._prefix):
+            return False
+        mt = _CHANNEL.fullmatch(key, len(self._prefix))
+        if mt is None:
+            return False
+        if self._roster is not None:
+            return all(g is None or int(g) < self._roster for g in mt.groups())
+        return True
+
     def put(self, key: str, data: bytes, log_time: int | None = None) -> None:
-        if not self._closed:
-            self._q.put((key, data, log_time or time.time_ns()))
+        """Queue one message (any thread). Junk channels and oversized payloads are
+        dropped here, before they cost memory; tags are checked on the writer thread."""
+        if self._closed:
+            return
+        if not self.known(key):
+            self._dropped["junk"] += 1
+            return
+        if len(data) > self._max:
+            self._dropped["oversized"] += 1
+            return
+        self._q.put((key, data, log_time or time.time_ns()))
+
+    def counts(self) -> dict[str, int]:
+        """Messages recorded and dropped (by reason) so far."""
+        return {"recorded": self.count, **self._dropped}
 
     def _schema_id(self, kind: str | None) -> int:
         if kind in SCHEMA_FOR_KIND:
@@ -98,6 +150,12 @@ class Recorder:
         return cid
 
     def _write(self, key: str, data: bytes, log_time: int) -> None:
+        if self._codec.authenticated:
+            try:
+                data, _ = self._codec.open(data, key=key)
+            except m.DecodeError:
+                self._dropped["unauthenticated"] += 1
+                return
         publish = log_time
         i = data.find(b'"stamp_ns":', 0, 80)  # our encoder puts it near the front
         if i >= 0:
@@ -149,6 +207,7 @@ class Recorder:
                     self._scene.close()
                 except Exception:  # noqa: BLE001
                     log.exception("could not finish the Foxglove scene")
+            self._w.add_metadata("recorder", {k: str(v) for k, v in self.counts().items()})
             self._w.finish()
         finally:
             self._fh.close()
