@@ -110,7 +110,8 @@ def _print_summary(rep):
     if rc:
         print(f"  recorder     {rc.get('recorded', 0)} recorded; dropped {rc.get('junk', 0)} on "
               f"unknown channels, {rc.get('oversized', 0)} oversized, "
-              f"{rc.get('unauthenticated', 0)} without a valid tag")
+              f"{rc.get('unauthenticated', 0)} without a valid tag, "
+              f"{rc.get('duplicates', 0)} copies")
     if "verify" in rep:
         v = rep["verify"]
         print(f"  verify       {v['checked']} cells recomputed from what each agent received: "

@@ -4,9 +4,11 @@ Only the run's channels are recorded (the keys of ``protocol.keys``: ``state/<I>
 ``cmd/<I>``, ``pos/<J>/<I>``, ``stats/<I>``, ``disc/<I>`` for ids of the run's roster,
 and ``world``, ``tick``, ``density``), only payloads up to the protocol's size limit, and
 with an authenticating codec only payloads whose tag verifies; what is recorded is the
-checked body (plain JSON: tags and keys stay out of the file). Everything else is
+checked body (plain JSON: tags and keys stay out of the file); a payload identical to
+one of the last ``DEDUP_WINDOW`` recorded on its key (a replay, or a resend after a
+router restart, which receivers ignore too) is recorded once. Everything else is
 dropped and counted (:meth:`Recorder.counts`: ``junk``, ``oversized``,
-``unauthenticated``); the counts go into the MCAP's ``recorder`` metadata when it is
+``unauthenticated``, ``duplicates``); the counts go into the MCAP's ``recorder`` metadata when it is
 finished, and into worldsim's summary.
 
 One channel per zenoh key (topic = the key), JSON message encoding, the schema of the
@@ -46,6 +48,9 @@ SCHEMA_FOR_KIND = {
     "density": m.DensityUpdate,
 }
 
+#: Payloads remembered per key to recognise a copy (a replay or a resend).
+DEDUP_WINDOW = 256
+
 _CHANNEL = re.compile(r"(?:(?:state|cmd|stats|disc)/(\d{1,9})|pos/(\d{1,9})/(\d{1,9})"
                       r"|world|tick|density)")
 
@@ -78,7 +83,8 @@ class Recorder:
 
             max_payload = MAX_SEALED if codec.authenticated else m.MAX_PAYLOAD
         self._max = max_payload
-        self._dropped = {"junk": 0, "oversized": 0, "unauthenticated": 0}
+        self._dropped = {"junk": 0, "oversized": 0, "unauthenticated": 0, "duplicates": 0}
+        self._recent: dict[str, tuple[set, list]] = {}
         self._fh = open(path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="viscover")
@@ -149,13 +155,29 @@ class Recorder:
             self._channels[key] = cid
         return cid
 
+    def _copy(self, key: str, data: bytes) -> bool:
+        """True if ``data`` is one of the last payloads recorded on ``key``."""
+        seen, order = self._recent.setdefault(key, (set(), []))
+        h = hash(data)
+        if h in seen:
+            return True
+        seen.add(h)
+        order.append(h)
+        if len(order) > DEDUP_WINDOW:
+            seen.discard(order.pop(0))
+        return False
+
     def _write(self, key: str, data: bytes, log_time: int) -> None:
+        raw = data
         if self._codec.authenticated:
             try:
                 data, _ = self._codec.open(data, key=key)
             except m.DecodeError:
                 self._dropped["unauthenticated"] += 1
                 return
+        if self._copy(key, raw):
+            self._dropped["duplicates"] += 1
+            return
         publish = log_time
         i = data.find(b'"stamp_ns":', 0, 80)  # our encoder puts it near the front
         if i >= 0:
