@@ -406,6 +406,10 @@ class AuthCodec(Codec):
             tag = _unb64(tagstr[colon + 1:])
         except (binascii.Error, ValueError):
             raise self._fail("malformed tag") from None
+        if _b64(tag) != tagstr[colon + 1:]:
+            # base64 ignores stray characters and the unused low bits of the last one: only
+            # the canonical text of a tag is one, so that a copy of a message is a copy
+            raise self._fail("malformed tag")
         ring = self.ring
         if not ring.known(author):
             raise self._fail(f"tag of an unknown principal {author!r}")
