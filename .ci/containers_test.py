@@ -3,8 +3,10 @@
 
 Docker where an engine answers (`docker info`), else podman with podman-compose. The run is
 the repo's docker-compose.yml (scene_b: router, worldsim, one container per agent on the
-compose network) with two settings from the environment: the MCAP lands in a temporary
-folder (VISCOVER_OUT) and the router's host port is a free one (VISCOVER_ROUTER_PORT).
+compose network) with three settings from the environment: the MCAP lands in a temporary
+folder (VISCOVER_OUT), the router's host port is a free one (VISCOVER_ROUTER_PORT), and
+the key files (`viscover keys`, one compose secret per service) are made in a temporary
+folder (VISCOVER_KEYS).
 
 Where no image registry is reachable (the official python and eclipse/zenoh images cannot
 be pulled), the image is built FROM a local stand-in base (Debian bookworm minbase by
@@ -277,7 +279,12 @@ def main() -> int:
         fargs = [a for f in files for a in ("-f", f)]
         out = workdir / "out"
         out.mkdir()
-        env = {**engine.env, "VISCOVER_OUT": str(out), "VISCOVER_ROUTER_PORT": str(free_port())}
+        # the run's key files, one compose secret per service (never in the image)
+        keys = workdir / "keys"
+        run([sys.executable, "-m", "viscover", "keys", "scenarios/scene_b.json", "--run", "compose",
+             "--out", str(keys)], timeout=120)
+        env = {**engine.env, "VISCOVER_OUT": str(out), "VISCOVER_ROUTER_PORT": str(free_port()),
+               "VISCOVER_KEYS": str(keys)}
         build_args = ["--build-arg", f"BASE={base}"] if base else []
         # one service is enough: every service but the router shares the image by name, and
         # podman-compose would build each one at once (five pip installs on two cores)

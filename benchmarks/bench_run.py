@@ -9,6 +9,12 @@ and the peak RSS and PSS of an agent process (PSS shares the libraries' pages am
 agents of the host). It also measures the bus's floor in the same call (a zenoh
 ping-pong, ``benchmarks.bus_floor``), then the targets, met or missed. Printed, not
 asserted.
+
+Authentication (``protocol.auth``): it prints the CPU per message of sealing and opening
+(``codec_costs``: plain JSON, the shared run key's HMAC, a per-agent pair key's HMAC, an
+Ed25519 signature), and with ``--auth both`` (the default) each N runs authenticated
+(per-agent keys, the default of ``viscover run``) and ``--insecure``, and prints both
+speeds; ``--auth agent|run|off`` runs one.
 """
 
 from __future__ import annotations
@@ -48,8 +54,49 @@ def _pss_kb(pid: int) -> int:
     return _proc_kb(pid, "smaps_rollup", "Pss:")
 
 
-def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1) -> dict:
-    """One agent count: medians over ``repeat`` runs of each kind."""
+def codec_costs(repeat: int = 3000) -> dict[str, dict[str, float]]:
+    """CPU microseconds per message to seal (serialise + tag) and open (check + parse) a
+    position message (the hot path: pair keys) and a discovery query (to many: Ed25519
+    with per-agent keys), for each codec. Medians of 5 rounds of ``repeat``."""
+    from viscover.protocol import messages as m
+    from viscover.protocol.auth import AuthCodec, RunSecrets
+    from viscover.protocol.codec import PLAIN
+    from viscover.protocol.keys import RunKeys
+
+    keys = RunKeys("bench")
+    pos = m.Position(sender=1, tick=123, position=(3.141592653589793, 2.718281828459045),
+                     listen=[1.2345678901234] * 16, stamp_ns=1_734_000_000_000_000_000)
+    disc = m.Discover(sender=1, tick=123, position=(3.14159, 2.71828), radius=4.5,
+                      listen=[1.2345678901234] * 16, stamp_ns=1_734_000_000_000_000_000)
+    out = {}
+    for name, scheme in (("plain", None), ("run key", "run"), ("agent keys", "agent")):
+        if scheme is None:
+            a = b = PLAIN
+        else:
+            sec = RunSecrets("bench", 4, scheme=scheme)
+            a, b = AuthCodec(sec.keyring(1)), AuthCodec(sec.keyring(2))
+        for what, msg, key in (("pos", pos, keys.pos(2, 1)), ("discover", disc, keys.discovery())):
+            model = type(msg)
+            data = a.encode(msg, key=key)
+            seal, opn = [], []
+            for _ in range(5):
+                t0 = time.thread_time()
+                for _ in range(repeat):
+                    a.encode(msg, key=key)
+                seal.append((time.thread_time() - t0) / repeat * 1e6)
+                t0 = time.thread_time()
+                for _ in range(repeat):
+                    b.decode(data, model, key=key)
+                opn.append((time.thread_time() - t0) / repeat * 1e6)
+            out[f"{name}: {what}"] = {"seal_us": statistics.median(seal),
+                                      "open_us": statistics.median(opn), "bytes": len(data)}
+    return out
+
+
+def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = False,
+            key_scheme: str = "agent") -> dict:
+    """One agent count: medians over ``repeat`` runs of each kind (``insecure``: no
+    message authentication; ``key_scheme``: "agent" or "run")."""
     d = swarm_scenario(n, seed=3)
     d["tolerance"] = 1e-12  # run all the steps
     path = tmp / f"swarm{n}.json"
@@ -63,7 +110,8 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1) -> dict:
         mcap = tmp / f"swarm{n}.mcap"
         prof = {i: tmp / f"prof{n}-{i}.json" for i in range(n)}
         launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=steps,
-                                   agent_args={i: ["--profile-out", str(f)] for i, f in prof.items()}), n)
+                                   agent_args={i: ["--profile-out", str(f)] for i, f in prof.items()},
+                                   insecure=insecure, key_scheme=key_scheme), n)
         with launch:
             while launch.world.poll() is None:
                 rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
@@ -90,6 +138,7 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1) -> dict:
                 a["sent_msgs"] for a in summary["agents"].values() if a) / ticks,
             "agent_rss_mb_peak": max(rss, default=0) / 1024,
             "agent_pss_mb_peak": max(pss, default=0) / 1024, "repeats": repeat,
+            "authentication": "off" if insecure else key_scheme,
             "agent_cpu_us_per_tick": _cpu_split(cpu)}
 
 
@@ -102,6 +151,23 @@ def _cpu_split(profiles: list[dict]) -> dict | None:
     for part in ("cpu_s", "cell_s", "messaging_s", "rest_s"):
         out[part.replace("_s", "")] = statistics.median(p[part] / p["ticks"] * 1e6 for p in rows)
     out["agents"] = len(rows)
+    return out
+
+
+def _auth_cost(rows: list[dict]) -> list[str]:
+    """Per N: the authenticated run's speed against the insecure one's."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["agents"], {})[r.get("authentication")] = r
+    out = []
+    for n, kinds in sorted(by.items()):
+        off = kinds.get("off")
+        for k, r in kinds.items():
+            if k != "off" and off is not None:
+                out.append(f"N={n}: authentication ({k} keys) costs "
+                           f"{off['distributed_steps_per_s'] / r['distributed_steps_per_s']:.2f}x "
+                           f"the insecure run's time ({r['distributed_steps_per_s']:.1f} vs "
+                           f"{off['distributed_steps_per_s']:.1f} steps/s)")
     return out
 
 
@@ -127,11 +193,20 @@ def main(args) -> int:
     rows = []
     floor = bus_floor.measure()
     print(bus_floor.describe(floor), flush=True)
+    costs = codec_costs()
+    for name, c in costs.items():
+        print(f"codec {name:<20}: seal {c['seal_us']:6.1f} us, open {c['open_us']:6.1f} us "
+              f"per message (CPU), {c['bytes']} B", flush=True)
+    auth = getattr(args, "auth", "both") or "both"
+    kinds = [("agent", False), ("off", True)] if auth == "both" else \
+        [(auth, auth == "off")]
     with tempfile.TemporaryDirectory() as tmp:
-        for n in ns:
-            r = bench_n(n, args.steps, Path(tmp), repeat=max(1, getattr(args, "runs", 1)))
+        for n, (scheme, insecure) in [(n, k) for n in ns for k in kinds]:
+            r = bench_n(n, args.steps, Path(tmp), repeat=max(1, getattr(args, "runs", 1)),
+                        insecure=insecure, key_scheme="agent" if insecure else scheme)
             rows.append(r)
-            print(f"N={n:>3}: distributed {r['distributed_steps_per_s']:6.1f} steps/s, "
+            print(f"N={n:>3} [auth {r['authentication']}]: distributed "
+                  f"{r['distributed_steps_per_s']:6.1f} steps/s, "
                   f"in-process {r['in_process_steps_per_s']:6.1f} steps/s "
                   f"(distributed is {r['slowdown']:.2f}x slower); per agent per tick "
                   f"{r['pos_msgs_per_agent_tick']:.2f} position msgs, "
@@ -143,8 +218,10 @@ def main(args) -> int:
                 print(f"       an agent's CPU per tick (median of {c['agents']}): {c['cpu']:.0f} us = "
                       f"cell {c['cell']:.0f} + messaging {c['messaging']:.0f} (zenoh's threads) "
                       f"+ rest {c['rest']:.0f} (the core: decode, decide, encode)", flush=True)
-    for line in _targets(rows):
+    for line in _auth_cost(rows):
+        print(line)
+    for line in _targets([r for r in rows if r.get("authentication") == rows[0].get("authentication")]):
         print(line)
     if getattr(args, "json", False):
-        print(json.dumps({"bus_floor": floor, "rows": rows}, indent=1))
+        print(json.dumps({"bus_floor": floor, "codec": costs, "rows": rows}, indent=1))
     return 0

@@ -143,3 +143,29 @@ def test_daemons_fill_the_config_template_with_their_identity(tmp_path):
     assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "agent3"
     conf = client_config(["tcp/127.0.0.1:1"], config_file=str(tpl), role="world")
     assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "world"
+
+
+def test_each_service_reads_its_own_key_file_from_a_secret(tmp_path):
+    """No key on a command line: a compose secret per service, made by `viscover keys`."""
+    from viscover.agentd.daemon import build_parser as agent_parser
+    from viscover.cli import main
+    from viscover.protocol.auth import load_keyring
+    from viscover.worldsim.daemon import build_parser as world_parser
+
+    doc = _load({"VISCOVER_KEYS": str(tmp_path / "keys")})
+    assert main(["keys", "scenarios/scene_b.json", "--run", "compose", "--out",
+                 str(tmp_path / "keys")]) == 0
+    for name, svc in doc["services"].items():
+        if name == "router":
+            continue
+        who = "world" if name == "worldsim" else name
+        assert svc["secrets"] == [f"viscover_{who}"]
+        parser = world_parser() if name == "worldsim" else agent_parser()
+        args = parser.parse_args(split_command(svc["command"])[1:])
+        assert args.key_file == f"/run/secrets/viscover_{who}" and not args.insecure
+        file = doc["secrets"][f"viscover_{who}"]["file"]
+        assert file == str(tmp_path / "keys" / f"{who}.json")
+        ring = load_keyring(file, run=args.run, me="w" if who == "world" else args.id)
+        assert ring.ids == 4
+    assert "--insecure" in compose_yaml("scenarios/scene_b.json", 4, insecure=True)
+    assert "secrets" not in yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, insecure=True))

@@ -231,11 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
     b.add_argument("--runs", type=int, default=3, metavar="K",
                    help="bench run: runs per N; speeds are their medians (default 3)")
+    b.add_argument("--auth", choices=["both", "agent", "run", "off"], default="both",
+                   help="bench run: message authentication of the runs; both = per-agent keys "
+                        "and --insecure, side by side (default)")
     b.set_defaults(func=cmd_bench)
 
-    from viscover.tools import export, grad_cli, log_cli, paper, run_cli
+    from viscover.tools import export, grad_cli, keys_cli, log_cli, paper, run_cli
 
     run_cli.add_commands(sub)
+    keys_cli.add_commands(sub)
     log_cli.add_commands(sub)
     paper.add_commands(sub)
     grad_cli.add_commands(sub)
