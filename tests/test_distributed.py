@@ -102,7 +102,8 @@ def test_mcap_is_readable_without_the_project(lockstep_runs):
     assert set(counts.values()) == {1}
     with open(log.path, "rb") as f:
         summ = make_reader(f).get_summary()
-    assert summ is not None and summ.statistics.message_count == len(log.records)
+    # the bus traffic and the views derived from it (the Foxglove scene)
+    assert summ is not None and summ.statistics.message_count == len(log.records) + len(log.views)
     # chunks are zstd-compressed
     assert {c.compression for c in summ.chunk_indexes} == {"zstd"}
 

@@ -149,3 +149,39 @@ def test_with_the_zenoh_acl_too(tmp_path):
     # the ACL stopped its puts; its queries got through to the agents and were refused
     assert sum(a["unauthenticated"] for a in att["agents"].values() if a) > 0
     assert att["recorder"]["junk"] == 0 and att["recorder"]["unauthenticated"] == 0
+
+
+def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path, capfd):
+    d = scenario_dict("scene_a_convex")
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(d))
+    mcap = tmp_path / "k.mcap"
+    launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=15, log_level="DEBUG"),
+                    len(d["agents"]))
+    secrets_hex = set()
+    try:
+        with launch:
+            cmdlines = [open(f"/proc/{p.pid}/cmdline", "rb").read()
+                        for p in [launch.world, *launch.agents.values()]]
+            for f in sorted(launch.summary_path.parent.glob("key-*.json")):
+                doc = json.loads(f.read_text())
+                assert f.stat().st_mode & 0o077 == 0
+                for field in ("master", "signing", "run_key"):
+                    if field in doc:
+                        secrets_hex.add(doc[field])
+                secrets_hex |= set(doc.get("pair", {}).values())
+            assert launch.wait_world(timeout=120) == 0
+            launch.wait_agents()
+        keydir = launch.summary_path.parent
+    finally:
+        launch.cleanup()
+    assert not keydir.exists()                         # the key files went with the run
+    assert len(secrets_hex) > 5
+    out, err = capfd.readouterr()
+    blob = mcap.read_bytes()
+    for h in secrets_hex:
+        for where in [out, err]:
+            assert h not in where
+        assert h.encode() not in blob and bytes.fromhex(h) not in blob
+        assert all(h.encode() not in c for c in cmdlines)
+    assert all(b"--key-file" in c for c in cmdlines)
