@@ -332,3 +332,29 @@ def test_the_recorder_keeps_the_runs_channels_only(tmp_path):
     assert [r.topic for r in log.records] == [KEYS.state(1), KEYS.pos(0, 1)]
     assert log.records[0].data == strip(st)                       # bodies, no tags
     assert log.metadata["recorder"]["junk"] == "3"
+
+
+def test_the_memory_transport_authenticates_through_the_same_codec(tmp_path):
+    """The same cores over the in-memory bus seal and open with the same codec: tagged
+    bytes on the bus, bodies in the MCAP, and the run equals an unauthenticated one."""
+    from dataclasses import replace
+
+    from conftest import SCENARIOS
+    from viscover.tools.inmemory import MemoryRun
+    from viscover.tools.launcher import RunOptions
+    from viscover.tools.mcap_io import read_run
+
+    opts = RunOptions(scenario=str(SCENARIOS / "scene_a_convex.json"), steps=8,
+                      transport="memory", record=str(tmp_path / "m.mcap"))
+    run = MemoryRun(opts, workers=1)
+    raw = []
+    run.bus.subscribe(run.keys.everything(), lambda key, data: raw.append((key, data)))
+    s = run.run()
+    plain = MemoryRun(replace(opts, insecure=True, record=None), workers=1).run()
+    assert s["authentication"] == "agent" and plain["authentication"] == "off"
+    assert np.array_equal(np.array(s["trajectory"]), np.array(plain["trajectory"]))
+    assert raw and all(b',"auth":"' in data for _, data in raw)
+    log = read_run(tmp_path / "m.mcap")
+    assert all(b'"auth"' not in r.data for r in log.records)
+    assert s["recorder"]["recorded"] == len(log.records)
+    assert s["unauthenticated_messages"] == 0

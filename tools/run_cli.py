@@ -111,6 +111,13 @@ def _schedule(path):
     return str(Path(path).resolve())
 
 
+def _refused(summary) -> int:
+    """Messages refused for their tag: by worldsim, the agents and the recorder."""
+    agents = sum(a.get("unauthenticated", 0) for a in summary.get("agents", {}).values() if a)
+    rec = (summary.get("recorder") or {}).get("unauthenticated", 0)
+    return summary.get("unauthenticated_messages", 0) + agents + rec
+
+
 def cmd_run(args) -> int:
     from viscover.tools.fileio import CliError, atomic_write_json
     from viscover.tools.launcher import RunOptions, run_distributed
@@ -168,7 +175,8 @@ def cmd_run(args) -> int:
     print(f"{pb.scenario.name} over {args.transport} ({args.mode}, {args.comm}): {status} after "
           f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
           f"{summary['violations']}; messages sent per agent "
-          f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
+          f"{(np.mean(msgs) if msgs else 0):.0f} (mean); authentication "
+          f"{summary.get('authentication', 'off')}, {_refused(summary)} refused")
     if args.record:
         print(f"recorded {args.record}")
     return 0
