@@ -316,6 +316,7 @@ class AuthCodec(Codec):
         self._pre = self.keys.prefix + "/"
         self._disc = self.keys.discovery()
         self._me = keyring.me.encode()
+        self._routes: dict[str, tuple] = {}
         #: payloads refused because of their tag (missing, malformed, wrong)
         self.rejected = 0
         #: messages sealed and opened (for the benchmark's per-message costs)
@@ -333,7 +334,17 @@ class AuthCodec(Codec):
     # -- who writes and reads what ---------------------------------------------------
     def _route(self, key: str):
         """(author, recipient) a key implies: author None if the body names it
-        (discovery), recipient None if it goes to many."""
+        (discovery), recipient None if it goes to many. Cached for the run's own keys
+        (bounded by the roster), never for others."""
+        hit = self._routes.get(key)
+        if hit is not None:
+            return hit
+        route = self._parse_route(key)
+        if route[0] is not None and all(p is None or self.ring.known(p) for p in route):
+            self._routes[key] = route
+        return route
+
+    def _parse_route(self, key: str):
         if not key.startswith(self._pre):
             return None, None
         parts = key[len(self._pre):].split("/")
@@ -400,14 +411,10 @@ class AuthCodec(Codec):
         if colon < 2:
             raise self._fail("malformed tag")
         scheme, author = tagstr[:1], tagstr[1:colon].decode("ascii", "replace")
-        try:
-            tag = _unb64(tagstr[colon + 1:])
-        except (binascii.Error, ValueError):
-            raise self._fail("malformed tag") from None
-        if _b64(tag) != tagstr[colon + 1:]:
-            # base64 ignores stray characters and the unused low bits of the last one: only
-            # the canonical text of a tag is one, so that a copy of a message is a copy
-            raise self._fail("malformed tag")
+        text = tagstr[colon + 1:]
+        # MACs are compared as their base64 text: base64 decoding ignores stray characters
+        # and the unused low bits of the last one, and only the canonical text of a tag is
+        # one (so that a copy of a message is a byte-for-byte copy)
         ring = self.ring
         if not ring.known(author):
             raise self._fail(f"tag of an unknown principal {author!r}")
@@ -418,18 +425,22 @@ class AuthCodec(Codec):
             raise self._fail(f"{author!r} may not write on {key}")
         a = author.encode()
         if ring.scheme == "run":
-            ok = scheme == b"r" and hmac.compare_digest(
-                tag, hmac.digest(ring.run_key, self._context(b"r", key, a, b"*", body), "sha256"))
+            ok = scheme == b"r" and hmac.compare_digest(text, _b64(hmac.digest(
+                ring.run_key, self._context(b"r", key, a, b"*", body), "sha256")))
         elif scheme == b"p":
             if recipient is None:  # a discovery reply: for the querier, us
                 recipient = ring.me
             k = ring.pair_key(author, recipient)
-            ok = k is not None and hmac.compare_digest(
-                tag, hmac.digest(k, self._context(b"p", key, a, recipient.encode(), body), "sha256"))
+            ok = k is not None and hmac.compare_digest(text, _b64(hmac.digest(
+                k, self._context(b"p", key, a, recipient.encode(), body), "sha256")))
         elif scheme == b"s":
             pub = ring.public.get(author)
             ok = False
-            if pub is not None and len(tag) == 64:
+            try:
+                tag = _unb64(text)
+            except (binascii.Error, ValueError):
+                tag = b""
+            if pub is not None and len(tag) == 64 and _b64(tag) == text:
                 from nacl.exceptions import BadSignatureError
 
                 try:
