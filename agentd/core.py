@@ -424,6 +424,9 @@ class AgentCore:
             self.counters.drop()
             return
         if self.cfg.mode is Mode.REALTIME:
+            if self.rt_state is not None and st.tick < self.rt_state.tick:
+                self.counters.drop()  # older than the state in use: a replay
+                return
             self._rt_on_state(st, now)
             return
         if not self.world_alive and self.world_gone_since is not None:

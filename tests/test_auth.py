@@ -358,3 +358,27 @@ def test_the_memory_transport_authenticates_through_the_same_codec(tmp_path):
     assert all(b'"auth"' not in r.data for r in log.records)
     assert s["recorder"]["recorded"] == len(log.records)
     assert s["unauthenticated_messages"] == 0
+
+
+def test_realtime_replays_of_older_states_positions_and_commands_are_dropped(pb):
+    from viscover.control.options import Mode
+
+    a = Agent(pb, 0, mode=Mode.REALTIME)
+    p0 = tuple(pb.scenario.agents[0])
+    a.msg(KEYS.state(0), m.State(agent=0, tick=5, position=p0))
+    a.msg(KEYS.state(0), m.State(agent=0, tick=3, position=(p0[0] + 1, p0[1])))
+    assert a.core.rt_state.tick == 5
+    a.feed(Liveliness(KEYS.alive_agent(1), True))
+    p1 = tuple(pb.scenario.agents[1])
+    a.msg(KEYS.pos(0, 1), m.Position(sender=1, tick=9, position=p1, listen=[1.0] * 16))
+    a.msg(KEYS.pos(0, 1), m.Position(sender=1, tick=2, position=(p1[0] + 1, p1[1]),
+                                     listen=[1.0] * 16))
+    assert tuple(a.core.rt_seen[1][0]) == p1 and a.core.counters.dropped == 2
+    w = World(pb, mode=Mode.REALTIME)
+    for k in range(4):
+        w.feed(Liveliness(KEYS.alive_agent(k), True))
+    c = m.Command(sender=1, tick=7, velocity=(0.1, 0.0), centroid=p1, position=p1, mass=1,
+                  rho=1, certified=True)
+    w.feed(Message(KEYS.cmd(1), m.encode(c)))
+    w.feed(Message(KEYS.cmd(1), m.encode(c.model_copy(update={"tick": 4, "velocity": (0.0, 0.0)}))))
+    assert w.core.cmds[1].tick == 7
