@@ -16,6 +16,8 @@ stall or end a run:
 * ``replay_old``: genuine messages of earlier ticks, again on their own keys;
 * ``replay_moved``: genuine messages of the open tick on other agents' keys;
 * ``forged_tag``: messages with an ``auth`` member that is not a valid tag;
+* ``tokens`` (once): liveliness tokens for ids of the roster that are not in the run
+  (``absent``) and for id 77 (tokens carry no tag);
 * ``junk`` (once): big payloads on a key of the run that is no channel of it, and
   oversized ones on a known channel.
 
@@ -43,7 +45,7 @@ __all__ = ["Rogue"]
 class Rogue(threading.Thread):
     def __init__(self, endpoint: str, scenario: dict, *, conf: zenoh.Config | None = None,
                  codec=None, start_tick: int = 3, period: float = 0.03, junk_mb: int = 4,
-                 junk_count: int = 10):
+                 junk_count: int = 10, absent=()):
         super().__init__(name="rogue", daemon=True)
         self.conf = conf if conf is not None else client_config([endpoint])
         self.agents = [tuple(p) for p in scenario["agents"]]
@@ -52,6 +54,7 @@ class Rogue(threading.Thread):
         self.start_tick = start_tick
         self.period = period
         self.junk = (junk_mb, junk_count)
+        self.absent = list(absent)
         self.stop_event = threading.Event()
         self.keys: RunKeys | None = None
         self.tick = -1
@@ -162,10 +165,12 @@ class Rogue(threading.Thread):
         k = self.keys
         mb, count = self.junk
         big = b"x" * (mb * 1024 * 1024)
+        block = zenoh.CongestionControl.BLOCK  # all of it, not what zenoh may drop
         for _ in range(count):
-            s.put(f"{k.prefix}/junk/blob", big)
-            s.put(k.pos(0, 1), b'{"kind":"pos","pad":"' + b"y" * 200_000 + b'"}')
-            s.put(f"{k.prefix}/foo", b'{"kind":"world","status":"done"}')
+            s.put(f"{k.prefix}/junk/blob", big, congestion_control=block)
+            s.put(k.pos(0, 1), b'{"kind":"pos","pad":"' + b"y" * 200_000 + b'"}',
+                  congestion_control=block)
+            s.put(f"{k.prefix}/foo", b'{"kind":"world","status":"done"}', congestion_control=block)
             self.sent["junk"] += 3
 
     def run(self) -> None:
@@ -178,6 +183,9 @@ class Rogue(threading.Thread):
                                                         self.tick < self.start_tick):
                     self.stop_event.wait(0.01)
                 junked = False
+                tokens = [s.liveliness().declare_token(self.keys.alive_agent(i))
+                          for i in [*self.absent, 77]]
+                self.sent["tokens"] += len(tokens)
                 while not self.stop_event.is_set():
                     t = self.tick
                     for name, key, payload in self._forgeries(t):
@@ -188,6 +196,8 @@ class Rogue(threading.Thread):
                         self._junk(s)
                         junked = True
                     self.stop_event.wait(self.period)
+                for tok in tokens:
+                    tok.undeclare()
                 sub.undeclare()
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             self.error = exc

@@ -56,6 +56,8 @@ def _check_held(ref, att, rogue, mcap):
           f"recorder {att['recorder']}")
     assert rogue.error is None, rogue.error
     assert rogue.sent["far"] > 20 and rogue.sent["done"] > 5 and rogue.queries > 5
+    assert rogue.sent["tokens"] == 1                         # id 77's: ignored
+    assert att["live_agents"] == [0, 1, 2, 3]
     # the run went on to its tick limit, neither ended nor 'converged' by a forgery
     assert att["ticks"] == STEPS and not att["converged"]
     fp, rp = np.array(att["final_positions"]), np.array(ref["final_positions"])
