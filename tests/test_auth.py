@@ -12,7 +12,7 @@ import pytest
 from viscover.agentd.compute import run_job
 from viscover.agentd.core import AgentConfig, AgentCore, Phase
 from viscover.bus.events import (Compute, Computed, Exit, Finalize, Liveliness, Message, Put,
-                                 QueryArrived)
+                                 QueryArrived, Timer)
 from viscover.control.options import Comm
 from viscover.control.problem import load_scenario
 from viscover.protocol import messages as m
@@ -382,3 +382,62 @@ def test_realtime_replays_of_older_states_positions_and_commands_are_dropped(pb)
     w.feed(Message(KEYS.cmd(1), m.encode(c)))
     w.feed(Message(KEYS.cmd(1), m.encode(c.model_copy(update={"tick": 4, "velocity": (0.0, 0.0)}))))
     assert w.core.cmds[1].tick == 7
+
+
+def _state_ticks(out, i):
+    return [m.decode(strip(a.payload), m.State).tick for a in out
+            if isinstance(a, Put) and a.key == KEYS.state(i)]
+
+
+def test_a_token_nobody_answers_for_stalls_the_barrier_one_grace_at_most(pb):
+    """Liveliness tokens carry no tag: one forged for an absent agent of the roster (here
+    the spawned id 4) is waited for at most ``join_grace``; then it is only challenged
+    with states, and a token declared again is not waited for at all. The real agent gets
+    in with its first tagged command for one of those states."""
+    from viscover.control.options import Mode  # noqa: F401 - lockstep is the default
+
+    sec = RunSecrets(RUN, 5)
+    w = WorldCore(pb, KEYS, config=WorldConfig(join_grace=10.0), codec=_world_codec(sec),
+                  routerless=True, spawns={4: (6.0, 4.0)})
+    w.start(0.0)
+    agents = pb.scenario.agents
+    codecs = {k: AuthCodec(sec.keyring(k)) for k in range(5)}
+
+    def feed(ev, at):
+        return w.handle(ev, at)
+
+    def cmd(k, t, at):
+        pos = tuple(agents[k]) if k < 4 else (6.0, 4.0)
+        c = m.Command(sender=k, tick=t, velocity=(0.0, 0.0), centroid=(0.0, 0.0), position=pos,
+                      mass=1, rho=1, certified=True)
+        return feed(Message(KEYS.cmd(k), codecs[k].encode(c, key=KEYS.cmd(k))), at)
+    for k in range(4):
+        feed(Liveliness(KEYS.alive_agent(k), True), 0.0)
+    for k in range(4):
+        cmd(k, 0, 0.1)
+    assert w.t == 1 and not w.unproven                    # all four answered: members
+    feed(Liveliness(KEYS.alive_agent(4), True), 0.2)      # forged: nobody behind it
+    for k in range(4):
+        cmd(k, 1, 0.3)
+    assert w.t == 2 and 4 in w.barrier                    # waited for, as any joiner
+    for k in range(4):
+        cmd(k, 2, 0.4)
+    assert w.t == 2 and w.deadline() == pytest.approx(10.2)
+    out = feed(Timer(), 10.2)                             # one grace, then no longer
+    assert w.t == 3 and 4 not in w.alive and 4 in w.candidates
+    assert _state_ticks(out, 4) == [3]                    # challenged with every state
+    feed(Liveliness(KEYS.alive_agent(4), False), 10.3)
+    feed(Timer(), 12.0)
+    feed(Liveliness(KEYS.alive_agent(4), True), 12.1)     # declared again: not waited for
+    out = []
+    for k in range(4):
+        out += cmd(k, 3, 12.2)
+    assert w.t == 4 and 4 not in w.barrier and _state_ticks(out, 4) == [4]
+    epoch = w.joins
+    cmd(4, 2, 12.3)                                       # older than its challenges: nothing
+    assert 4 not in w.alive
+    cmd(4, 4, 12.4)                                       # the real agent 4 answers
+    assert 4 in w.alive and w.joins == epoch + 1 and np.allclose(w.pos[4], (6.0, 4.0))
+    for k in range(4):
+        cmd(k, 4, 12.5)
+    assert w.t == 5 and 4 in w.barrier

@@ -19,6 +19,16 @@ nobody is integrated). When a router is back, the open tick's states are resent
 (``bus.outage.RESEND_AFTER``, then every ``RESEND_EVERY`` until the tick completes), and
 agents whose tokens did not come back are dropped (``RECONCILE_AFTER``).
 
+Joins (lockstep): a liveliness token carries no tag, so it alone cannot make anybody a
+member for long. A member that joined by its token (at the start, or later) is waited
+for in the barrier as before, but if no command with a valid tag for a tick sent to it
+since comes within ``join_grace`` seconds (a forged token of an absent agent of the
+roster: nobody stands behind it), it is no longer waited for: it becomes a *candidate*,
+which gets every tick's state (a challenge) and is admitted again from the tick after
+its first command for one of them (an older command would be a replay). A later token
+of such an id makes it a candidate at once, so a forger cycling tokens costs the run one
+grace per id. Honest joiners answer within the grace and see no difference.
+
 Safety: a command that would put an agent closer than delta to a wall (Theorem 1 says
 the control law never does) is refused and counted (``unsafe_commands``); violations of
 Q_delta in the trajectory are counted too, never clamped silently.
@@ -73,6 +83,7 @@ class WorldConfig:
     sensor_range: float | None = None
     router_timeout: float = 300.0
     collect_for: float = 1.0          # seconds to collect the last counters after "done"
+    join_grace: float = 30.0          # lockstep: seconds a joiner may stay silent (Joins)
 
 
 class WorldCore:
@@ -120,6 +131,11 @@ class WorldCore:
         self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
         self.departures = outage.Departures(self.link)
         self.alive: set[int] = set()
+        # lockstep joins (module docstring): member -> [since, first tick sent or None];
+        # candidate -> first tick sent (or None); ids that let a grace pass
+        self.unproven: dict[int, list] = {}
+        self.candidates: dict[int, int | None] = {}
+        self.suspects: set[int] = set()
         self.phase = WorldPhase.WAITING
         self.started_at = now
         self.run_began = now
@@ -195,6 +211,8 @@ class WorldCore:
             times.append(self.rt_next)
         if self.phase is WorldPhase.FINISHING:
             times.append(self.finished_at + self.cfg.collect_for)
+        if self.phase is WorldPhase.RUNNING and self.unproven and self.link.up:
+            times.append(min(u[0] for u in self.unproven.values()) + self.cfg.join_grace)
         times = [t for t in times if t is not None]
         return min(times) if times else None
 
@@ -236,6 +254,9 @@ class WorldCore:
             return
         if self.phase is not WorldPhase.RUNNING:
             return
+        if self.cfg.mode is Mode.LOCKSTEP and not self._proof(sender, msg.tick):
+            self.dropped += 1  # a candidate's command moves nothing: it joins next tick
+            return
         if self.cfg.mode is Mode.REALTIME:
             old = self.cmds.get(sender)
             if old is not None and msg.tick < old.tick:
@@ -258,6 +279,12 @@ class WorldCore:
             return
         if up:
             self.departures.returned(k)
+            lockstep = self.cfg.mode is Mode.LOCKSTEP
+            if lockstep and k not in self.alive and k in self.suspects:
+                self._challenge(k)  # silent once already: challenged, not waited for
+                return
+            if lockstep and k not in self.alive:
+                self.unproven[k] = [now, None]
             if self.cfg.mode is Mode.REALTIME and k not in self.alive:
                 self.cmds.pop(k, None)  # a restarted agent counts its ticks from 0 again
             if self.phase is not WorldPhase.WAITING and k not in self.alive:
@@ -268,7 +295,55 @@ class WorldCore:
         else:
             self.departures.deleted(k, now)  # a departure once the link is seen up
 
+    # -- joins (lockstep; see the module docstring) -----------------------------------------
+    def _proof(self, k: int, tick: int) -> bool:
+        """A validly tagged command of ``k`` for ``tick``: does it count (True), or is ``k``
+        a candidate (False)? A first answer to a state sent since a join is a proof."""
+        if k in self.candidates:
+            first = self.candidates[k]
+            if first is not None and first <= tick <= self.t:
+                del self.candidates[k]
+                self.suspects.discard(k)
+                self.joins += 1  # tells agents to distrust their completeness radii
+                log.info("agent %d answered: a member again from the next tick (epoch %d)",
+                         k, self.joins)
+                self.alive.add(k)
+            return False
+        u = self.unproven.get(k)
+        if u is not None and u[1] is not None and tick >= u[1]:
+            del self.unproven[k]
+        return True
+
+    def _challenge(self, k: int) -> None:
+        if k in self.candidates:
+            return
+        self.candidates[k] = None
+        if self.phase is WorldPhase.RUNNING:
+            self._publish_states(self.t, self.max_step, only=[k])
+
+    def _silenced(self, now: float) -> None:
+        """Members that said nothing for ``join_grace`` since they joined: candidates.
+        (Never without a router: nobody can answer then; the grace restarts when back.)"""
+        if not self.link.up:
+            return
+        late = sorted(k for k, u in self.unproven.items() if now >= u[0] + self.cfg.join_grace)
+        for k in late:
+            del self.unproven[k]
+            if k in self.alive:
+                log.warning("agent %d sent no command %.0f s after joining: not waited for "
+                            "until it does", k, self.cfg.join_grace)
+                self.suspects.add(k)
+                self.alive.discard(k)
+                self.candidates.setdefault(k, None)
+        if late:
+            self._barrier_progress(now)  # the next tick's states challenge them
+            for k in late:
+                if self.candidates.get(k, 0) is None and self.phase is WorldPhase.RUNNING:
+                    self._publish_states(self.t, self.max_step, only=[k])
+
     def _depart(self, k: int) -> None:
+        self.unproven.pop(k, None)
+        self.candidates.pop(k, None)
         if k in self.alive:
             self.alive.discard(k)
             self._density_sent.pop(k, None)  # a restarted agent needs the density again
@@ -282,6 +357,8 @@ class WorldCore:
             self.outages += 1
         elif change is not None:
             log.warning("router back: resending the open tick")
+            for u in self.unproven.values():
+                u[0] = now  # joiners could not answer meanwhile
             self.resend_at = now + outage.RESEND_AFTER     # clients need a moment
             self.reconcile_at = now + outage.RECONCILE_AFTER  # then whoever is not back is gone
             self.rt_last = now
@@ -300,6 +377,8 @@ class WorldCore:
         if self.phase is WorldPhase.FINISHING and now >= self.finished_at + self.cfg.collect_for:
             self._finish_now(self.exit_code if self.exit_code is not None else EXIT_OK)
             return
+        if self.phase is WorldPhase.RUNNING and self.unproven:
+            self._silenced(now)
         if self.reconcile_at is not None and now >= self.reconcile_at:
             self._reconcile(now)
         if self.resend_at is not None and now >= self.resend_at:
@@ -346,6 +425,8 @@ class WorldCore:
                                              stamp_ns=self._stamp(now)))
         self.run_began = now
         self.rt_last = now
+        for u in self.unproven.values():
+            u[0] = now  # the grace runs from the start
         self._open(0, now)
 
     def _open(self, t: int, now: float) -> None:
@@ -488,7 +569,12 @@ class WorldCore:
             self.density_spec = self.schedule[tick]
             self._put(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
                                                            stamp_ns=now))
-        for i in sorted(self.alive) if only is None else only:
+        for i in sorted(self.alive | set(self.candidates)) if only is None else only:
+            u = self.unproven.get(i)
+            if u is not None and u[1] is None:
+                u[1] = tick
+            if i in self.candidates and self.candidates[i] is None:
+                self.candidates[i] = tick
             p = self.pos[i]
             dens = None
             if self._density_sent.get(i, 0) != self.density_version:
