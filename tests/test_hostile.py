@@ -187,3 +187,19 @@ def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path
         assert h.encode() not in blob and bytes.fromhex(h) not in blob
         assert all(h.encode() not in c for c in cmdlines)
     assert all(b"--key-file" in c for c in cmdlines)
+
+
+def test_a_forged_liveliness_token_holds_the_run_one_grace_at_most(tmp_path):
+    """Tokens carry no tag: the rogue declares one for id 4, an agent worldsim may spawn
+    at a tick the run never reaches. worldsim waits for it one --join-grace (1 s here),
+    then only challenges it; the outcome is the undisturbed run's."""
+    d = scenario_dict(SCENE)
+    kw = dict(spawn=[(10**6, 6.0, 4.0)], join_grace=1.0)
+    ref, _, _ = _run(tmp_path, "tref", **kw)
+    att, r, _ = _run(tmp_path, "tatt", rogue=lambda launch: Rogue(launch.endpoint, d, absent=[4]),
+                     **kw)
+    assert r.error is None and r.sent["tokens"] == 2
+    assert att["ticks"] == STEPS and att["live_agents"] == [0, 1, 2, 3]
+    assert np.abs(np.array(att["trajectory"]) - np.array(ref["trajectory"])).max() <= 1e-9
+    assert att["wall_time_s"] < 2 * ref["wall_time_s"] + 1.0, (att["wall_time_s"],
+                                                              ref["wall_time_s"])

@@ -97,7 +97,8 @@ class MemoryRun:
         self.world_cfg = WorldConfig(
             mode=Mode.LOCKSTEP, steps=opts.steps, safety=Controller(opts.controller) is Controller.VLVC,
             sensor=opts.sensor if sensed else None, beams=opts.beams,
-            sensor_range=opts.sensor_range)
+            sensor_range=opts.sensor_range,
+            **({} if getattr(opts, "join_grace", None) is None else {"join_grace": opts.join_grace}))
         spawns = {self.n0 + k: (x, y) for k, (_, x, y) in enumerate(opts.spawn)}
         schedule = load_density_schedule(opts.density_schedule) if opts.density_schedule else None
         self.schedule = sorted([(t, "spawn", self.n0 + k) for k, (t, _, _) in enumerate(opts.spawn)] +

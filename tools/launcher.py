@@ -72,6 +72,7 @@ class RunOptions:
     workers: int | None = None           # memory transport: cell jobs on this many cores
     insecure: bool = False               # no authentication (plain messages)
     key_scheme: str = "agent"            # "agent": per-agent keys; "run": one shared key
+    join_grace: float | None = None      # worldsim --join-grace (None: its default, 30 s)
 
 
 def make_secrets(opts: RunOptions, run_id: str, n_agents: int):
@@ -171,6 +172,8 @@ class Launch:
                *self._key_args("w"), *self._zenoh_args("world"), *self._router_timeout_args()]
         if o.steps is not None:
             cmd += ["--steps", str(o.steps)]
+        if o.join_grace is not None:
+            cmd += ["--join-grace", repr(float(o.join_grace))]
         if o.record:
             cmd += ["--record", str(o.record)]
         if not o.foxglove:

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-safety", action="store_true",
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
+    ap.add_argument("--join-grace", type=_number("--join-grace", minimum=0), default=30.0,
+                    help="lockstep: seconds the barrier waits for a joiner's first command; a "
+                         "token nobody answers for (a forged one) holds the run no longer")
     ap.add_argument("--router-timeout", type=_number("--router-timeout", minimum=0), default=300.0,
                     help="seconds to hold the run without a router before ending it "
                          "(exit status 3; the MCAP is finished)")
@@ -119,7 +122,7 @@ def main(argv=None) -> int:
     config = WorldConfig(mode=Mode(args.mode), steps=args.steps, start_timeout=args.start_timeout,
                          hz=args.hz, time_scale=args.time_scale, safety=not args.no_safety,
                          sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
-                         router_timeout=args.router_timeout)
+                         router_timeout=args.router_timeout, join_grace=args.join_grace)
     import zenoh
 
     from viscover.bus import client_config
