@@ -139,6 +139,8 @@ class Stats(_Msg):
     extra_msgs: int = Field(default=0, ge=0, description="exact, lu: bisector pieces and "
                             "views sent (the second exchange)")
     extra_bytes: int = Field(default=0, ge=0)
+    unauthenticated: int = Field(default=0, ge=0, description="of the dropped: messages and "
+                                 "queries without a valid authentication tag")
     per_peer: Annotated[dict[str, PeerCount], Field(max_length=4096)] = Field(default_factory=dict)
 
 

@@ -111,6 +111,13 @@ def _schedule(path):
     return str(Path(path).resolve())
 
 
+def _refused(summary) -> int:
+    """Messages refused for their tag: by worldsim, the agents and the recorder."""
+    agents = sum(a.get("unauthenticated", 0) for a in summary.get("agents", {}).values() if a)
+    rec = (summary.get("recorder") or {}).get("unauthenticated", 0)
+    return summary.get("unauthenticated_messages", 0) + agents + rec
+
+
 def cmd_run(args) -> int:
     from viscover.tools.fileio import CliError, atomic_write_json
     from viscover.tools.launcher import RunOptions, run_distributed
@@ -148,7 +155,8 @@ def cmd_run(args) -> int:
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
-                      foxglove_view=args.foxglove)
+                      foxglove_view=args.foxglove, insecure=args.insecure,
+                      key_scheme=args.keys)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -173,7 +181,8 @@ def cmd_run(args) -> int:
     print(f"{pb.scenario.name} over {args.transport} ({args.mode}, {args.comm}): {status} after "
           f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
           f"{summary['violations']}; messages sent per agent "
-          f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
+          f"{(np.mean(msgs) if msgs else 0):.0f} (mean); authentication "
+          f"{summary.get('authentication', 'off')}, {_refused(summary)} refused")
     if args.record:
         print(f"recorded {args.record}")
     return 0
@@ -338,6 +347,12 @@ def add_commands(sub) -> None:
                    help="stop agent ID cleanly at TICK (repeatable)")
     r.add_argument("--density-schedule", metavar="FILE",
                    help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
+    r.add_argument("--keys", choices=["agent", "run"], default="agent",
+                   help="message authentication: agent = per-agent keys, each agent can speak "
+                        "only for itself (default); run = one shared run key, which stops "
+                        "outsiders only (see README, Threat model)")
+    r.add_argument("--insecure", action="store_true",
+                   help="no message authentication (plain JSON; for comparison)")
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")
