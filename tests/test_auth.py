@@ -441,3 +441,25 @@ def test_a_token_nobody_answers_for_stalls_the_barrier_one_grace_at_most(pb):
     for k in range(4):
         cmd(k, 4, 12.5)
     assert w.t == 5 and 4 in w.barrier
+
+
+@pytest.mark.parametrize("kind", ["frontier", "view"])
+def test_the_second_exchange_is_sealed_sender_to_recipient(secrets_, kind):
+    """exact's bisector pieces and lu's views: only their sender can write them, on the
+    key that names it, and the largest view lu may send still opens."""
+    c = _codecs(secrets_)
+    key = getattr(KEYS, kind)(2, 1)
+    if kind == "frontier":
+        msg = m.Frontier(sender=1, tick=3, owner=(1.0, 2.0), segments=[((0.0, 0.0), (1.0, 1.0))])
+        model = m.Frontier
+    else:
+        ring = [(float(i), float(i % 7)) for i in range(6000)]  # over MAX_PAYLOAD
+        msg = m.View(sender=1, tick=3, owner=(1.0, 2.0), polygon=ring)
+        model = m.View
+    data = c[1].encode(msg, key=key)
+    assert kind == "frontier" or len(data) > m.MAX_PAYLOAD
+    assert c[2].decode(data, model, key=key) == msg
+    with pytest.raises(AuthError):
+        c[2].decode(data, model, key=getattr(KEYS, kind)(2, 0))   # moved to another sender
+    with pytest.raises(AuthError):
+        c[0].open(c[0].encode(msg.model_copy(update={"sender": 0}), key=key), key=key)
