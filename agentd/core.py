@@ -178,6 +178,7 @@ class AgentCore:
                 raise ValueError(f"--controller {name} needs the map (--map known): its "
                                  "terms are integrals over Q_delta's walls")
         self.pb = problem
+        self._region_box = tuple(problem.env.region.bounds)  # a GEOS call per message otherwise
         self.id = int(agent_id)
         self.keys = keys
         self.cfg = config
@@ -335,7 +336,7 @@ class AgentCore:
         """A position anybody could hold: inside Q for this paper's controller (which
         keeps everyone in Q_delta), inside Q's bounding box for the baselines."""
         x, y = position
-        minx, miny, maxx, maxy = self.pb.env.region.bounds
+        minx, miny, maxx, maxy = self._region_box
         if not (minx <= x <= maxx and miny <= y <= maxy):
             return False
         if self.cfg.controller is Controller.VLVC and self.cfg.map_mode is MapMode.KNOWN:

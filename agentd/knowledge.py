@@ -109,6 +109,16 @@ def as_samples(values) -> np.ndarray:
 _SIN_A, _COS_A = np.sin(_THETA), np.cos(_THETA)
 _SIN_B, _COS_B = np.sin(_THETA + _ALPHA), np.cos(_THETA + _ALPHA)
 _NEXT = (np.arange(DIRECTIONS) + 1) % DIRECTIONS
+# apex of the support lines k and k+1: ax = (h_k sin b_k - h_k+1 sin a_k) / sin(alpha),
+# ay = (h_k+1 cos a_k - h_k cos b_k) / sin(alpha), as one (2K, K) matrix (a swarm builds
+# thousands of these a tick: one matmul instead of a dozen small array operations)
+_APEX = np.zeros((2 * DIRECTIONS, DIRECTIONS))
+_k = np.arange(DIRECTIONS)
+_APEX[_k, _k] = _SIN_B / _SIN_ALPHA
+_APEX[_k, _NEXT] = -_SIN_A / _SIN_ALPHA
+_APEX[DIRECTIONS + _k, _NEXT] = _COS_A / _SIN_ALPHA
+_APEX[DIRECTIONS + _k, _k] = -_COS_B / _SIN_ALPHA
+del _k
 
 
 class Support:
@@ -120,12 +130,14 @@ class Support:
 
     def __init__(self, samples):
         h = as_samples(samples)
-        hn = h[_NEXT]
-        ax = (h * _SIN_B - hn * _SIN_A) / _SIN_ALPHA
-        ay = (hn * _COS_A - h * _COS_B) / _SIN_ALPHA
-        norm = np.hypot(ax, ay)
-        self.tab = np.stack([h, ax, ay, norm, np.mod(np.arctan2(ay, ax), _TWO_PI)])
-        self.hmax = float(norm.max())     # no bound anywhere exceeds this
+        tab = np.empty((5, DIRECTIONS))
+        tab[0] = h
+        np.matmul(_APEX, h, out=tab[1:3].reshape(-1))   # the apexes, linear in h
+        np.hypot(tab[1], tab[2], out=tab[3])
+        np.arctan2(tab[2], tab[1], out=tab[4])
+        np.mod(tab[4], _TWO_PI, out=tab[4])
+        self.tab = tab
+        self.hmax = float(tab[3].max())   # no bound anywhere exceeds this
         self.hmin = float(h.min())        # and none is below this (a + b >= 1 in a gap)
 
     @property
