@@ -1,0 +1,197 @@
+"""From points to robots: the robots' physics, sensing and network faults as run options.
+
+:class:`RobotModel` is what worldsim (the physics), the in-process simulation and the
+agents must agree on. Its default is today's point robot (single integrator, no limits,
+no noise): every run with the default is bit for bit the run it was before.
+
+* ``dynamics``: ``single`` (dp/dt = u) or ``unicycle`` (a differential-drive robot with
+  pose (x, y, theta), driven through the near-identity diffeomorphism: the agent controls
+  the point z = (x, y) + l (cos theta, sin theta) at ``lookahead`` l ahead of the axle, as
+  Robotarium's ``si_to_uni`` mappings do; see :mod:`worldsim.dynamics`).
+* ``vmax`` (length unit / s), ``wmax`` (rad / s): speed and turn-rate limits. A command is
+  scaled as a whole (direction kept), never clipped per component.
+* ``radius``: the body's radius R (None: delta); two robots closer than 2R touch.
+* ``safety``: ``none`` or ``barrier`` (worldsim's barrier certificate, :mod:`worldsim.barrier`).
+* ``position_noise`` sigma, ``noise_seed``: each robot localizes itself with an isotropic
+  Gaussian error (sigma per axis), drawn per (seed, tick, robot); it uses that estimate for
+  its own cell and sends it to the others.
+* ``delta_margin`` M: the agents contract Q by delta + M (worldsim still checks the true
+  delta). A unicycle adds its lookahead l to it (:attr:`agent_margin`).
+
+:class:`NetFaults` is the lossy, late network: each position message between agents is
+lost with probability ``loss`` and otherwise late by a uniform random time in [0, ``delay``]
+seconds, seeded.
+
+Parsers raise :class:`control.options.OptionError` with one line naming the option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from .options import OptionError
+
+__all__ = ["RobotModel", "NetFaults", "DYNAMICS", "SAFETY", "DEFAULT_LOOKAHEAD",
+           "agent_problem", "noise_margin", "parse_delay", "check_robot_model",
+           "check_faults"]
+
+DYNAMICS = ("single", "unicycle")
+SAFETY = ("none", "barrier")
+#: Robotarium's projection distance (its robots' radius is about 0.055 m).
+DEFAULT_LOOKAHEAD = 0.05
+
+
+def _positive_or_none(name: str, v) -> None:
+    if v is None:
+        return
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+        raise OptionError(f"{name} must be a finite number > 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """The robots of a run (see the module docstring). The default is the point robot."""
+
+    dynamics: str = "single"
+    vmax: float | None = None
+    wmax: float | None = None
+    lookahead: float = DEFAULT_LOOKAHEAD
+    radius: float | None = None
+    safety: str = "none"
+    barrier_gain: float = 0.5
+    position_noise: float = 0.0
+    noise_seed: int = 0
+    delta_margin: float = 0.0
+
+    @property
+    def unicycle(self) -> bool:
+        return self.dynamics == "unicycle"
+
+    @property
+    def agent_margin(self) -> float:
+        """How much more than delta the agents contract Q by: the unicycle's lookahead
+        (the body's centre is within l of the controlled point) plus ``delta_margin``."""
+        return (self.lookahead if self.unicycle else 0.0) + self.delta_margin
+
+    def body_radius(self, delta: float) -> float:
+        return float(delta if self.radius is None else self.radius)
+
+    @property
+    def is_default(self) -> bool:
+        return self == RobotModel()
+
+    def replace(self, **changes) -> "RobotModel":
+        return dataclasses.replace(self, **changes)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def check_robot_model(model: RobotModel) -> RobotModel:
+    """The model, or OptionError naming the first bad option."""
+    if model.dynamics not in DYNAMICS:
+        raise OptionError(f"--dynamics must be one of {', '.join(DYNAMICS)}, got {model.dynamics!r}")
+    if model.safety not in SAFETY:
+        raise OptionError(f"--safety must be one of {', '.join(SAFETY)}, got {model.safety!r}")
+    _positive_or_none("--vmax", model.vmax)
+    _positive_or_none("--wmax", model.wmax)
+    _positive_or_none("--lookahead", model.lookahead)
+    _positive_or_none("--robot-radius", model.radius)
+    if model.wmax is not None and not model.unicycle:
+        raise OptionError("--wmax needs --dynamics unicycle (a point robot does not turn)")
+    if not (0.0 < model.barrier_gain <= 1.0):
+        raise OptionError(f"--barrier-gain must be in (0, 1], got {model.barrier_gain!r}")
+    for name, v in (("--position-noise", model.position_noise),
+                    ("--delta-margin", model.delta_margin)):
+        if not math.isfinite(v) or v < 0:
+            raise OptionError(f"{name} must be a finite number >= 0, got {v!r}")
+    return model
+
+
+def noise_margin(sigma: float, *, agents: int, ticks: int, risk: float = 1e-3) -> float:
+    """The margin m that keeps every true position in Q_delta with probability >= 1 - risk.
+
+    With a localization error e ~ N(0, sigma^2 I_2) drawn afresh each tick, a robot that
+    contracts by delta' = delta + m moves along a segment inside Q_delta' that starts at
+    its *estimate*; the true segment is that one shifted by -e, so its clearance is at
+    least delta' - |e|. It stays in Q_delta whenever |e| <= m. |e| is Rayleigh:
+    P(|e| > m) = exp(-m^2 / (2 sigma^2)); a union bound over agents x ticks gives
+    m = sigma * sqrt(2 ln(agents * ticks / risk)).
+
+    >>> round(noise_margin(0.01, agents=10, ticks=1000, risk=1e-3), 4)
+    0.0568
+    >>> noise_margin(0.0, agents=10, ticks=1000)
+    0.0
+    """
+    if sigma < 0 or agents < 1 or ticks < 1 or not (0 < risk < 1):
+        raise ValueError(f"need sigma >= 0, agents >= 1, ticks >= 1, 0 < risk < 1; got "
+                         f"{sigma!r}, {agents!r}, {ticks!r}, {risk!r}")
+    return float(sigma * math.sqrt(2.0 * math.log(agents * ticks / risk)))
+
+
+@dataclass(frozen=True)
+class NetFaults:
+    """Position messages between agents: lost with probability ``loss``, otherwise late
+    by a uniform random time in [0, ``delay``] seconds; decided per message from ``seed``."""
+
+    loss: float = 0.0
+    delay: float = 0.0
+    seed: int = 0
+
+    @property
+    def active(self) -> bool:
+        return self.loss > 0.0 or self.delay > 0.0
+
+
+def check_faults(f: NetFaults) -> NetFaults:
+    if not (0.0 <= f.loss < 1.0):
+        raise OptionError(f"--loss must be in [0, 1), got {f.loss!r}")
+    if not math.isfinite(f.delay) or f.delay < 0:
+        raise OptionError(f"--delay must be >= 0, got {f.delay!r}")
+    return f
+
+
+def parse_delay(text: str, *, dt: float) -> float:
+    """``--delay``: ``150ms`` (milliseconds) or ``2t`` (ticks of the scenario's dt) -> s.
+
+    >>> parse_delay("150ms", dt=0.1), parse_delay("2t", dt=0.1), parse_delay("0", dt=0.1)
+    (0.15, 0.2, 0.0)
+    """
+    s = str(text).strip().lower()
+    try:
+        if s.endswith("ms"):
+            v = float(s[:-2]) / 1000.0
+        elif s.endswith("ticks") or s.endswith("t"):
+            v = float(s.rstrip("ticks").rstrip("t")) * dt
+        elif float(s) == 0.0:
+            v = 0.0
+        else:
+            raise OptionError(f"--delay {text}: give a unit: MSms (e.g. 150ms) or TICKSt (e.g. 2t)")
+    except ValueError:
+        raise OptionError(f"--delay: expected MSms or TICKSt, got {text!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise OptionError(f"--delay must be >= 0, got {text!r}")
+    return round(v, 12)
+
+
+def agent_problem(problem, margin: float):
+    """The problem the agents plan in: Q contracted by delta + ``margin``.
+
+    ``margin`` 0 returns ``problem`` itself (the default runs are untouched). The
+    scenario is kept as it is (its ``delta`` is the true one, which worldsim checks);
+    only the environment changes. Raises OptionError when Q_{delta+margin} is empty."""
+    if margin <= 0:
+        return problem
+    from viscover.geometry import build_environment
+
+    from .problem import Problem
+
+    env = problem.env
+    region = env.region
+    new = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
+                            delta=env.delta + float(margin), arc_segments=env.arc_segments)
+    if new.free.is_empty:
+        raise OptionError(f"Q contracted by delta + {margin:g} = {env.delta + margin:g} is empty")
+    return Problem(scenario=problem.scenario, env=new, density=problem.density)
