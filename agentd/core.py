@@ -36,6 +36,7 @@ run and rejoins as a newcomer with its id.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
@@ -50,6 +51,7 @@ from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Livelin
                                  QueryDone, QueryReply, Reply, SetQueryables, Stop, Timer)
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode, OptionError, density_from_spec
+from viscover.control.robot import DEFAULT_LOOKAHEAD
 from viscover.protocol import messages as m
 from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
@@ -91,6 +93,13 @@ class AgentConfig:
     query_timeout: float = 5.0
     router_timeout: float = 300.0
     stats_every: int = 10
+    #: a unicycle's lookahead l: with a heading in the state, the agent controls the
+    #: point l ahead of the axle (``control.robot``); its cell lives in Q_{delta+l}
+    lookahead: float = DEFAULT_LOOKAHEAD
+    #: after a tick timeout, a cell the agent cannot certify: "query" (discover who is
+    #: there, as on any tick) or "justified" (no query: move only as far as what it
+    #: knows justifies, ``_justified``; a lossy radio spares a round trip)
+    on_loss: str = "query"
 
 
 @dataclass
@@ -115,6 +124,9 @@ class _Tick:
     radius: float = 0.0
     searched: bool = False
     query: "_Query | None" = None
+    heard_all: bool = True               # every contact's position came (broadcast's certificate)
+    timed_out: bool = False
+    stand_ins: tuple = ()                # ghosts computed at their last positions (on_loss)
 
 
 @dataclass
@@ -449,9 +461,17 @@ class AgentCore:
         return done
 
     # -- lockstep ------------------------------------------------------------------------
+    def _point(self, st: m.State) -> np.ndarray:
+        """Where this agent is, as its controller sees it: the position, or for a unicycle
+        (a heading in the state) the point ``lookahead`` ahead of its axle centre."""
+        p = np.asarray(st.position, dtype=float)
+        if st.heading is None:
+            return p
+        return p + self.cfg.lookahead * np.array([math.cos(st.heading), math.sin(st.heading)])
+
     def _open_tick(self, st: m.State, now: float) -> None:
         t = st.tick
-        p = np.asarray(st.position, dtype=float)
+        p = self._point(st)
         if self.cfg.comm is Comm.BROADCAST:
             self.know.begin_tick(t, p, st.max_step)
             # everyone of the scenario (worldsim waited for all of them) plus joiners,
@@ -521,6 +541,7 @@ class AgentCore:
 
     def _exchange_done(self) -> None:
         tk = self.open
+        tk.heard_all = not self._missing()
         box = self.inbox.pop(tk.t, {})
         for old in [k for k in self.inbox if k < tk.t]:
             del self.inbox[old]
@@ -529,7 +550,8 @@ class AgentCore:
             tk.known[k] = np.asarray(pm.position, float)
             self.know.record(k, pm.position, pm.listen)
         self.know.settle()  # contacts not heard from (timed out) are unknown now
-        if not tk.known and self.know.vouched() <= 0.0 and self.cfg.comm is Comm.NEIGHBORS:
+        if not tk.known and self.know.vouched() <= 0.0 and self.cfg.comm is Comm.NEIGHBORS and \
+                not (tk.timed_out and self.cfg.on_loss == "justified"):
             # knowing nobody, no cell can be certified (it needs 2 rho <= 0): its cell
             # would be the whole view, the costliest one there is (on a 4,600-edge strip
             # the sweep's depth complexity ran to millions of pairs), and is never used.
@@ -548,7 +570,15 @@ class AgentCore:
 
     def _compute(self, tk: _Tick) -> None:
         self.phase = Phase.COMPUTE
-        job = self._job(tk.p, tk.known, tk.scan)
+        known = tk.known
+        if tk.timed_out and self.cfg.on_loss == "justified":
+            # aim with the unheard contacts where they were last (stand-ins); the step is
+            # then shortened to what their motion since allows (_justified)
+            extra = {k: np.asarray(g[0], float) for k, g in self.know.ghosts.items()
+                     if k not in known}
+            tk.stand_ins = tuple(sorted(extra))
+            known = {**extra, **known}
+        job = self._job(tk.p, known, tk.scan)
         if job.scan is _NO_SCAN:
             self._on_computed_tick(tk, CellResult(ok=False, error="no scan"), self._now)
             return
@@ -576,12 +606,17 @@ class AgentCore:
             self._close_tick(now)
             return
         if self.cfg.comm is Comm.BROADCAST:
-            tk.certified = True
+            tk.certified = tk.heard_all  # everyone's position, or a cell that may be wrong
+            if not tk.certified:
+                self.counters.uncertified_cells += 1
             self._close_tick(now)
             return
         support = np.asarray(result.support)
-        tk.certified = self.know.certified(support, result.rho)
-        if tk.certified or (tk.searched and tk.radius >= tk.full):
+        tk.certified = self.know.certified(support, result.rho) and not tk.stand_ins
+        if not tk.certified:
+            self.counters.uncertified_cells += 1
+        if tk.certified or (tk.searched and tk.radius >= tk.full) or \
+                (tk.timed_out and self.cfg.on_loss == "justified"):
             self._close_tick(now)
             return
         if not tk.searched:
@@ -719,6 +754,8 @@ class AgentCore:
             self._sync_queryables()
         if not tk.certified and self.cfg.comm is Comm.NEIGHBORS:
             self.uncertified += 1
+        if not tk.certified and res is not None and res.ok:
+            res = self._justified(tk, res)
         data = self._command(tk.t, tk.p, res, tk.known, tk.certified, now)
         self.last_cmd = (tk.t, data)
         self._put(self.keys.cmd(self.id), data)
@@ -732,6 +769,51 @@ class AgentCore:
         if self.rejoin_wanted:
             self._rejoin(now)
         self._run_stashed(now)
+
+    def _justified(self, tk: _Tick, res: CellResult) -> CellResult:
+        """The move an uncertified cell allows: what certified knowledge justifies.
+
+        Certified knowledge at this tick: the positions heard (exact), each ghost g
+        (known before, unheard now) somewhere in the disc (g0, u), and everybody else
+        farther than C = ``know.isotropic``. The cell was computed from the heard positions
+        (and, with ``on_loss="justified"``, the ghosts' last positions), so it lies in
+        Q_delta, is star-shaped w.r.t. p, and the step already ends inside it. A point
+        p + t d of the step is in the agent's *true* cell if, in addition, it is closer
+        to p than to any possible position of the others:
+
+        * unknown agents: t <= C / 2;
+        * ghost (g0, u), w = g0 - p: t + u <= |t d - w|, i.e. t <= (|w|^2 - u^2) /
+          (2 (u + d . w)) when u + d . w > 0 (else no bound); a disc reaching p: t = 0.
+
+        The step keeps its direction and is shortened to the least of these (0: hold).
+        """
+        u = np.asarray(res.velocity, dtype=float)
+        speed = float(np.hypot(*u))
+        step = self.pb.scenario.dt * speed
+        if step == 0.0:
+            return res
+        d = u / speed
+        reach = max(0.0, self.know.isotropic / 2.0)
+        for k, (g, unc) in self.know.ghosts.items():
+            if k in tk.known:
+                continue
+            w = np.asarray(g, dtype=float) - tk.p
+            ww = float(w @ w)
+            if unc * unc >= ww:
+                reach = 0.0
+                break
+            den = 2.0 * (unc + float(d @ w))
+            if den > 0.0:
+                reach = min(reach, (ww - unc * unc) / den)
+        if step <= reach:
+            return res
+        if reach <= 0.0:
+            self.counters.held += 1
+            reach = 0.0
+        else:
+            self.counters.shrunk += 1
+        scale = reach / step
+        return dataclasses.replace(res, velocity=(float(u[0] * scale), float(u[1] * scale)))
 
     def _command(self, t: int, p, res: CellResult | None, known, certified: bool,
                  now: float) -> bytes:
@@ -878,8 +960,10 @@ class AgentCore:
         tk = self.open
         if tk is not None and self.phase is Phase.EXCHANGE and tk.deadline is not None \
                 and now >= tk.deadline:
-            log.warning("tick %d: no position from %s after %.0fs; going on without",
+            log.warning("tick %d: no position from %s after %.3gs; going on without",
                         tk.t, self._missing(), self.cfg.tick_timeout)
+            self.counters.tick_timeouts += 1
+            tk.timed_out = True
             self._exchange_done()
         if tk is not None and tk.query is not None and tk.query.began is None and \
                 self.link.up_for(now) >= outage.STEADY_LINK:
@@ -942,7 +1026,7 @@ class AgentCore:
                 self.density = density_from_spec(st.density)
             except OptionError:
                 self.counters.drop()
-        p = np.asarray(st.position, float)
+        p = self._point(st)
         self.latest_tick = st.tick
         self.snap[st.tick] = (p, self.know.announce.copy())
         for old in [k for k in self.snap if k < st.tick - 2]:
@@ -956,6 +1040,7 @@ class AgentCore:
         self._sync_queryables()
         if first:
             self.rt_next = now
+        self.rt_point = p
 
     def _rt_timer(self, now: float) -> None:
         period = 1.0 / self.cfg.hz
@@ -967,7 +1052,7 @@ class AgentCore:
             return
         self._now = now
         st = self.rt_state
-        p = np.asarray(st.position, float)
+        p = self.rt_point
         stale = max(1.0, 5 * period)
         fresh = {k: v for k, v in self.rt_seen.items() if now - v[2] < stale and k in self.alive}
         ann = self.know.announce

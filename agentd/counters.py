@@ -26,6 +26,10 @@ class Counters:
     queries: int = 0
     query_replies: int = 0
     dropped: int = 0
+    uncertified_cells: int = 0   # cells computed that the agent's knowledge did not certify
+    tick_timeouts: int = 0       # lockstep ticks that went on without a contact's position
+    shrunk: int = 0              # uncertified commands shortened to what knowledge justifies
+    held: int = 0                # uncertified commands that held still
 
     def sent(self, peer: int | None, nbytes: int, count: int = 1) -> None:
         self.sent_msgs += count
@@ -51,5 +55,7 @@ class Counters:
             sender=sender, tick=tick, stamp_ns=stamp_ns, sent_msgs=self.sent_msgs,
             sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
             queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,
+            uncertified_cells=self.uncertified_cells, tick_timeouts=self.tick_timeouts,
+            shrunk=self.shrunk, held=self.held,
             per_peer={str(k): m.PeerCount(sent_msgs=v[0], sent_bytes=v[1], recv_msgs=v[2],
                                           recv_bytes=v[3]) for k, v in sorted(self.per_peer.items())})

@@ -8,10 +8,16 @@ deliveries. Nothing here knows what an agent is; ``tools.inmemory`` attaches the
 Matching is indexed for the shapes a run uses (an exact key, ``prefix/*``, ``prefix/**``)
 so that a put costs a few dictionary lookups with a thousand agents subscribed; any
 other expression falls back to a general matcher.
+
+Faults (``faults``, a :class:`bus.faults.FaultInjector`): a lost put reaches nobody (the
+recorder neither); a late one is held until the runner's virtual clock (``clock``)
+reaches its due time (``next_due`` / ``release``), then delivered like a put made then.
+Held puts are released in due order, ties in the order they were made.
 """
 
 from __future__ import annotations
 
+import heapq
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -137,6 +143,10 @@ class MemoryBus:
     _queries: dict[int, _Pending] = field(default_factory=dict)
     _next_query: int = 0
     puts: int = 0
+    faults: object | None = None             # bus.faults.FaultInjector
+    clock: Callable[[], float] | None = None  # the runner's virtual time, for late puts
+    _late: list = field(default_factory=list)
+    _late_seq: int = 0
 
     # -- pub/sub ---------------------------------------------------------------------------
     def subscribe(self, expr: str, callback: Callable[[str, bytes], None]) -> _Sub:
@@ -149,8 +159,33 @@ class MemoryBus:
 
     def put(self, key: str, payload: bytes) -> None:
         self.puts += 1
+        if self.faults is not None:
+            delay = self.faults.decide(key)
+            if delay is None:
+                return                       # lost on the way
+            if delay > 0.0:
+                self._late_seq += 1
+                now = self.clock() if self.clock is not None else 0.0
+                heapq.heappush(self._late, (now + delay, self._late_seq, key, payload))
+                return
+        self._deliver(key, payload)
+
+    def _deliver(self, key: str, payload: bytes) -> None:
         for sub in self._subs.lookup(key):
             self.queue.append((sub.callback, key, payload))
+
+    def next_due(self) -> float | None:
+        """When the next late put is due (None: none held)."""
+        return self._late[0][0] if self._late else None
+
+    def release(self, now: float) -> int:
+        """Deliver the late puts due by ``now``; returns how many."""
+        n = 0
+        while self._late and self._late[0][0] <= now:
+            _, _, key, payload = heapq.heappop(self._late)
+            self._deliver(key, payload)
+            n += 1
+        return n
 
     # -- queries ----------------------------------------------------------------------------
     def declare_queryable(self, expr: str, callback: Callable[[object, str, bytes], None]) -> _Queryable:

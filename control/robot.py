@@ -35,7 +35,7 @@ from .options import OptionError
 
 __all__ = ["RobotModel", "NetFaults", "DYNAMICS", "SAFETY", "DEFAULT_LOOKAHEAD",
            "agent_problem", "noise_margin", "parse_delay", "check_robot_model",
-           "check_faults"]
+           "check_faults", "lossy_tick_timeout"]
 
 DYNAMICS = ("single", "unicycle")
 SAFETY = ("none", "barrier")
@@ -151,6 +151,18 @@ def check_faults(f: NetFaults) -> NetFaults:
     if not math.isfinite(f.delay) or f.delay < 0:
         raise OptionError(f"--delay must be >= 0, got {f.delay!r}")
     return f
+
+
+def lossy_tick_timeout(faults: NetFaults, dt: float) -> float | None:
+    """The agents' tick timeout on a faulty network (None: the default, 30 s).
+
+    A robot team does not stall for 30 s because one position message was lost: it waits
+    at most for the latest a message can be (``delay``) plus one control period (dt), then
+    goes on with what it knows (a cell it cannot certify moves only as far as its
+    knowledge justifies, or it asks who is there)."""
+    if not faults.active:
+        return None
+    return float(faults.delay + dt)
 
 
 def parse_delay(text: str, *, dt: float) -> float:

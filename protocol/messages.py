@@ -76,6 +76,9 @@ class State(_Msg):
     density: dict | None = Field(default=None, description="a new density (scenario format), "
                                  "sent with the first state after each change")
     scan: Scan | None = Field(default=None, description="sensed mode: what the agent sees")
+    heading: Annotated[float, Field(ge=-7.0, le=7.0)] | None = Field(
+        default=None, description="a unicycle's heading theta (rad); ``position`` is then its "
+        "axle centre and the agent controls the point l ahead of it")
 
 
 class Position(_Msg):
@@ -133,6 +136,10 @@ class Stats(_Msg):
     queries: int
     query_replies: int
     dropped: int
+    uncertified_cells: Annotated[int, Field(ge=0)] = 0
+    tick_timeouts: Annotated[int, Field(ge=0)] = 0
+    shrunk: Annotated[int, Field(ge=0)] = 0
+    held: Annotated[int, Field(ge=0)] = 0
     per_peer: Annotated[dict[str, PeerCount], Field(max_length=4096)] = Field(default_factory=dict)
 
 
@@ -191,6 +198,12 @@ class TickSummary(_Msg):
     live: int
     violations: int
     H_vis: float | None = None
+    min_separation: Radius | None = Field(default=None, description="the smallest distance "
+                                          "between two live robots' centres at this tick")
+    contacts: Annotated[int, Field(ge=0)] = Field(default=0, description="pairs of robots "
+                                                  "closer than 2R at this tick")
+    barrier: Annotated[int, Field(ge=0)] = Field(default=0, description="robots whose command "
+                                                 "the barrier certificate changed this tick")
 
 
 class DensityUpdate(_Msg):

@@ -17,6 +17,11 @@ Scheduling, which is what makes it deterministic and fast:
 Lockstep only: realtime mode is wall-clock behaviour, which this transport does not
 imitate (use zenoh). Agents spawned with ``--spawn`` start when the tick summary of their
 tick goes out; ``--retire`` stops an agent the same way, as the launcher does.
+
+Robots and faults (``opts.robot``, ``opts.faults``; ``control.robot``): worldsim gets the
+robot model; the agents and the worker pool plan in Q contracted by delta + the model's
+agent margin; position messages between agents go through the bus's fault injector,
+late ones held on the virtual clock (step 3 releases them like a deadline).
 """
 
 from __future__ import annotations
@@ -35,8 +40,10 @@ from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Livelin
 from viscover.bus.memory import MemoryBus
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode, load_density_schedule
+from viscover.bus.faults import FaultInjector
 from viscover.control.pool import WorkerPool
 from viscover.control.problem import load_scenario
+from viscover.control.robot import NetFaults, RobotModel, agent_problem, lossy_tick_timeout
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 from viscover.worldsim.core import WorldConfig, WorldCore
@@ -77,18 +84,30 @@ class MemoryRun:
         self.now = 0.0
         self.wall0 = time.time_ns()
         self.bus = MemoryBus()
+        robot = getattr(opts, "robot", None) or RobotModel()
+        faults = getattr(opts, "faults", None) or NetFaults()
+        self.bus.faults = FaultInjector.of(faults)
+        self.bus.clock = lambda: self.now
+        # the agents plan in Q_{delta + margin}; worldsim keeps the true problem
+        self.agent_pb = agent_problem(self.pb, robot.agent_margin)
         # the pool forks before any thread exists (the recorder starts one)
-        self.pool = WorkerPool(self.pb, workers)
+        self.pool = WorkerPool(self.agent_pb, workers)
         self.progress = progress
         self.on_tick = on_tick
+        timeout = getattr(opts, "tick_timeout", None)
+        if timeout is None:
+            timeout = lossy_tick_timeout(faults, scn.dt)
         self.agent_cfg = AgentConfig(mode=Mode.LOCKSTEP, comm=Comm(opts.comm),
                                      map_mode=MapMode(opts.map_mode),
-                                     controller=Controller(opts.controller))
+                                     controller=Controller(opts.controller),
+                                     lookahead=robot.lookahead,
+                                     on_loss=getattr(opts, "on_loss", "query"),
+                                     **({} if timeout is None else {"tick_timeout": timeout}))
         sensed = MapMode(opts.map_mode) is MapMode.SENSED
         self.world_cfg = WorldConfig(
             mode=Mode.LOCKSTEP, steps=opts.steps, safety=Controller(opts.controller) is Controller.VLVC,
             sensor=opts.sensor if sensed else None, beams=opts.beams,
-            sensor_range=opts.sensor_range)
+            sensor_range=opts.sensor_range, robot=robot)
         spawns = {self.n0 + k: (x, y) for k, (_, x, y) in enumerate(opts.spawn)}
         schedule = load_density_schedule(opts.density_schedule) if opts.density_schedule else None
         self.schedule = sorted([(t, "spawn", self.n0 + k) for k, (t, _, _) in enumerate(opts.spawn)] +
@@ -124,7 +143,7 @@ class MemoryRun:
         self._execute(node, self.world.start(self.now))
 
     def _add_agent(self, i: int) -> None:
-        core = AgentCore(self.pb, i, self.keys, config=self.agent_cfg, now=self.now,
+        core = AgentCore(self.agent_pb, i, self.keys, config=self.agent_cfg, now=self.now,
                          routerless=True, wall_ns=self.wall0)
         node = _Node(core, i, self.keys.alive_agent(i))
         self.nodes[i] = node
@@ -218,8 +237,15 @@ class MemoryRun:
         live = [n for n in self.nodes.values() if n.exited is None]
         deadlines = [(n.core.deadline(), n) for n in live]
         due = [d for d, _ in deadlines if d is not None]
-        if not due:
+        late = self.bus.next_due()
+        if not due and late is None:
             return False
+        if late is not None and (not due or late <= min(due)):
+            # a late message is due first (or with a timer): deliver it, and let the
+            # cores see it before any timer of the same instant fires
+            self.now = max(self.now, late)
+            self.bus.release(self.now)
+            return True
         self.now = max(self.now, min(due))
         for d, n in deadlines:
             if d is not None and d <= self.now and n.exited is None:
@@ -259,6 +285,9 @@ class MemoryRun:
         summary["agent_exits"] = {str(i): n.exited for i, n in self.nodes.items() if i != "world"}
         summary["run_id"] = self.run_id
         summary["transport"] = "memory"
+        summary["virtual_time_s"] = self.now
+        if self.bus.faults is not None:
+            summary["faults"] = self.bus.faults.counts()
         return summary
 
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Walls", "walls_of", "barrier_filter", "BarrierReport"]
+__all__ = ["Walls", "walls_of", "barrier_filter", "BarrierReport", "filter_commands"]
 
 
 @dataclass(frozen=True)
@@ -180,3 +180,30 @@ def barrier_filter(points, velocities, dt: float, *, separation: float, gain: fl
         out[i] = sol
         rep.acted.append(int(i))
     return out, rep
+
+
+def filter_commands(model, velocities, points, dt: float, *, walls: Walls | None,
+                    radius: float, live=None) -> tuple[np.ndarray, BarrierReport]:
+    """The speed limit (direction kept) and, with ``model.safety == "barrier"``, the
+    barrier certificate, in that order: what worldsim and the in-process simulation apply
+    to the agents' commands before integrating (``control.robot.RobotModel``)."""
+    from .dynamics import saturate
+
+    vel = np.asarray(velocities, dtype=float)
+    rep = BarrierReport(acted=[])
+    if model.vmax is not None and not model.unicycle:
+        vel = saturate(vel, model.vmax)
+    if model.safety != "barrier":
+        return vel, rep
+    n = len(vel)
+    live = np.ones(n, bool) if live is None else np.asarray(live, bool)
+    sep = 2 * radius + (2 * model.lookahead if model.unicycle else 0.0)
+    sub, rep = barrier_filter(np.asarray(points, float)[live], vel[live], dt, separation=sep,
+                              gain=model.barrier_gain, walls=walls)
+    ids = np.flatnonzero(live)
+    rep.acted = [int(ids[k]) for k in rep.acted]
+    vel = vel.copy()
+    vel[live] = sub
+    if model.vmax is not None and not model.unicycle:
+        vel = saturate(vel, model.vmax)
+    return vel, rep

@@ -22,6 +22,13 @@ agents whose tokens did not come back are dropped (``RECONCILE_AFTER``).
 Safety: a command that would put an agent closer than delta to a wall (Theorem 1 says
 the control law never does) is refused and counted (``unsafe_commands``); violations of
 Q_delta in the trajectory are counted too, never clamped silently.
+
+Robots (``config.robot``, :class:`control.robot.RobotModel`; the default is the point
+robot of before, untouched): speed and turn-rate limits, unicycles (the pose is
+integrated here and sent in the state; the agent controls the point ``lookahead`` ahead
+of the axle), the barrier certificate (:mod:`worldsim.barrier`), and localization noise
+(each state carries the robot's own estimate). Every tick the smallest distance between
+two robots and the pairs closer than 2R go in the tick summary.
 """
 
 from __future__ import annotations
@@ -37,11 +44,13 @@ from viscover.bus import outage
 from viscover.bus.events import (Exit, Liveliness, LivelinessGet, LinkPoll, Message, Put,
                                  QueryDone, Stop, Timer)
 from viscover.control.options import Mode
+from viscover.control.robot import RobotModel, agent_problem
 from viscover.protocol import messages as m
 from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
 
-from .dynamics import count_collisions, integrate
+from .dynamics import (count_collisions, initial_headings, integrate, localize,
+                       lookahead_points, min_separation, pair_distances, unicycle_step)
 
 __all__ = ["WorldConfig", "WorldCore", "WorldPhase", "EXIT_OK", "EXIT_ROUTER_GONE",
            "EXIT_NO_AGENTS"]
@@ -73,6 +82,7 @@ class WorldConfig:
     sensor_range: float | None = None
     router_timeout: float = 300.0
     collect_for: float = 1.0          # seconds to collect the last counters after "done"
+    robot: RobotModel = RobotModel()  # the robots' physics and sensing (default: points)
 
 
 class WorldCore:
@@ -106,6 +116,7 @@ class WorldCore:
         self.n = self.n0 + len(self.spawns)
         self.pos = np.asarray(list(scn.agents) + list(self.spawns.values()),
                               dtype=float).reshape(-1, 2)
+        self._robots_init()
         self.schedule = {c.tick: c.density.model_dump() for c in
                          (schedule.changes if schedule else [])}
         self.density_version = 0
@@ -127,6 +138,16 @@ class WorldCore:
         self.violations = 0
         self.unsafe = 0
         self.collisions = 0
+        self.contacts = 0          # robot-pair ticks closer than 2R
+        self.contact_events = 0    # pairs that came into contact
+        self.min_sep = math.inf    # the smallest robot-robot distance of the run
+        self.barrier_acts = 0      # robot-ticks whose command the barrier changed
+        self.barrier_fallbacks = 0
+        self.uncertified_cmds = 0  # commands whose agent could not certify its cell
+        self._tick_sep: float | None = None
+        self._tick_contacts = 0
+        self._tick_barrier = 0
+        self._in_contact: set = set()
         self.joins = 0
         self.dropped = 0
         self.outages = 0
@@ -341,6 +362,9 @@ class WorldCore:
     def _open(self, t: int, now: float) -> None:
         self.t = t
         self.trajectory.append(self.pos.tolist())
+        self._measure_clearance()
+        if self._sensing:
+            self._sense(t)
         if self.cfg.mode is Mode.LOCKSTEP:
             self.barrier = set(self.alive)  # an agent that joins mid-tick starts next tick
             self.cmds = {}
@@ -361,6 +385,8 @@ class WorldCore:
         errs = [math.hypot(c.centroid[0] - c.position[0], c.centroid[1] - c.position[1])
                 for i, c in self.cmds.items() if i in self.alive]
         self.max_error = max(errs, default=0.0)
+        self.uncertified_cmds += sum(1 for i, c in self.cmds.items()
+                                     if i in self.alive and not c.certified)
         self._tick_done(t, now)
         if self.phase is not WorldPhase.RUNNING:
             return
@@ -377,6 +403,9 @@ class WorldCore:
     def _tick_done(self, t: int, now: float) -> None:
         self._put(self.keys.tick(), m.TickSummary(tick=t, max_error=min(self.max_error, 1e9),
                                                   live=len(self.alive), violations=self.violations,
+                                                  min_separation=self._tick_sep,
+                                                  contacts=self._tick_contacts,
+                                                  barrier=self._tick_barrier,
                                                   stamp_ns=self._stamp(now)))
 
     def _rt_step(self, now: float) -> None:
@@ -445,12 +474,24 @@ class WorldCore:
                limit: dict[int, float] | None = None) -> float:
         """Integrate one step; refuse commands that would leave Q_delta (true delta)."""
         env = self.pb.env
+        rb = self.cfg.robot
         vel = np.zeros_like(self.pos)
         for i, c in cmds.items():
             if i in self.alive:
                 vel[i] = c.velocity
-        new = integrate(self.pos, vel, dt)
-        if limit is not None:
+        vel = self._robot_commands(vel, dt)
+        heading = None
+        if rb.unicycle:
+            cap = None
+            if limit is not None:
+                cap = np.full(self.n, np.inf)
+                for i, c in limit.items():
+                    cap[i] = c
+            new, heading = unicycle_step(self.pos, self.heading, vel, dt, lookahead=rb.lookahead,
+                                         vmax=rb.vmax, wmax=rb.wmax, limit=cap)
+        else:
+            new = integrate(self.pos, vel, dt)
+        if limit is not None and not rb.unicycle:
             for i, cap in limit.items():
                 d = new[i] - self.pos[i]
                 n = float(np.hypot(*d))
@@ -464,12 +505,92 @@ class WorldCore:
                 if self.cfg.safety:
                     log.warning("refused command of agent %d: would leave Q_delta", i)
                     new[i] = self.pos[i]
+                    if heading is not None:
+                        heading[i] = self.heading[i]
         self.collisions += len(count_collisions(env.region, self.pos, new))
-        step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
+        if heading is None:
+            step = float(np.hypot(*(new - self.pos).T).max(initial=0.0))
+        else:  # what the agents' certificates need: how far a controlled point moved
+            z0 = lookahead_points(self.pos, self.heading, rb.lookahead)
+            z1 = lookahead_points(new, heading, rb.lookahead)
+            step = float(np.hypot(*(z1 - z0).T).max(initial=0.0))
+            self.heading = heading
         self.pos = new
         bad = ~env.in_true_free_space(self.pos)
         self.violations += int(bad.sum())
         return step
+
+    # -- robots (control.robot.RobotModel) ------------------------------------------------------
+    def _robots_init(self) -> None:
+        """Headings, the agents' environment (for the barrier) and the sensing state."""
+        rb = self.cfg.robot
+        self.heading = None
+        self._agent_env = self.pb.env
+        if rb.agent_margin > 0 or rb.unicycle:
+            self._agent_env = agent_problem(self.pb, rb.agent_margin).env
+        if rb.unicycle:
+            self.heading = initial_headings(self._agent_env, self.pos, rb.lookahead)
+        self._sensing = rb.position_noise > 0
+        self._reported: dict[int, np.ndarray] = {}
+        self._walls = None
+        self._err: np.ndarray | None = None
+        self._radius = rb.body_radius(self.pb.scenario.delta)
+
+    def _controlled(self, pos=None) -> np.ndarray:
+        """The points the agents control: the positions, or the unicycles' lookaheads."""
+        pos = self.pos if pos is None else pos
+        if self.heading is None:
+            return pos
+        return lookahead_points(pos, self.heading, self.cfg.robot.lookahead)
+
+    def _robot_commands(self, vel: np.ndarray, dt: float) -> np.ndarray:
+        """The speed limit (direction kept) and the barrier certificate, in that order."""
+        rb = self.cfg.robot
+        self._tick_barrier = 0
+        if rb.vmax is None and rb.safety == "none":
+            return vel
+        from .barrier import filter_commands, walls_of
+
+        if rb.safety == "barrier" and self._walls is None:
+            self._walls = walls_of(self._agent_env)
+        live = np.zeros(self.n, bool)
+        live[sorted(self.alive)] = True
+        vel, rep = filter_commands(rb, vel, self._controlled(), dt, walls=self._walls,
+                                   radius=self._radius, live=live)
+        self._tick_barrier = len(rep.acted)
+        self.barrier_acts += len(rep.acted)
+        self.barrier_fallbacks += rep.fallbacks
+        return vel
+
+    def _measure_clearance(self) -> None:
+        """The smallest distance between two live robots, and who is in contact (< 2R)."""
+        ids = sorted(self.alive)
+        if len(ids) < 2:
+            self._tick_sep, self._tick_contacts = None, 0
+            return
+        pts = self.pos[ids]
+        sep = min_separation(pts)
+        self._tick_sep = sep
+        self.min_sep = min(self.min_sep, sep)
+        pairs, _ = pair_distances(pts, 2 * self._radius)
+        now = {(ids[a], ids[b]) for a, b in pairs}
+        self._tick_contacts = len(now)
+        self.contacts += len(now)
+        self.contact_events += len(now - self._in_contact)
+        self._in_contact = now
+
+    def _sense(self, t: int) -> None:
+        """Each robot's own position estimate at tick t (``dynamics.localize``), and the
+        largest change of any controlled point the agents hear of (their certificates
+        bound how far an unknown agent's reported position can have come)."""
+        rb = self.cfg.robot
+        est = localize(self.pos, t, sigma=rb.position_noise, seed=rb.noise_seed,
+                       region=self.pb.env.region)
+        self._reported = {i: est[i] for i in range(self.n)}
+        err = est - self.pos
+        if self._err is not None:  # |reported change| <= true step + |change of the error|
+            self.max_step += float(np.hypot(*(err - self._err).T).max(initial=0.0))
+        self._err = err
 
     def _publish_states(self, tick: int, max_step: float, only=None) -> None:
         now = self._stamp(self._now)
@@ -479,7 +600,7 @@ class WorldCore:
             self._put(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
                                                            stamp_ns=now))
         for i in sorted(self.alive) if only is None else only:
-            p = self.pos[i]
+            p = self._reported.get(i, self.pos[i]) if self._sensing else self.pos[i]
             dens = None
             if self._density_sent.get(i, 0) != self.density_version:
                 dens = self.density_spec
@@ -487,7 +608,9 @@ class WorldCore:
             self._put(self.keys.state(i), m.State(agent=i, tick=tick,
                                                   position=(float(p[0]), float(p[1])),
                                                   max_step=max_step, epoch=self.joins,
-                                                  density=dens, scan=self._scan(p), stamp_ns=now))
+                                                  density=dens, scan=self._scan(self.pos[i]),
+                                                  heading=None if self.heading is None else
+                                                  float(self.heading[i]), stamp_ns=now))
 
     def _scan(self, p):
         """The sensor: visibility polygon of Q from p (exact, or a lidar approximation)."""
@@ -510,7 +633,9 @@ class WorldCore:
             agents[str(i)] = ({"sent_msgs": st.sent_msgs, "sent_bytes": st.sent_bytes,
                                "recv_msgs": st.recv_msgs, "recv_bytes": st.recv_bytes,
                                "queries": st.queries, "query_replies": st.query_replies,
-                               "dropped": st.dropped} if st else None)
+                               "dropped": st.dropped, "uncertified_cells": st.uncertified_cells,
+                               "tick_timeouts": st.tick_timeouts, "shrunk": st.shrunk,
+                               "held": st.held} if st else None)
         wall = max(self.finished_at - self.run_began, 0.0) if self.phase is not WorldPhase.WAITING \
             else 0.0
         return {"scenario": self.pb.scenario.name, "run": self.keys.run, "mode": self.cfg.mode.value,
@@ -518,6 +643,12 @@ class WorldCore:
                 "converged": self.converged, "max_error": self.max_error,
                 "violations": self.violations, "unsafe_commands": self.unsafe,
                 "collisions": self.collisions,
+                "min_separation": self.min_sep if math.isfinite(self.min_sep) else None,
+                "contacts": self.contacts, "contact_events": self.contact_events,
+                "barrier_acts": self.barrier_acts, "barrier_fallbacks": self.barrier_fallbacks,
+                "uncertified_commands": self.uncertified_cmds,
+                "robot": self.cfg.robot.to_json(),
+                "final_headings": None if self.heading is None else self.heading.tolist(),
                 "dropped_messages": self.dropped, "router_outages": self.outages,
                 "router_gave_up": self.router_gave_up,
                 "live_agents": self.final_live if self.final_live is not None else sorted(self.alive),

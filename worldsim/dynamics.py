@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 __all__ = ["integrate", "count_collisions", "saturate", "lookahead_points", "si_to_uni",
+           "initial_headings", "localize",
            "unicycle_step", "pair_distances", "min_separation"]
 
 
@@ -177,3 +178,55 @@ def min_separation(positions) -> float:
         return math.inf
     d, _ = cKDTree(p).query(p, k=2)
     return float(d[:, 1].min())
+
+
+def initial_headings(agent_env, positions, lookahead: float, *, tries: int = 32) -> np.ndarray:
+    """Start headings of unicycles whose axle centres are at ``positions``.
+
+    Heading 0 (facing +x) where the lookahead point lies in the agents' Q_delta (the
+    environment contracted by delta + l, where their cells live); otherwise the first of
+    ``tries`` equally spaced headings that puts it deepest inside. Raises ValueError
+    naming the robot when no heading does (its axle centre is too close to a wall for a
+    lookahead point with clearance delta + l).
+    """
+    import shapely
+
+    p = np.asarray(positions, dtype=float)
+    out = np.zeros(len(p))
+    cand = np.arange(tries) * (2 * np.pi / tries)
+    cand = np.mod(cand + np.pi, 2 * np.pi) - np.pi
+    for i, q in enumerate(p):
+        z = q + lookahead * np.array([1.0, 0.0])
+        if agent_env.free.covers(shapely.Point(z[0], z[1])):
+            continue
+        zs = q + lookahead * np.stack([np.cos(cand), np.sin(cand)], axis=1)
+        inside = shapely.covers(agent_env.free, shapely.points(zs))
+        if not inside.any():
+            raise ValueError(f"robot {i} at {q.tolist()}: no heading puts its lookahead point "
+                             f"(l = {lookahead:g}) in Q contracted by {agent_env.delta:g}; start "
+                             f"it at least {agent_env.delta:g} from every wall")
+        clear = agent_env.clearance(zs)
+        clear[~inside] = -np.inf
+        out[i] = cand[int(np.argmax(clear))]
+    return out
+
+
+def localize(positions, tick: int, *, sigma: float, seed: int, region) -> np.ndarray:
+    """Each robot's estimate of its own position at ``tick``: truth + N(0, sigma^2 I).
+
+    The error of robot i at tick t comes from ``default_rng([seed, t, i])``: the same in
+    any process and in any order. A map-aware localizer never reports a pose inside a
+    wall, so an estimate outside Q is replaced by the nearest point of Q (it happens only
+    when |e| exceeds the robot's clearance, which is >= delta)."""
+    import shapely
+    from shapely.ops import nearest_points
+
+    p = np.asarray(positions, dtype=float)
+    out = p.copy()
+    for i in range(len(p)):
+        q = p[i] + np.random.default_rng([int(seed), int(tick), i]).normal(0.0, sigma, 2)
+        if not shapely.intersects_xy(region, q[0], q[1]):
+            near = nearest_points(region, shapely.Point(q[0], q[1]))[0]
+            q = np.array([near.x, near.y])
+        out[i] = q
+    return out

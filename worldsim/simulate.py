@@ -39,6 +39,12 @@ class SimResult:
     steps: int = 0
     projections: int = 0       # steps projected back into Q_delta (controller "exact")
     final_commands: list[Command] = field(default_factory=list)
+    # robots (control.robot.RobotModel); positions are the body centres (axle centres)
+    headings: list[np.ndarray] = field(default_factory=list)    # (N,) per step, unicycles
+    controlled: list[np.ndarray] = field(default_factory=list)  # (N, 2) the agents' points
+    min_separation: list[float] = field(default_factory=list)   # per step
+    contacts: int = 0          # robot-pair steps closer than 2R
+    barrier_acts: int = 0      # robot-steps whose command the barrier changed
 
     def to_json(self) -> dict:
         return {
@@ -53,6 +59,10 @@ class SimResult:
             "violation_log": [list(v) for v in self.violation_log],
             "collisions": self.collisions,
             "projections": self.projections,
+            "min_separation": self.min_separation,
+            "contacts": self.contacts,
+            "barrier_acts": self.barrier_acts,
+            **({"headings": [h.tolist() for h in self.headings]} if self.headings else {}),
         }
 
 
@@ -92,16 +102,32 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
              progress: Callable[[int, float], None] | None = None,
-             controller: str = "vlvc") -> SimResult:
+             controller: str = "vlvc", robot=None) -> SimResult:
     """Run the control law until max |c - p| < tolerance or ``steps`` steps.
 
     Every configuration is checked against Theorem 1 with the *true* delta (clearance to
     dQ >= delta - 1e-9); violations are counted, never clamped.
+
+    ``robot`` (``control.robot.RobotModel``, default the point robot) applies the same
+    physics as worldsim: limits, unicycles (``positions`` are then axle centres; the cells
+    are the lookahead points', in Q contracted by delta + l), the barrier certificate and
+    localization noise (the agents compute from their estimates; the truth is checked).
     """
+    from viscover.control.robot import RobotModel, agent_problem
+
+    from .barrier import filter_commands, walls_of
+    from .dynamics import (initial_headings, localize, lookahead_points, min_separation,
+                           pair_distances, unicycle_step)
+
+    rb = robot or RobotModel()
     scn = problem.scenario
     env = problem.env
+    plan = agent_problem(problem, rb.agent_margin)   # problem itself for the point robot
+    walls = walls_of(plan.env) if rb.safety == "barrier" else None
+    radius = rb.body_radius(scn.delta)
     limit = scn.max_steps if steps is None else steps
     pos = np.array(scn.agents if positions is None else positions, dtype=float)
+    heading = initial_headings(plan.env, pos, rb.lookahead) if rb.unicycle else None
     total = free_space_mass(env, problem.density)
     res = SimResult()
     for t in range(limit + 1):
@@ -109,11 +135,21 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
         for i in np.flatnonzero(~ok):
             res.violations += 1
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
-        cmds = step_all(problem, pos, hold_outside=True, controller=controller)
+        if len(pos) > 1:
+            res.min_separation.append(min_separation(pos))
+            res.contacts += len(pair_distances(pos, 2 * radius)[0])
+        est = pos if rb.position_noise == 0 else localize(
+            pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
+        ctrl = est if heading is None else lookahead_points(est, heading, rb.lookahead)
+        cmds = step_all(plan, ctrl, hold_outside=True, controller=controller)
         cells = [c.cell for c in cmds if c is not None]
         err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
-        res.centroids.append(np.array([c.centroid if c else pos[i] for i, c in enumerate(cmds)]))
+        if heading is not None:
+            res.headings.append(heading.copy())
+        if ctrl is not pos:
+            res.controlled.append(ctrl.copy())
+        res.centroids.append(np.array([c.centroid if c else ctrl[i] for i, c in enumerate(cmds)]))
         res.masses.append(np.array([c.cell.mass if c else 0.0 for c in cmds]))
         res.H_vis.append(coverage_cost(cells, penalty=problem.penalty, total_mass=total))
         res.errors.append(err)
@@ -128,7 +164,15 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             break
         res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
         vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
-        new = integrate(pos, vel, scn.dt)
+        if not rb.is_default:
+            true_ctrl = pos if heading is None else lookahead_points(pos, heading, rb.lookahead)
+            vel, rep = filter_commands(rb, vel, true_ctrl, scn.dt, walls=walls, radius=radius)
+            res.barrier_acts += len(rep.acted)
+        if heading is not None:
+            new, heading = unicycle_step(pos, heading, vel, scn.dt, lookahead=rb.lookahead,
+                                         vmax=rb.vmax, wmax=rb.wmax)
+        else:
+            new = integrate(pos, vel, scn.dt)
         for i in count_collisions(env.region, pos, new):
             res.collisions += 1
             res.collision_log.append((t, i))
