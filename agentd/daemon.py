@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "threads, the rest) and its ticks as JSON")
     ap.add_argument("--log-level", default="WARNING",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(ap, role="agent")
     return ap
 
 
@@ -101,10 +104,17 @@ def main(argv=None) -> int:
         keys = RunKeys(args.run)
         if args.id < 0:
             raise ValueError("--id must be >= 0")
+        from viscover.control.robot import agent_problem, faults_from_args, robot_model_from_args
+
+        robot = robot_model_from_args(args)
+        faults = faults_from_args(args, dt=pb.scenario.dt)
+        pb = agent_problem(pb, robot.agent_margin)  # it plans in Q_(delta + margin)
+        extra = {} if args.tick_timeout is None else {"tick_timeout": args.tick_timeout}
         config = AgentConfig(mode=Mode(args.mode), comm=Comm(args.comm),
                              map_mode=MapMode(args.map_mode),
                              controller=Controller(args.controller), hz=args.hz,
-                             world_timeout=args.world_timeout, router_timeout=args.router_timeout)
+                             world_timeout=args.world_timeout, router_timeout=args.router_timeout,
+                             lookahead=robot.lookahead, on_loss=args.on_loss, **extra)
         AgentCore(pb, args.id, keys, config=config)  # refuses what cannot run, before zenoh
     except (ScenarioError, ValueError) as exc:
         print(f"agentd: error: {exc}", file=sys.stderr)
@@ -114,6 +124,7 @@ def main(argv=None) -> int:
     from viscover.bus import client_config
     from viscover.bus.config import connect_endpoints
     from viscover.bus.driver import ZenohDriver
+    from viscover.bus.faults import FaultInjector
     from viscover.bus.link import router_zid
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="agent",
@@ -127,7 +138,7 @@ def main(argv=None) -> int:
                            keys.density()],
             liveliness=[keys.alive_agents(), keys.alive_world()],
             compute=lambda job: run_job(pb, job), publisher_wait=("/pos/", "/cmd/"),
-            compute_delay=args.delay_ms / 1000.0)
+            compute_delay=args.delay_ms / 1000.0, faults=FaultInjector.of(faults))
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())
         code = driver.run()

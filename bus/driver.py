@@ -11,6 +11,7 @@ see a fresh poll.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import queue
 import threading
@@ -70,12 +71,14 @@ class ZenohDriver:
     compute_delay : seconds by which every Compute result is delivered late (fault
         injection: a slow agent). The loop goes on handling events meanwhile, as a robot
         whose planner runs on another core would.
+    faults : a :class:`bus.faults.FaultInjector` or None: puts on its keys (the position
+        messages) are dropped or sent late, as the in-memory bus does on virtual time.
     """
 
     def __init__(self, session: zenoh.Session, core, *, subscriptions=(), liveliness=(),
                  token: str | None = None, compute: Callable | None = None, publisher_wait=(),
                  handlers: dict | None = None, raw: dict | None = None,
-                 compute_delay: float = 0.0):
+                 compute_delay: float = 0.0, faults=None):
         self.s = session
         self.core = core
         self.events: queue.SimpleQueue = queue.SimpleQueue()
@@ -87,6 +90,9 @@ class ZenohDriver:
         self._raw = dict(raw or {})
         self._compute_delay = compute_delay
         self._late: list[tuple[float, Computed]] = []
+        self._faults = faults
+        self._late_puts: list[tuple[float, int, str, bytes]] = []
+        self._late_seq = 0
         #: CPU seconds: the main thread's inside Compute jobs, and all of it
         self.cpu_compute = 0.0
         self.cpu_main = 0.0
@@ -119,6 +125,14 @@ class ZenohDriver:
         for a in actions:
             match a:
                 case Put(key=key, payload=payload):
+                    delay = 0.0 if self._faults is None else self._faults.decide(key)
+                    if delay is None:
+                        continue  # lost on the way
+                    if delay > 0.0:
+                        self._late_seq += 1
+                        heapq.heappush(self._late_puts, (time.monotonic() + delay,
+                                                         self._late_seq, key, payload))
+                        continue
                     self.pubs.get(key).put(payload)
                 case Get(request=req, keys=keys, payload=payload, timeout=timeout):
                     self._get(req, keys, payload, timeout)
@@ -224,6 +238,9 @@ class ZenohDriver:
                 if self._late:
                     due = min(t for t, _ in self._late)
                     deadline = due if deadline is None else min(deadline, due)
+                if self._late_puts:
+                    due = self._late_puts[0][0]
+                    deadline = due if deadline is None else min(deadline, due)
                 wait = 1.0 if deadline is None else max(0.0, deadline - time.monotonic())
                 try:
                     event = self.events.get(timeout=min(wait, 1.0))
@@ -235,6 +252,9 @@ class ZenohDriver:
                 for item in [x for x in self._late if x[0] <= now]:
                     self._late.remove(item)
                     self._feed(item[1])
+                while self._late_puts and self._late_puts[0][0] <= now:
+                    _, _, key, payload = heapq.heappop(self._late_puts)
+                    self.pubs.get(key).put(payload)
                 deadline = self.core.deadline()
                 if self.exit_code is None and deadline is not None and \
                         time.monotonic() >= deadline:

@@ -35,7 +35,8 @@ from .options import OptionError
 
 __all__ = ["RobotModel", "NetFaults", "DYNAMICS", "SAFETY", "DEFAULT_LOOKAHEAD",
            "agent_problem", "noise_margin", "parse_delay", "check_robot_model",
-           "check_faults", "lossy_tick_timeout"]
+           "check_faults", "lossy_tick_timeout", "add_robot_arguments", "robot_model_from_args",
+           "faults_from_args", "robot_cli_args"]
 
 DYNAMICS = ("single", "unicycle")
 SAFETY = ("none", "barrier")
@@ -207,3 +208,109 @@ def agent_problem(problem, margin: float):
     if new.free.is_empty:
         raise OptionError(f"Q contracted by delta + {margin:g} = {env.delta + margin:g} is empty")
     return Problem(scenario=problem.scenario, env=new, density=problem.density)
+
+
+# -- command-line options (one format, parsed here, as control.options does) -------------
+def _float(name: str, *, minimum: float | None = None, strict: bool = False):
+    import argparse
+
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v) or (minimum is not None and (v <= minimum if strict else v < minimum)):
+            rel = ">" if strict else ">="
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number {rel} "
+                                             f"{minimum:g}, got {text!r}")
+        return v
+    return parse
+
+
+def add_robot_arguments(ap, *, role: str = "all") -> None:
+    """The robot options on a parser. ``role``: ``world`` (physics and sensing),
+    ``agent`` (what an agent needs: the dynamics, lookahead and margin it plans with, and
+    the network), ``simulate`` (physics and sensing) or ``all`` (``viscover run``)."""
+    g = ap.add_argument_group("robots (default: point robots, no limits, no noise)")
+    g.add_argument("--dynamics", choices=DYNAMICS, default="single",
+                   help="single: dp/dt = u; unicycle: differential drive, the agent controls "
+                        "the point --lookahead ahead of the axle (near-identity diffeomorphism)")
+    g.add_argument("--lookahead", type=_float("--lookahead", minimum=0, strict=True),
+                   default=DEFAULT_LOOKAHEAD, metavar="L",
+                   help=f"unicycle: distance l of the controlled point ahead of the axle "
+                        f"(default {DEFAULT_LOOKAHEAD}); the agents plan in Q_(delta+l)")
+    g.add_argument("--delta-margin", type=_float("--delta-margin", minimum=0), default=0.0,
+                   metavar="M", help="the agents contract Q by delta + M (worldsim checks the "
+                                     "true delta); see noise_margin() for sigma")
+    if role in ("world", "simulate", "all"):
+        g.add_argument("--vmax", type=_float("--vmax", minimum=0, strict=True), metavar="V",
+                       help="speed limit |dp/dt| <= V (direction kept)")
+        g.add_argument("--wmax", type=_float("--wmax", minimum=0, strict=True), metavar="W",
+                       help="unicycle: turn-rate limit |omega| <= W rad/s")
+        g.add_argument("--robot-radius", type=_float("--robot-radius", minimum=0, strict=True),
+                       metavar="R", help="body radius: two robots closer than 2R touch "
+                                         "(default delta)")
+        g.add_argument("--safety", choices=SAFETY, default="none",
+                       help="barrier: worldsim corrects commands (least change) so that no "
+                            "two robots come closer than 2R, keeping each in Q_delta")
+        g.add_argument("--barrier-gain", type=_float("--barrier-gain", minimum=0, strict=True),
+                       default=0.5, metavar="G", help="barrier: h may shrink by at most this "
+                                                       "fraction per step, in (0, 1]")
+        g.add_argument("--position-noise", type=_float("--position-noise", minimum=0),
+                       default=0.0, metavar="SIGMA",
+                       help="each robot localizes itself with N(0, SIGMA^2) per axis per tick")
+        g.add_argument("--noise-seed", type=int, default=0, help="seed of the position noise")
+    if role in ("agent", "all"):
+        n = ap.add_argument_group("a lossy, late network (position messages between agents)")
+        n.add_argument("--loss", type=_float("--loss", minimum=0), default=0.0, metavar="P",
+                       help="each position message is lost with probability P")
+        n.add_argument("--delay", default="0", metavar="MSms|TICKSt",
+                       help="each position message is late by a uniform random time up to "
+                            "this: 150ms, or 2t (ticks of the scenario's dt)")
+        n.add_argument("--fault-seed", type=int, default=0, help="seed of loss and delay")
+        n.add_argument("--tick-timeout", type=_float("--tick-timeout", minimum=0, strict=True),
+                       metavar="S", help="lockstep: how long an agent waits for a contact's "
+                                         "position (default 30 s; with --loss/--delay: the "
+                                         "delay bound + one dt)")
+        n.add_argument("--on-loss", choices=("query", "justified"), default="query",
+                       help="after a tick timeout, a cell it cannot certify: query who is "
+                            "there (default), or move only as far as what it knows justifies")
+
+
+def robot_model_from_args(args) -> RobotModel:
+    """The RobotModel of parsed options (OptionError on a bad combination)."""
+    return check_robot_model(RobotModel(
+        dynamics=args.dynamics, vmax=getattr(args, "vmax", None),
+        wmax=getattr(args, "wmax", None), lookahead=args.lookahead,
+        radius=getattr(args, "robot_radius", None), safety=getattr(args, "safety", "none"),
+        barrier_gain=getattr(args, "barrier_gain", 0.5),
+        position_noise=getattr(args, "position_noise", 0.0),
+        noise_seed=getattr(args, "noise_seed", 0), delta_margin=args.delta_margin))
+
+
+def faults_from_args(args, *, dt: float) -> NetFaults:
+    return check_faults(NetFaults(loss=args.loss, delay=parse_delay(args.delay, dt=dt),
+                                  seed=args.fault_seed))
+
+
+def robot_cli_args(model: RobotModel, *, role: str) -> list[str]:
+    """The daemon options that give a daemon ``model`` (empty for the default)."""
+    out: list[str] = []
+    d = RobotModel()
+    if model.dynamics != d.dynamics:
+        out += ["--dynamics", model.dynamics]
+    if model.lookahead != d.lookahead:
+        out += ["--lookahead", repr(model.lookahead)]
+    if model.delta_margin:
+        out += ["--delta-margin", repr(model.delta_margin)]
+    if role == "world":
+        for flag, v in (("--vmax", model.vmax), ("--wmax", model.wmax),
+                        ("--robot-radius", model.radius)):
+            if v is not None:
+                out += [flag, repr(v)]
+        if model.safety != d.safety:
+            out += ["--safety", model.safety, "--barrier-gain", repr(model.barrier_gain)]
+        if model.position_noise:
+            out += ["--position-noise", repr(model.position_noise),
+                    "--noise-seed", str(model.noise_seed)]
+    return out

@@ -33,6 +33,7 @@ class Run:
     pos: list[tuple[int, int, int, int, m.Position]] = field(default_factory=list)  # tick, from, to, bytes
     disc: list[m.DiscoveryRecord] = field(default_factory=list)
     stats: dict[int, m.Stats] = field(default_factory=dict)
+    tick_summaries: dict[int, m.TickSummary] = field(default_factory=dict)
     invalid: int = 0
 
     @property
@@ -84,6 +85,8 @@ def load_run(path) -> Run:
             run.pos.append((msg.tick, frm, to, len(r.data), msg))
         elif r.kind == "disc":
             run.disc.append(msg)
+        elif r.kind == "tick":
+            run.tick_summaries[msg.tick] = msg
         elif r.kind == "stats":
             old = run.stats.get(msg.sender)
             if old is None or msg.sent_msgs >= old.sent_msgs:
@@ -133,7 +136,24 @@ def summary(run: Run) -> dict:
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
         "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
         "invalid_records": run.invalid, "truncated": run.log.truncated,
+        **clearance(run),
     }
+
+
+def clearance(run: Run) -> dict:
+    """Robot-robot clearance as worldsim measured it (true positions, every tick): the
+    least distance between two robots, the pair-ticks closer than 2R, the barrier's
+    corrections, and worldsim's own count of Q_delta violations (of the true positions;
+    the states carry the robots' estimates when there is position noise)."""
+    ts = run.tick_summaries
+    if not ts:
+        return {}
+    seps = [t.min_separation for t in ts.values() if t.min_separation is not None]
+    last = ts[max(ts)]
+    return {"min_separation": min(seps) if seps else None,
+            "contacts": sum(t.contacts for t in ts.values()),
+            "barrier_acts": sum(t.barrier for t in ts.values()),
+            "true_violations": last.violations}
 
 
 def commload(run: Run) -> dict:

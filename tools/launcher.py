@@ -25,6 +25,7 @@ from pathlib import Path
 import zenoh
 
 from viscover.bus import client_config, open_router
+from viscover.control.robot import NetFaults, RobotModel, lossy_tick_timeout, robot_cli_args
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 
@@ -65,6 +66,10 @@ class RunOptions:
     foxglove_view: tuple[str, int] | None = None  # serve a live Foxglove view on (host, port)
     transport: str = "zenoh"             # "memory": the same cores in this process
     workers: int | None = None           # memory transport: cell jobs on this many cores
+    robot: RobotModel = field(default_factory=RobotModel)   # physics and sensing (points)
+    faults: NetFaults = field(default_factory=NetFaults)    # lossy, late position messages
+    tick_timeout: float | None = None    # None: 30 s, or the lossy default with faults
+    on_loss: str = "query"               # agents after a tick timeout: query | justified
 
 
 class Launch:
@@ -103,7 +108,25 @@ class Launch:
                 "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
                 *self._zenoh_args("agent", i), *self._router_timeout_args(),
+                *robot_cli_args(o.robot, role="agent"), *self._network_args(),
                 *o.agent_args.get(i, [])]
+
+    def _network_args(self) -> list[str]:
+        o = self.opts
+        out = []
+        if o.faults.active:
+            out += ["--loss", repr(o.faults.loss), "--delay", f"{o.faults.delay * 1000!r}ms",
+                    "--fault-seed", str(o.faults.seed)]
+        timeout = o.tick_timeout
+        if timeout is None and o.faults.active:
+            from viscover.control.problem import load_scenario
+
+            timeout = lossy_tick_timeout(o.faults, load_scenario(o.scenario).scenario.dt)
+        if timeout is not None:
+            out += ["--tick-timeout", repr(float(timeout))]
+        if o.on_loss != "query":
+            out += ["--on-loss", o.on_loss]
+        return out
 
     def _router_timeout_args(self) -> list[str]:
         t = self.opts.router_timeout
@@ -115,7 +138,8 @@ class Launch:
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
                "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
                "--time-scale", str(o.time_scale), "--log-level", o.log_level,
-               *self._zenoh_args("world"), *self._router_timeout_args()]
+               *self._zenoh_args("world"), *self._router_timeout_args(),
+               *robot_cli_args(o.robot, role="world")]
         if o.steps is not None:
             cmd += ["--steps", str(o.steps)]
         if o.record:

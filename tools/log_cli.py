@@ -103,6 +103,10 @@ def _print_summary(rep):
               f"(max |c - p| at the end = {err:.3g})" if err is not None else "  converged    ?")
         print(f"  H_vis        {rep['H_vis_first']:.6g} -> {rep['H_vis_last']:.6g}")
         print(f"  violations   {rep['violations']} positions closer than delta to a wall")
+        if rep.get("min_separation") is not None:
+            print(f"  clearance    least distance between two robots {rep['min_separation']:.4g}; "
+                  f"{rep['contacts']} pair-ticks closer than 2R; barrier corrections "
+                  f"{rep['barrier_acts']}")
         print("  position messages per agent (sent / received):")
         for i, v in rep["position_messages"].items():
             print(f"    agent {i:>3}: {v['sent']:>7} / {v['received']:>7}")

@@ -130,7 +130,22 @@ def cmd_run(args) -> int:
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
     spawns = _spawns(args.spawn, pb)
+    from viscover.control.options import OptionError
+    from viscover.control.robot import faults_from_args, robot_model_from_args
     from viscover.scenarios import resolve
+
+    try:
+        robot = robot_model_from_args(args)
+        faults = faults_from_args(args, dt=pb.scenario.dt)
+        if robot.unicycle or robot.agent_margin:
+            from viscover.control.robot import agent_problem
+            from viscover.worldsim.dynamics import initial_headings
+
+            plan = agent_problem(pb, robot.agent_margin)
+            if robot.unicycle:
+                initial_headings(plan.env, np.asarray(pb.scenario.agents, float), robot.lookahead)
+    except (OptionError, ValueError) as exc:
+        raise CliError(str(exc)) from None
 
     opts = RunOptions(scenario=str(resolve(args.scenario).resolve()), steps=args.steps,
                       record=str(Path(args.record).resolve()) if args.record else None,
@@ -142,7 +157,8 @@ def cmd_run(args) -> int:
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
-                      foxglove_view=args.foxglove)
+                      foxglove_view=args.foxglove, robot=robot, faults=faults,
+                      tick_timeout=args.tick_timeout, on_loss=args.on_loss)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -167,10 +183,18 @@ def cmd_run(args) -> int:
     print(f"{pb.scenario.name} over {args.transport} ({args.mode}, {args.comm}): {status} after "
           f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
           f"{summary['violations']}; messages sent per agent "
-          f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
+          f"{(np.mean(msgs) if msgs else 0):.0f} (mean); least robot distance "
+          f"{_fmt_sep(summary.get('min_separation'))}, contacts {summary.get('contacts', 0)}"
+          + (f"; barrier acted {summary.get('barrier_acts', 0)}x" if robot.safety == "barrier" else "")
+          + (f"; uncertified commands {summary.get('uncertified_commands', 0)}"
+             if faults.active else ""))
     if args.record:
         print(f"recorded {args.record}")
     return 0
+
+
+def _fmt_sep(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
 
 def cmd_demo(args) -> int:
@@ -334,6 +358,9 @@ def add_commands(sub) -> None:
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(r, role="all")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the README demo: scene_b over zenoh -> MCAP, PNG, GIF",

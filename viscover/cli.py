@@ -130,12 +130,23 @@ def cmd_simulate(args) -> int:
     from viscover.tools.fileio import atomic_output, atomic_write_json
     from viscover.worldsim.simulate import simulate
 
+    from viscover.control.options import OptionError
+    from viscover.control.robot import robot_model_from_args
+    from viscover.tools.fileio import CliError
+
     pb = _load(args.scenario)
+    try:
+        robot = robot_model_from_args(args)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
     steps = args.steps if args.steps is not None else pb.scenario.max_steps
     show = sys.stderr.isatty() and not args.quiet
     update, close = _progress(steps, pb.scenario.name, show)
     try:
-        res = simulate(pb, steps=steps, progress=update, controller=args.controller)
+        res = simulate(pb, steps=steps, progress=update, controller=args.controller,
+                       robot=robot)
+    except (OptionError, ValueError) as exc:
+        raise CliError(str(exc)) from None
     finally:
         close()
     out = res.to_json()
@@ -154,7 +165,10 @@ def cmd_simulate(args) -> int:
     print(f"{pb.scenario.name}: {status} after {res.steps} steps; max|c-p|={res.errors[-1]:.3g}; "
           f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}; "
           f"collisions {res.collisions}"
-          + (f"; projections {res.projections}" if args.controller == "exact" else ""))
+          + (f"; projections {res.projections}" if args.controller == "exact" else "")
+          + (f"; least robot distance {min(res.min_separation):.4g}, contacts {res.contacts}"
+             if res.min_separation else "")
+          + (f"; barrier acted {res.barrier_acts}x" if robot.safety == "barrier" else ""))
     return 0
 
 
@@ -218,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines; "
                         "exact: exact-gradient descent (after Marier et al.); lu: visibility "
                         "partition + path planner (after Lu et al.)")
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(s, role="simulate")
     s.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",

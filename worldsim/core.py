@@ -50,7 +50,7 @@ from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
 
 from .dynamics import (count_collisions, initial_headings, integrate, localize,
-                       lookahead_points, min_separation, pair_distances, unicycle_step)
+                       contact_pairs, lookahead_points, min_separation, unicycle_step)
 
 __all__ = ["WorldConfig", "WorldCore", "WorldPhase", "EXIT_OK", "EXIT_ROUTER_GONE",
            "EXIT_NO_AGENTS"]
@@ -572,8 +572,7 @@ class WorldCore:
         sep = min_separation(pts)
         self._tick_sep = sep
         self.min_sep = min(self.min_sep, sep)
-        pairs, _ = pair_distances(pts, 2 * self._radius)
-        now = {(ids[a], ids[b]) for a, b in pairs}
+        now = {(ids[a], ids[b]) for a, b in contact_pairs(pts, self._radius)}
         self._tick_contacts = len(now)
         self.contacts += len(now)
         self.contact_events += len(now - self._in_contact)

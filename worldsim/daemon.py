@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds to hold the run without a router before ending it "
                          "(exit status 3; the MCAP is finished)")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(ap, role="world")
     return ap
 
 
@@ -107,13 +110,21 @@ def main(argv=None) -> int:
         check_spawns(pb.env, spawn_list)
         spawns = {len(pb.scenario.agents) + k: s.position for k, s in enumerate(spawn_list)}
         schedule = load_density_schedule(args.density_schedule) if args.density_schedule else None
+        from viscover.control.robot import robot_model_from_args
+
+        robot = robot_model_from_args(args)
     except (ScenarioError, OptionError, ValueError) as exc:
         print(f"worldsim: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     config = WorldConfig(mode=Mode(args.mode), steps=args.steps, start_timeout=args.start_timeout,
                          hz=args.hz, time_scale=args.time_scale, safety=not args.no_safety,
                          sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
-                         router_timeout=args.router_timeout)
+                         router_timeout=args.router_timeout, robot=robot)
+    try:
+        WorldCore(pb, keys, config=config, spawns=spawns, schedule=schedule)  # unicycle starts
+    except (OptionError, ValueError) as exc:
+        print(f"worldsim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     import zenoh
 
     from viscover.bus import client_config

@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 __all__ = ["integrate", "count_collisions", "saturate", "lookahead_points", "si_to_uni",
-           "initial_headings", "localize",
+           "initial_headings", "localize", "contact_pairs",
            "unicycle_step", "pair_distances", "min_separation"]
 
 
@@ -167,6 +167,13 @@ def pair_distances(positions, within: float):
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
     d = np.hypot(*(p[pairs[:, 0]] - p[pairs[:, 1]]).T)
     return pairs, d
+
+
+def contact_pairs(positions, radius: float) -> np.ndarray:
+    """Pairs (i < j) of discs of ``radius`` that overlap: closer than 2R (by more than
+    rounding, 1e-9 relative: a barrier holds pairs at 2R exactly, touching)."""
+    pairs, d = pair_distances(positions, 2.0 * radius)
+    return pairs[d < 2.0 * radius * (1.0 - 1e-9)]
 
 
 def min_separation(positions) -> float:

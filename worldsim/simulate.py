@@ -116,8 +116,8 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
     from viscover.control.robot import RobotModel, agent_problem
 
     from .barrier import filter_commands, walls_of
-    from .dynamics import (initial_headings, localize, lookahead_points, min_separation,
-                           pair_distances, unicycle_step)
+    from .dynamics import (contact_pairs, initial_headings, localize, lookahead_points,
+                           min_separation, unicycle_step)
 
     rb = robot or RobotModel()
     scn = problem.scenario
@@ -128,7 +128,8 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
     limit = scn.max_steps if steps is None else steps
     pos = np.array(scn.agents if positions is None else positions, dtype=float)
     heading = initial_headings(plan.env, pos, rb.lookahead) if rb.unicycle else None
-    total = free_space_mass(env, problem.density)
+    # H_vis (eq. 7) of the problem the agents solve: over Q_(delta + margin)
+    total = free_space_mass(plan.env, problem.density)
     res = SimResult()
     for t in range(limit + 1):
         ok = env.in_true_free_space(pos)
@@ -137,7 +138,7 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
         if len(pos) > 1:
             res.min_separation.append(min_separation(pos))
-            res.contacts += len(pair_distances(pos, 2 * radius)[0])
+            res.contacts += len(contact_pairs(pos, radius))
         est = pos if rb.position_noise == 0 else localize(
             pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
         ctrl = est if heading is None else lookahead_points(est, heading, rb.lookahead)
@@ -151,7 +152,7 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             res.controlled.append(ctrl.copy())
         res.centroids.append(np.array([c.centroid if c else ctrl[i] for i, c in enumerate(cmds)]))
         res.masses.append(np.array([c.cell.mass if c else 0.0 for c in cmds]))
-        res.H_vis.append(coverage_cost(cells, penalty=problem.penalty, total_mass=total))
+        res.H_vis.append(coverage_cost(cells, penalty=plan.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
         res.final_commands = cmds
