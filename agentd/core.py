@@ -397,6 +397,8 @@ class AgentCore:
         self.counters.received(sender, len(payload))
         if lockstep:
             self.inbox.setdefault(msg.tick, {})[sender] = msg
+            if self.open is not None and msg.tick == self.open.t:
+                self._talk_back(sender, msg.tick)
             if self.phase is Phase.EXCHANGE and msg.tick == self.open.t:
                 self._exchange_progress()
         else:
@@ -528,7 +530,22 @@ class AgentCore:
         if self.cfg.map_mode is MapMode.SENSED and st.scan is None:
             log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
         self.phase = Phase.EXCHANGE
+        for k in sorted(self.inbox.get(t, {})):
+            self._talk_back(k, t)
         self._exchange_progress()
+
+    def _talk_back(self, sender: int, t: int) -> None:
+        """With ``on_loss="justified"``: a position from an agent that is no contact of
+        ours means it counts us as one (it heard us last tick, we lost its message): send
+        it ours, or it waits for us until its timeout, and next tick the roles swap. With
+        "query" the discovery query re-pairs the two instead."""
+        if self.cfg.on_loss != "justified" or self.last_sent is None or \
+                self.last_sent[0] != t or sender in self.last_sent[2]:
+            return
+        _, body, contacts = self.last_sent
+        key = self.keys.pos(sender, self.id)
+        self._put(key, self.codec.seal(body, key=key), peer=sender)
+        contacts.append(sender)
 
     def _missing(self) -> list[int]:
         tk = self.open
@@ -574,8 +591,12 @@ class AgentCore:
         if tk.timed_out and self.cfg.on_loss == "justified":
             # aim with the unheard contacts where they were last (stand-ins); the step is
             # then shortened to what their motion since allows (_justified)
+            # (last tick's partners too: a ghost beyond the isotropic radius is pruned from
+            # the certificate's view, but it still shapes the cell)
             extra = {k: np.asarray(g[0], float) for k, g in self.know.ghosts.items()
                      if k not in known}
+            extra.update({k: np.asarray(prt.position, float)
+                          for k, prt in self.know.previous.items() if k not in known})
             tk.stand_ins = tuple(sorted(extra))
             known = {**extra, **known}
         job = self._job(tk.p, known, tk.scan)

@@ -350,3 +350,33 @@ def test_an_uncertified_cell_never_moves_beyond_the_true_cell(comm, on_loss):
         assert sum(a["held"] for a in per) == s["uncertified_commands"]
         assert all(np.hypot(*c.velocity) == 0 for by in cmds.values() for c in by.values()
                    if not c.certified)
+
+
+# -- over zenoh ------------------------------------------------------------------------------------------
+@pytest.mark.integration
+def test_over_zenoh_a_lossy_unicycle_run_equals_the_lossless_memory_run(tmp_path):
+    """The shell's fault injector draws what the memory bus draws; with discovery after
+    each loss, lockstep over zenoh keeps the lossless trajectory."""
+    from viscover.tools.launcher import RunOptions, run_distributed
+
+    rb = RobotModel(dynamics="unicycle", vmax=0.3, wmax=3.0)
+    mem = run_in_memory(opts("scene_a", steps=25, robot=rb), workers=1)
+    z = run_distributed(RunOptions(scenario="scene_a", steps=25, robot=rb,
+                                   faults=NetFaults(loss=0.2, seed=4)), timeout=300)
+    assert z["worldsim_exit"] == 0
+    assert z["trajectory"] == mem["trajectory"]
+    assert z["final_headings"] == mem["final_headings"]
+    assert z["uncertified_commands"] == 0
+    assert sum(a["tick_timeouts"] for a in z["agents"].values() if a) > 0
+
+
+@pytest.mark.integration
+def test_over_zenoh_realtime_with_loss_and_delay_stays_in_q_delta(tmp_path):
+    from viscover.tools.launcher import RunOptions, run_distributed
+
+    z = run_distributed(RunOptions(scenario="scene_a", steps=150, mode="realtime",
+                                   time_scale=2.0, robot=RobotModel(vmax=0.5),
+                                   faults=NetFaults(loss=0.3, delay=0.05, seed=4)), timeout=300)
+    assert z["worldsim_exit"] == 0
+    assert z["violations"] == 0 and z["unsafe_commands"] == 0
+    assert z["ticks"] > 0
