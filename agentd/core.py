@@ -127,6 +127,7 @@ class _Tick:
     heard_all: bool = True               # every contact's position came (broadcast's certificate)
     timed_out: bool = False
     stand_ins: tuple = ()                # ghosts computed at their last positions (on_loss)
+    job_ids: frozenset = frozenset()     # the known agents the cell job was given
 
 
 @dataclass
@@ -599,6 +600,7 @@ class AgentCore:
                           for k, prt in self.know.previous.items() if k not in known})
             tk.stand_ins = tuple(sorted(extra))
             known = {**extra, **known}
+        tk.job_ids = frozenset(tk.known)
         job = self._job(tk.p, known, tk.scan)
         if job.scan is _NO_SCAN:
             self._on_computed_tick(tk, CellResult(ok=False, error="no scan"), self._now)
@@ -621,6 +623,9 @@ class AgentCore:
         self._on_computed_tick(tk, result, now)
 
     def _on_computed_tick(self, tk: _Tick, result: CellResult, now: float) -> None:
+        if result.ok and set(tk.known) - tk.job_ids:
+            self._compute(tk)  # someone became known while the job was out: again, with it
+            return
         tk.result = result
         if not result.ok:
             tk.certified = False
@@ -898,6 +903,12 @@ class AgentCore:
             # the querier is our partner at that tick from now on
             if msg.tick in (self.closed_tick, self.know.tick):
                 self.know.record(msg.sender, msg.position, as_samples(msg.listen), ann, tick=msg.tick)
+                tk = self.open
+                if tk is not None and tk.t == msg.tick and msg.tick != self.closed_tick:
+                    # the querier is known now (no ghost any more): its position must
+                    # shape this tick's cell, or the certificate vouches for a cell
+                    # computed without it (found with a lost position message)
+                    tk.known.setdefault(msg.sender, np.asarray(msg.position, float))
             if self.cfg.mode is Mode.REALTIME:
                 self.rt_seen[msg.sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                             self._now)

@@ -25,7 +25,6 @@ import logging
 import math
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -188,14 +187,20 @@ def measure_noise(scenes=("scene_c", "forest"), *, seeds=3, steps=400, workers=1
 
 
 def _memory_opts(scene, **kw):
-    d = dict(scenario=scene, steps=None, mode="lockstep", comm="neighbors", map_mode="known",
-             controller="vlvc", sensor="exact", beams=360, sensor_range=None, spawn=[],
-             retire=[], density_schedule=None, record=None, foxglove=False, run_id="bench")
-    d.update(kw)
-    return SimpleNamespace(**d)
+    from viscover.tools.launcher import RunOptions
+
+    return RunOptions(scenario=scene, transport="memory", **kw)
 
 
 LOSSES = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5]
+
+
+def _deviation(a, b) -> float:
+    """The largest distance between two trajectories over their common ticks, and inf
+    when one ran longer (they ended at different ticks)."""
+    n = min(len(a), len(b))
+    d = float(np.abs(np.asarray(a[:n]) - np.asarray(b[:n])).max()) if n else 0.0
+    return d if len(a) == len(b) else max(d, math.inf)
 POLICIES = [("query", {}), ("justified", {"on_loss": "justified"}),
             ("broadcast, hold", {"comm": "broadcast"})]
 
@@ -221,6 +226,7 @@ def measure_loss(scenes=("scene_b", "office"), *, seed=1, delay=0.0) -> list[dic
                     "scene": scene, "policy": label, "loss": p, "ticks": s["ticks"],
                     "converged": s["converged"], "final_error": err, "H_vis": H,
                     "same_as_lossless": s["trajectory"] == base["trajectory"],
+                    "deviation_from_lossless": _deviation(base["trajectory"], s["trajectory"]),
                     "lost": (s.get("faults") or {}).get("lost", 0),
                     "uncertified_cells": sum(a["uncertified_cells"] for a in per) / agent_ticks,
                     "uncertified_commands": s["uncertified_commands"] / agent_ticks,
@@ -241,6 +247,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="two scenes, fewer starts and seeds")
     ap.add_argument("--workers", type=int, default=default_workers())
     ap.add_argument("--log-level", default="ERROR")
+    ap.add_argument("--only", choices=["dynamics", "contacts", "noise", "loss"],
+                    help="measure one table again and merge it into OUT/robots.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level)
     logging.getLogger("agentd").setLevel(logging.ERROR)  # every lost message is a timeout
@@ -248,6 +256,18 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     q = args.quick
+    if args.only:
+        res = json.loads((out / "robots.json").read_text())
+        fn = {"dynamics": lambda: measure_dynamics(workers=args.workers),
+              "contacts": lambda: measure_contacts(workers=args.workers),
+              "noise": lambda: measure_noise(workers=args.workers),
+              "loss": lambda: measure_loss()}[args.only]
+        res[args.only] = fn()
+        res["seconds_" + args.only] = time.perf_counter() - t0
+        (out / "robots.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
+        (out / "robots.md").write_text(render(res))
+        print(render(res))
+        return 0
     res = {
         "dynamics": measure_dynamics(["scene_a", "scene_b"] if q else SCENES, workers=args.workers),
         "contacts": measure_contacts(CONTACT_SCENES[-2:] if q else CONTACT_SCENES,

@@ -4,7 +4,7 @@
 messages ``.../pos/<to>/<from>``), whether it is lost, and if not how late it arrives:
 ``decide(key) -> None`` (lost) or a delay in seconds (uniform in [0, delay]). The k-th
 message on a key always gets the same decision for the same seed, whatever else the run
-sends, so a run over the in-memory bus is repeatable and the zenoh shell draws the same
+sends and whatever the run's id, so a run over the in-memory bus is repeatable and the zenoh shell draws the same
 decisions message by message.
 
 What is faulty, and why only that: the position stream between robots is best-effort
@@ -35,7 +35,7 @@ class FaultInjector:
 
     >>> f = FaultInjector(loss=0.5, delay=0.0, seed=1)
     >>> [f.decide("viscover/r/pos/1/0") for _ in range(6)]
-    [0.0, None, 0.0, None, 0.0, 0.0]
+    [0.0, None, None, 0.0, 0.0, None]
     >>> f.decide("viscover/r/state/1")   # not faulty traffic: on time
     0.0
     """
@@ -71,7 +71,9 @@ class FaultInjector:
             return 0.0
         k = self._count.get(key, 0)
         self._count[key] = k + 1
-        rng = np.random.default_rng([self.seed, zlib.crc32(key.encode()), k])
+        # by the key without viscover/<run>/: the same draws in every run of a seed
+        tail = key.split("/", 2)[-1]
+        rng = np.random.default_rng([self.seed, zlib.crc32(tail.encode()), k])
         lost, late = rng.random(2)
         if lost < self.loss:
             self.lost += 1

@@ -12,7 +12,6 @@ What each test compares against:
 import json
 import math
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -25,6 +24,7 @@ from viscover.control.options import OptionError
 from viscover.geometry import compute_cell, radial_extent
 from viscover.protocol import messages as m
 from viscover.tools.inmemory import MemoryRun, run_in_memory
+from viscover.tools.launcher import RunOptions
 from viscover.worldsim.barrier import barrier_filter, walls_of
 from viscover.worldsim.dynamics import (lookahead_points, min_separation, pair_distances,
                                         saturate, unicycle_step)
@@ -36,11 +36,7 @@ SCENES = ["scene_a_convex", "scene_a", "scene_b", "scene_b_range", "scene_c", "o
 
 
 def opts(scene, **kw):
-    d = dict(scenario=scene, steps=None, mode="lockstep", comm="neighbors", map_mode="known",
-             controller="vlvc", sensor="exact", beams=360, sensor_range=None, spawn=[],
-             retire=[], density_schedule=None, record=None, foxglove=False, run_id="t")
-    d.update(kw)
-    return SimpleNamespace(**d)
+    return RunOptions(scenario=scene, transport="memory", **kw)
 
 
 @pytest.fixture(autouse=True)
@@ -380,3 +376,33 @@ def test_over_zenoh_realtime_with_loss_and_delay_stays_in_q_delta(tmp_path):
     assert z["worldsim_exit"] == 0
     assert z["violations"] == 0 and z["unsafe_commands"] == 0
     assert z["ticks"] > 0
+
+
+def test_under_loss_every_certified_cell_is_the_central_one():
+    """A lost position once left a contact 'known' (its discovery query had reached us)
+    while the cell was computed without it, under a valid-looking certificate. Every
+    certified command of a lossy office run is now the central one."""
+    from viscover.worldsim.simulate import step_all
+
+    pb = load_scenario("office")
+    states, cmds = {}, {}
+
+    def tap(key, payload, _):
+        kind = key.split("/")[2]
+        if kind == "state":
+            st = m.decode(payload, m.State)
+            states.setdefault(st.tick, {})[st.agent] = st
+        elif kind == "cmd":
+            c = m.decode(payload, m.Command)
+            cmds.setdefault(c.tick, {})[c.sender] = c
+    MemoryRun(opts("office", steps=20, faults=NetFaults(loss=0.05, seed=1)), workers=1,
+              tap=tap).run()
+    checked = 0
+    for t, by in cmds.items():
+        P = np.array([states[t][i].position for i in sorted(states[t])])
+        central = step_all(pb, P)
+        for i, c in by.items():
+            if c.certified:
+                assert np.abs(np.asarray(c.velocity) - central[i].velocity).max() <= 1e-9, (t, i)
+                checked += 1
+    assert checked > 120

@@ -93,7 +93,7 @@ def noise_table(rows) -> list[str]:
 
 
 def loss_table(rows) -> list[str]:
-    out = ["| scene | after a loss | p | ticks | converged | trajectory = lossless | "
+    out = ["| scene | after a loss | p | ticks | converged | largest deviation from the lossless run | "
            "uncertified cells / agent-tick | uncertified commands / agent-tick | held | "
            "shortened | timeouts / agent-tick | queries / agent-tick | virtual s / tick | "
            "final true max\\|c − p\\| |",
@@ -101,11 +101,20 @@ def loss_table(rows) -> list[str]:
     for r in rows:
         out.append(
             f"| {r['scene']} | {r['policy']} | {r['loss']:g} | {r['ticks']} | "
-            f"{_f(r['converged'])} | {_f(r['same_as_lossless'])} | {r['uncertified_cells']:.3f} | "
+            f"{_f(r['converged'])} | {_dev(r)} | {r['uncertified_cells']:.3f} | "
             f"{r['uncertified_commands']:.3f} | {r['held']} | {r['shrunk']} | "
             f"{r['timeouts']:.3f} | {r['queries_per_agent_tick']:.2f} | "
             f"{r['virtual_s_per_tick']:.3f} | {r['final_error']:.3g} |")
     return out
+
+
+def _dev(r) -> str:
+    d = r.get("deviation_from_lossless")
+    if d is None:
+        return _f(r.get("same_as_lossless"))
+    if d == 0:
+        return "0 (equal)"
+    return "ended elsewhere" if not math.isfinite(d) else f"{d:.2g}"
 
 
 def render(results: dict) -> str:

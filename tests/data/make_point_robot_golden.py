@@ -9,7 +9,6 @@ again when the point robot's physics change on purpose.
 
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
 from viscover.control.problem import load_scenario
 from viscover.tools.inmemory import run_in_memory
@@ -20,10 +19,9 @@ STEPS = 60
 
 
 def memory_opts(scene, steps):
-    return SimpleNamespace(scenario=scene, steps=steps, mode="lockstep", comm="neighbors",
-                           map_mode="known", controller="vlvc", sensor="exact", beams=360,
-                           sensor_range=None, spawn=[], retire=[], density_schedule=None,
-                           record=None, foxglove=False, run_id="golden")
+    from viscover.tools.launcher import RunOptions
+
+    return RunOptions(scenario=scene, steps=steps, transport="memory", run_id="golden")
 
 
 def main():
