@@ -161,11 +161,14 @@ def _noise_job(pb, item):
     res = simulate(pb, robot=rb, steps=steps)
     # the true configuration's error in the problem the agents solve (Q_delta'), every 5 ticks
     plan = agent_problem(pb, margin)
+    start = np.asarray(pb.scenario.agents, float)
+    stuck = int((~plan.env.in_true_free_space(start) | (plan.env.distance_to_free(start) > 0)).sum())
     samples = list(range(0, len(res.positions), 5))
     errs = [true_error_and_H(plan, res.positions[t])[0] for t in samples]
     settle = next((t for t, e in zip(samples, errs) if e < max(pb.scenario.tolerance, 0.02)), None)
     err, H = true_error_and_H(pb, res.positions[-1])
     return {"scene": pb.scenario.name, "sigma": sigma, "seed": seed, "margin": margin,
+            "starts_outside": stuck,
             "ticks_to_0.02": settle, "final_error": err,
             "late_error": float(np.mean(errs[-10:])), "H_vis": H,
             "violations": res.violations, "min_clearance": float(pb.env.clearance(
@@ -175,7 +178,7 @@ def _noise_job(pb, item):
 SIGMAS = [0.0, 0.005, 0.01, 0.02, 0.05]
 
 
-def measure_noise(scenes=("scene_c", "forest"), *, seeds=3, steps=400, workers=1) -> list[dict]:
+def measure_noise(scenes=("scene_c", "forest"), *, seeds=3, steps=600, workers=1) -> list[dict]:
     from viscover.control.problem import load_scenario
 
     rows = []

@@ -72,9 +72,10 @@ def contacts_table(rows) -> list[str]:
 
 
 def noise_table(rows) -> list[str]:
-    out = ["| scene | sigma | delta' - delta | ticks until true max\\|c − p\\| < 0.02 (mean) | "
+    out = ["| scene | sigma | delta' - delta | robots starting outside Q_delta' (they never move) | "
+           "ticks until true max\\|c − p\\| < 0.02 (mean) | "
            "true max\\|c − p\\|, last 50 ticks (mean) | final H_vis (mean) | least clearance | "
-           "Q_delta violations (true positions) |", "|---|---|---|---|---|---|---|---|"]
+           "Q_delta violations (true positions) |", "|---|---|---|---|---|---|---|---|---|"]
     groups = defaultdict(list)
     for r in rows:
         groups[(r["scene"], r["sigma"], r["margin"] > 0)].append(r)
@@ -85,7 +86,7 @@ def noise_table(rows) -> list[str]:
             ("" if all(s is not None for s in settle) else
              f" ({sum(s is None for s in settle)} never)")
         out.append(f"| {scene} | {sigma:g} | {_f(float(np.mean([r['margin'] for r in rs])))} | "
-                   f"{st} | {np.mean([r['late_error'] for r in rs]):.3g} | "
+                   f"{max(r.get('starts_outside', 0) for r in rs)} | {st} | {np.mean([r['late_error'] for r in rs]):.3g} | "
                    f"{np.mean([r['H_vis'] for r in rs]):.4g} | "
                    f"{min(r['min_clearance'] for r in rs):.4f} | "
                    f"{sum(r['violations'] for r in rs)} |")
@@ -114,7 +115,7 @@ def _dev(r) -> str:
         return _f(r.get("same_as_lossless"))
     if d == 0:
         return "0 (equal)"
-    return "ended elsewhere" if not math.isfinite(d) else f"{d:.2g}"
+    return "ended at another tick" if not math.isfinite(d) else f"{d:.2g}"
 
 
 def render(results: dict) -> str:
