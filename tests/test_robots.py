@@ -29,6 +29,7 @@ from viscover.worldsim.barrier import barrier_filter, walls_of
 from viscover.worldsim.dynamics import (lookahead_points, min_separation, pair_distances,
                                         saturate, unicycle_step)
 from viscover.worldsim.simulate import simulate
+from viscover.benchmarks.bench_robots import CROWD
 
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "point_robot_golden.json").read_text())
@@ -145,14 +146,6 @@ def test_a_distributed_unicycle_run_equals_the_simulation():
 
 
 # -- robot-robot clearance and the barrier -----------------------------------------------------------
-CROWD = {"name": "crowd", "boundary": [[0, 0], [4, 0], [4, 4], [0, 4]], "obstacles": [],
-         "delta": 0.15, "agents": [[0.5, 0.5], [3.5, 0.5], [0.5, 3.5], [3.5, 3.5], [2.0, 0.4],
-                                   [0.4, 2.0]],
-         "gain": 1.0, "dt": 0.1, "max_steps": 300,
-         "density": {"kind": "gaussian_mixture", "base": 0.0001, "components": [
-             {"mean": [2.0, 2.0], "variance": [0.02, 0.02], "peak": 10.0}]}}
-
-
 def _crowd():
     """Six robots drawn to a narrow peak: their centroids end closer than 2R = 0.3."""
     return parse_scenario(CROWD)
@@ -301,6 +294,21 @@ def test_lossy_lockstep_with_discovery_keeps_the_lossless_trajectory():
     assert s["virtual_time_s"] < 61 * (0.05 + 0.1) + 1
 
 
+def _collector():
+    """{tick: {agent: State}}, {tick: {agent: Command}} and the tap that fills them."""
+    states, cmds = {}, {}
+
+    def tap(key, payload, _):
+        kind = key.split("/")[2]
+        if kind == "state":
+            st = m.decode(payload, m.State)
+            states.setdefault(st.tick, {})[st.agent] = st
+        elif kind == "cmd":
+            c = m.decode(payload, m.Command)
+            cmds.setdefault(c.tick, {})[c.sender] = c
+    return states, cmds, tap
+
+
 def _true_cells_contain_every_uncertified_step(pb, states, cmds, dt):
     checked = 0
     for t, by in cmds.items():
@@ -327,16 +335,7 @@ def test_an_uncertified_cell_never_moves_beyond_the_true_cell(comm, on_loss):
     """The agent's promise: a command from a cell it could not certify moves only inside
     its *true* VLVC (computed here from everybody's true positions)."""
     pb = load_scenario("scene_a")
-    states, cmds = {}, {}
-
-    def tap(key, payload, _):
-        kind = key.split("/")[2]
-        if kind == "state":
-            st = m.decode(payload, m.State)
-            states.setdefault(st.tick, {})[st.agent] = st
-        elif kind == "cmd":
-            c = m.decode(payload, m.Command)
-            cmds.setdefault(c.tick, {})[c.sender] = c
+    states, cmds, tap = _collector()
     s = MemoryRun(opts("scene_a", steps=80, comm=comm, on_loss=on_loss,
                        faults=NetFaults(loss=0.3, seed=2)), workers=1, tap=tap).run()
     assert s["uncertified_commands"] > 0
@@ -385,16 +384,7 @@ def test_under_loss_every_certified_cell_is_the_central_one():
     from viscover.worldsim.simulate import step_all
 
     pb = load_scenario("office")
-    states, cmds = {}, {}
-
-    def tap(key, payload, _):
-        kind = key.split("/")[2]
-        if kind == "state":
-            st = m.decode(payload, m.State)
-            states.setdefault(st.tick, {})[st.agent] = st
-        elif kind == "cmd":
-            c = m.decode(payload, m.Command)
-            cmds.setdefault(c.tick, {})[c.sender] = c
+    states, cmds, tap = _collector()
     MemoryRun(opts("office", steps=20, faults=NetFaults(loss=0.05, seed=1)), workers=1,
               tap=tap).run()
     checked = 0
