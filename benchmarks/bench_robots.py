@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "measure_dynamics", "measure_contacts", "measure_noise", "measure_loss",
+__all__ = ["main", "measure_all", "measure_dynamics", "measure_contacts", "measure_noise", "measure_loss",
            "random_starts", "true_error_and_H"]
 
 SCENES = ["scene_a_convex", "scene_a", "scene_b", "scene_b_range", "scene_c", "office", "forest"]
@@ -241,6 +241,20 @@ def measure_loss(scenes=("scene_b", "office"), *, seed=1, delay=0.0) -> list[dic
     return rows
 
 
+def measure_all(*, quick: bool = False, workers: int = 1) -> dict:
+    """Every table's rows, as ``robots.json`` holds them; ``tools.robots_report.render``
+    makes the markdown (what ``viscover paper`` can call to add the robots section)."""
+    q = quick
+    return {
+        "dynamics": measure_dynamics(["scene_a", "scene_b"] if q else SCENES, workers=workers),
+        "contacts": measure_contacts(CONTACT_SCENES[-2:] if q else CONTACT_SCENES,
+                                     starts=3 if q else 10, workers=workers),
+        "noise": measure_noise(("scene_c",) if q else ("scene_c", "forest"),
+                               seeds=1 if q else 3, steps=300 if q else 600, workers=workers),
+        "loss": measure_loss(("scene_b",) if q else ("scene_b", "office")),
+    }
+
+
 def main(argv=None) -> int:
     from viscover.control.pool import default_workers
     from viscover.tools.robots_report import render
@@ -271,15 +285,7 @@ def main(argv=None) -> int:
         (out / "robots.md").write_text(render(res))
         print(render(res))
         return 0
-    res = {
-        "dynamics": measure_dynamics(["scene_a", "scene_b"] if q else SCENES, workers=args.workers),
-        "contacts": measure_contacts(CONTACT_SCENES[-2:] if q else CONTACT_SCENES,
-                                     starts=3 if q else 10, workers=args.workers),
-        "noise": measure_noise(("scene_c",) if q else ("scene_c", "forest"),
-                               seeds=1 if q else 3, steps=300 if q else 600,
-                               workers=args.workers),
-        "loss": measure_loss(("scene_b",) if q else ("scene_b", "office")),
-    }
+    res = measure_all(quick=q, workers=args.workers)
     res["seconds"] = time.perf_counter() - t0
     (out / "robots.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     (out / "robots.md").write_text(render(res))

@@ -396,3 +396,15 @@ def test_under_loss_every_certified_cell_is_the_central_one():
                 assert np.abs(np.asarray(c.velocity) - central[i].velocity).max() <= 1e-9, (t, i)
                 checked += 1
     assert checked > 120
+
+
+def test_the_robots_report_renders_the_recorded_measurements():
+    from viscover.tools.robots_report import render
+
+    res = json.loads((Path(__file__).parents[1] / "docs" / "robots.json").read_text())
+    md = render(res)
+    for title in ("Speed limit and unicycles", "Robot-robot contacts", "Position noise",
+                  "A lossy network"):
+        assert f"### {title}" in md
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    assert md.split("\n", 2)[2].strip().replace("\n### ", "\n#### ")[:400] in readme
