@@ -28,6 +28,10 @@ class Counters:
     dropped: int = 0
     extra_msgs: int = 0    # exact, lu: bisector pieces and views sent
     extra_bytes: int = 0
+    uncertified_cells: int = 0   # cells computed that the agent's knowledge did not certify
+    tick_timeouts: int = 0       # lockstep ticks that went on without a contact's position
+    shrunk: int = 0              # uncertified commands shortened to what knowledge justifies
+    held: int = 0                # uncertified commands that held still
 
     def sent(self, peer: int | None, nbytes: int, count: int = 1) -> None:
         self.sent_msgs += count
@@ -63,5 +67,7 @@ class Counters:
             sent_bytes=self.sent_bytes, recv_msgs=self.recv_msgs, recv_bytes=self.recv_bytes,
             queries=self.queries, query_replies=self.query_replies, dropped=self.dropped,
             extra_msgs=self.extra_msgs, extra_bytes=self.extra_bytes,
+            uncertified_cells=self.uncertified_cells, tick_timeouts=self.tick_timeouts,
+            shrunk=self.shrunk, held=self.held,
             per_peer={str(k): m.PeerCount(sent_msgs=v[0], sent_bytes=v[1], recv_msgs=v[2],
                                           recv_bytes=v[3]) for k, v in sorted(self.per_peer.items())})
