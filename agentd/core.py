@@ -207,6 +207,7 @@ class AgentCore:
         self.know = Knowledge(sensing_range=self.r)
         self.tiles = TileGrid(problem.env.region.bounds, tile_size_for(problem))
         self.counters = Counters()
+        self._last_stats: dict | None = None  # what _send_stats last sent, without its stamp
         self.density = problem.density
         self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
         self.departures = outage.Departures(self.link)
@@ -376,8 +377,15 @@ class AgentCore:
         self._out.append(Exit(code, reason))
 
     def _send_stats(self, tick: int, now: float) -> None:
+        """Send the cumulative counters, unless they are what was last sent: on exit right
+        after a tenth tick, a second copy would say nothing new (and on a virtual clock it
+        would be byte-identical, which the recorder drops as a replay)."""
         snap = self.counters.snapshot(self.id, tick, self._stamp(now),
                                       unauthenticated=self.codec.rejected)
+        same = snap.model_dump(exclude={"stamp_ns"})
+        if same == self._last_stats:
+            return
+        self._last_stats = same
         key = self.keys.stats(self.id)
         self._put(key, self.codec.encode(snap, key=key), count=False)
 

@@ -99,4 +99,5 @@ def test_the_summaries_agree(both):
     for key in ("ticks", "converged", "violations", "unsafe_commands", "collisions", "live_agents"):
         assert zs[key] == ms[key], key
     assert zs["agents"] == ms["agents"]  # every agent's own counters
-    assert set(zs) - {"transport"} == set(ms) - {"transport"}
+    # the transport, and the memory bus's virtual clock, exist on one side only
+    assert set(zs) - {"transport"} == set(ms) - {"transport", "virtual_time_s"}
