@@ -34,6 +34,9 @@ DEFAULT_ARC_SEGMENTS = 8
 INDEX_MIN_EDGES = 128
 #: A convex Q_delta of at most this many edges is clipped against directly (convex_walls).
 CONVEX_MAX_EDGES = 64
+#: Columns of Environment.edge_table.
+TABLE_COLUMNS = ("ax", "ay", "bx", "by", "dx", "dy", "nx", "ny", "dd", "length", "tol_length",
+                 "reflex")
 
 
 def polygons(geom) -> list[Polygon]:
@@ -147,10 +150,39 @@ class Environment:
             self._cache["convex"] = walls
         return self._cache["convex"]
 
+    @property
+    def free_bounds(self) -> tuple[float, float, float, float]:
+        """(minx, miny, maxx, maxy) of Q_delta as floats (GEOS asked once)."""
+        out = self._cache.get("bounds")
+        if out is None:
+            out = self._cache["bounds"] = tuple(float(c) for c in self.free.bounds)
+        return out
+
+    @property
+    def edge_table(self) -> np.ndarray:
+        """Per-edge numbers the sweeps read, one row per edge (read-only), columns
+        ``TABLE_COLUMNS``: a, b, d = b - a, the normal (d_y, -d_x), |d|^2 (1 for a
+        zero-length edge), |d|, tol |d| and the reflex flag of the start vertex.
+
+        One gather of a row set gives a local cell everything about its walls, and the
+        brute-force view reads the same numbers, so both compute the same distances."""
+        out = self._cache.get("table")
+        if out is None:
+            a, b = self.edge_a, self.edge_b
+            d = b - a
+            dd = np.einsum("ij,ij->i", d, d)
+            elen = np.sqrt(dd)
+            out = np.column_stack([a, b, d, d[:, 1], -d[:, 0], np.where(dd > 0, dd, 1.0), elen,
+                                   self.tol * elen, self.edge_reflex.astype(float)])
+            out.flags.writeable = False
+            self._cache["table"] = out
+        return out
+
     def warm(self) -> "Environment":
-        """Build the lazy caches now (the reflex flags, the convex walls, the edge index):
-        a process about to fork workers does it once instead of once per worker."""
-        _ = self.edge_reflex, self.convex_walls
+        """Build the lazy caches now (the reflex flags, the convex walls, the edge table,
+        the edge index): a process about to fork workers does it once instead of once
+        per worker."""
+        _ = self.edge_reflex, self.convex_walls, self.edge_table, self.free_bounds
         if self.n_edges:
             a, b = self.edge_a[0], self.edge_a[0]
             self.edges_in_box(float(a[0]), float(a[1]), float(b[0]), float(b[1]))

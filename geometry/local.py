@@ -25,8 +25,9 @@ import math
 
 import numpy as np
 
-from .environment import Environment
-from .visibility import OutsideFreeSpaceError, _dedupe_keep, _sweep, _wedges_at
+from .environment import INDEX_MIN_EDGES, Environment
+from .visibility import (OutsideFreeSpaceError, _dedupe_keep, _segment_distance, _sweep,
+                         _wedges_at, point_segment_distance)
 
 __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
            "convex_room_ring", "swept_ring", "local_ring"]
@@ -40,9 +41,11 @@ _NEAREST_FIRST = 24
 def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
                sensing_range: float | None):
     """The cell of p (relative ring, labels) from the given neighbours (absolute)."""
-    vor, vor_labels, halfplanes = voronoi_polygon(p, neighbors - p, env.free.bounds)
+    vor, vor_labels, halfplanes = voronoi_polygon(p, neighbors - p, env.free_bounds)
     if env.convex_walls is not None:
-        return convex_room_ring(env, p, vor, vor_labels)
+        ring, labels = convex_room_ring(env, p, vor, vor_labels)
+        if ring is not None:
+            return ring, labels
     walls = local_walls(env, p, vor, halfplanes, sensing_range)
     ring, labels = convex_ring(env, vor, vor_labels, walls)
     if ring is None:
@@ -81,20 +84,28 @@ def voronoi_polygon(p, rel, bounds):
     box_c = [-y0, x1, y1, -x0]
     n = len(rel)
     if n == 0:
-        return poly, labs, (np.array(box_n), np.array(box_c))
-    d2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
-    if n > _NEAREST_FIRST:
-        part = np.argpartition(d2, _NEAREST_FIRST)
-        head = part[:_NEAREST_FIRST]
-        order = head[np.argsort(d2[head], kind="stable")]
-        rest = float(d2[part[_NEAREST_FIRST]])  # the nearest of the others
-    else:
-        order = np.argsort(d2, kind="stable")
+        return poly, labs, (box_n, box_c)
+    if n <= _NEAREST_FIRST:
+        pts = rel.tolist()
+        d2 = [x * x + y * y for x, y in pts]
+        order = sorted(range(n), key=d2.__getitem__)  # stable, as argsort(kind="stable")
         rest = math.inf
+    else:
+        d2a = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
+        part = np.argpartition(d2a, _NEAREST_FIRST)
+        head = part[:_NEAREST_FIRST]
+        order = head[np.argsort(d2a[head], kind="stable")].tolist()
+        rest = float(d2a[part[_NEAREST_FIRST]])  # the nearest of the others
+        pts = d2 = None
     rad2 = max(x * x + y * y for x, y in poly)
     while True:
         stop = False
-        for j, (nx, ny), dj in zip(order.tolist(), rel[order].tolist(), d2[order].tolist()):
+        if pts is None:
+            sub = rel[order]
+            cand = zip(order, sub.tolist(), (sub[:, 0] * sub[:, 0] + sub[:, 1] * sub[:, 1]).tolist())
+        else:
+            cand = ((j, pts[j], d2[j]) for j in order)
+        for j, (nx, ny), dj in cand:
             if dj == 0.0:
                 continue
             if dj >= 4.0 * rad2:
@@ -106,13 +117,14 @@ def voronoi_polygon(p, rel, bounds):
         if stop or rest >= 4.0 * rad2:
             break
         # a farther neighbour may still cut: take the others, in order
-        full = np.argsort(d2, kind="stable")
-        order = full[~np.isin(full, order)]
+        full = np.argsort(d2a, kind="stable")
+        order = full[~np.isin(full, order)].tolist()
         rest = math.inf
     used = sorted({lab for lab in labs if lab >= 0})
-    nrm = box_n + [(float(rel[j, 0]), float(rel[j, 1])) for j in used]
-    off = box_c + [0.5 * float(d2[j]) for j in used]
-    return poly, labs, (np.array(nrm), np.array(off))
+    sel = rel[used].tolist() if pts is None else [pts[j] for j in used]
+    nrm = box_n + [(x, y) for x, y in sel]
+    off = box_c + [0.5 * (x * x + y * y) for x, y in sel]
+    return poly, labs, (nrm, off)
 
 
 def _clip_convex(poly, labs, nx, ny, c, label):
@@ -151,16 +163,19 @@ def _clip_convex(poly, labs, nx, ny, c, label):
 class LocalWalls:
     """The edges of Q_delta that can change one cell, in the agent's frame.
 
-    ``idx``: their indices into the map's edge arrays; ``a``, ``d``: start and direction
-    (relative to p); ``dist``: distance from p; ``incident``: within tol of p;
-    ``cross``: a x d (positive where p sees the free side); ``elen``: |d|;
-    ``gap``/``den``: the Liang-Barsky rows against the Voronoi polygon's half-planes;
-    ``reflex_inside``: the start vertex is a reflex vertex of Q_delta inside the polygon
-    (∩ the disc); ``wedges``: the directions entering Q_delta when p is on its boundary.
+    ``idx``: their indices into the map's edge arrays; ``a``, ``b``, ``d``: start, end and
+    direction (relative to p; ``b`` is ``edge_b - p``, not ``a + d``, which differs by an
+    ulp of the coordinates: 1e-9 rad seen from 1e-7 away); ``dist``: distance from p
+    (the brute-force view's numbers); ``incident``: within tol of p; ``cross``: a x d
+    (positive where p sees the free side); ``elen``: |d|; ``tol_elen``: tol |d|;
+    ``t0``, ``t1``: the piece a + t d, t in [t0, t1], inside the Voronoi polygon widened
+    by 4 tol (Liang-Barsky); ``reflex_inside``: the start vertex is a reflex vertex of
+    Q_delta inside that polygon (∩ the disc); ``wedges``: the directions entering Q_delta
+    when p is on its boundary.
     """
 
-    __slots__ = ("idx", "a", "d", "dist", "incident", "cross", "elen", "gap", "den",
-                 "reflex_inside", "wedges")
+    __slots__ = ("idx", "a", "b", "d", "dist", "incident", "cross", "elen", "tol_elen",
+                 "t0", "t1", "reflex_inside", "wedges")
 
     def __init__(self, **fields):
         for name, value in fields.items():
@@ -178,7 +193,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     up to ``INDEX_MIN_EDGES`` edges take them all); each is clipped against
     ``halfplanes`` (Liang-Barsky: exact normals, where those of vor's own edges point
     anywhere once an edge is nearly zero) and, with a range, tested against the disc.
-    With few agents vor is the whole box and nothing is culled.
+    With few agents vor is the whole box and nothing is culled. Everything about the
+    kept edges comes from one gather of the map's ``edge_table``.
 
     Raises
     ------
@@ -187,53 +203,64 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     """
     tol = env.tol
     margin = 4.0 * tol
-    xs = [x for x, _ in vor]
-    ys = [y for _, y in vor]
-    bx0, bx1, by0, by1 = min(xs), max(xs), min(ys), max(ys)
-    if sensing_range is not None:
-        bx0, by0 = max(bx0, -sensing_range), max(by0, -sensing_range)
-        bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
-    idx = env.edges_in_box(p[0] + bx0 - margin, p[1] + by0 - margin,
-                           p[0] + bx1 + margin, p[1] + by1 + margin)
-    a = env.edge_a[idx] - p
-    d = env.edge_b[idx] - env.edge_a[idx]
+    px, py = float(p[0]), float(p[1])
+    table = env.edge_table
+    if env.n_edges > INDEX_MIN_EDGES:
+        xs = [x for x, _ in vor]
+        ys = [y for _, y in vor]
+        bx0, bx1, by0, by1 = min(xs), max(xs), min(ys), max(ys)
+        if sensing_range is not None:
+            bx0, by0 = max(bx0, -sensing_range), max(by0, -sensing_range)
+            bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
+        idx = env.edges_in_box(px + bx0 - margin, py + by0 - margin,
+                               px + bx1 + margin, py + by1 + margin)
+        rows = table[idx]
+    else:
+        idx = None  # every edge: a box query costs more than it culls
+        rows = table
     nrm, off = halfplanes
-    gap = off - a @ nrm.T                       # (edges, half-planes): c - n . a
-    den = d @ nrm.T
-    wide = gap + margin * np.hypot(nrm[:, 0], nrm[:, 1])
+    # n . (x - p) <= c + margin |n|, written for x in map coordinates
+    wide_c = np.array([c + nx * px + ny * py + margin * math.hypot(nx, ny)
+                       for (nx, ny), c in zip(nrm, off)])
+    nt = np.array(nrm, dtype=float).T
+    wide = wide_c - rows[:, 0:2] @ nt           # (edges, half-planes): c - n . a, widened
+    den = rows[:, 4:6] @ nt
     t_in, t_out = _liang_barsky(wide, den)
     sel = np.flatnonzero(t_in <= t_out)
-    a, d = a[sel], d[sel]
-    dist = _distance_to_origin(a, d)
-    inside_a = (wide[sel] >= 0).all(axis=1)     # start vertex in the widened polygon
+    r_sel = rows[sel]
+    rel = r_sel[:, 0:4] - (px, py, px, py)
+    dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
     if sensing_range is not None:
         reach = sensing_range + margin
-        near = dist <= reach
-        sel, a, d, dist = sel[near], a[near], d[near], dist[near]
-        inside_a = inside_a[near] & ((a * a).sum(1) <= reach * reach)
-    idx = idx[sel]
-    incident = dist <= tol
-    if incident.any():
+        near = np.flatnonzero(dist <= reach)
+        sel, r_sel, rel, dist = sel[near], r_sel[near], rel[near], dist[near]
+    a = rel[:, 0:2]
+    idx = sel if idx is None else idx[sel]
+    if len(dist) and float(dist.min()) <= tol:
+        incident = dist <= tol
         wedges = _wedges_at(env, p, idx[incident], tol)
     else:
         import shapely  # local: keeps the hot path free of the import lookup
 
-        if not shapely.contains_xy(env.free, p[0], p[1]):
+        if not shapely.contains_xy(env.free, px, py):
             gap_out = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap_out:.3g}")
+        incident = _NONE_INCIDENT[:len(dist)] if len(dist) <= len(_NONE_INCIDENT) \
+            else np.zeros(len(dist), dtype=bool)
         wedges = []
-    return LocalWalls(idx=idx, a=a, d=d, dist=dist, incident=incident,
-                      cross=a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0],
-                      elen=np.hypot(d[:, 0], d[:, 1]), gap=gap[sel], den=den[sel],
-                      reflex_inside=env.edge_reflex[idx] & inside_a, wedges=wedges)
+    reflex = r_sel[:, 11] > 0.0
+    if reflex.any():  # the start vertex in the widened polygon (∩ the disc)
+        reflex &= (wide[sel] >= 0).all(axis=1)
+        if sensing_range is not None:
+            reflex &= (a * a).sum(1) <= reach * reach
+    return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dist=dist,
+                      incident=incident, cross=np.einsum("ij,ij->i", a, r_sel[:, 6:8]),
+                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], t0=t_in[sel], t1=t_out[sel],
+                      reflex_inside=reflex, wedges=wedges)
 
 
-def _distance_to_origin(a, d):
-    """Distance from the origin to each segment a + t d, t in [0, 1]."""
-    dd = (d * d).sum(1)
-    t = np.clip(-(a * d).sum(1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    c = a + t[:, None] * d
-    return np.hypot(c[:, 0], c[:, 1])
+_NONE_INCIDENT = np.zeros(4096, dtype=bool)
+_NONE_INCIDENT.flags.writeable = False
 
 
 def _liang_barsky(gap, den):
@@ -258,40 +285,92 @@ def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     sees, so the cell is W clipped by the half-planes of those edges. p within tol of
     two walls that do not meet (a neck) goes to the sweep, as does any doubt (flat
     vertices, edges seen edge-on).
+
+    p within tol of a wall is on the boundary, as the sweep takes it: the walls through
+    p are replaced by the sides of the wedge of directions entering Q_delta there
+    (:func:`_wedge_clip`), so both give the same cell.
     """
-    back = (walls.cross < env.tol * walls.elen) & ~walls.incident
-    if back.any() or walls.reflex_inside.any():
+    back = walls.cross < walls.tol_elen
+    if walls.reflex_inside.any() or (back.any() and (back & ~walls.incident).any()):
         return None, None
     on = walls.idx[walls.incident]
     prev = env.edge_prev
     if len(on) > 2 or (len(on) == 2 and prev[on[0]] != on[1] and prev[on[1]] != on[0]):
         return None, None
     poly, labs = vor, vor_labels
-    for (ax, ay), (dx, dy) in zip(walls.a.tolist(), walls.d.tolist()):
-        # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
-        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, dy * ax - dx * ay, OBSTACLE)
+    if len(on):
+        poly, labs = _wedge_clip(poly, labs, walls.wedges)
+        if poly is None:
+            return None, None
+        keep = ~walls.incident
+        a, d = walls.a[keep], walls.d[keep]
+    else:
+        a, d = walls.a, walls.d
+    for (ax, ay), (dx, dy) in zip(a.tolist(), d.tolist()):
         if not poly:
             break
+        # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
+        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, dy * ax - dx * ay, OBSTACLE)
     return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
+
+
+def _wedge_clip(poly, labs, wedges):
+    """Keep the directions of every wedge (start, sweep) from the origin (p); None when
+    one is wider than pi (not convex: the sweep handles it).
+
+    The brute-force sweep sees nothing outside the wedges: the cell is cut along the
+    wedges' sides, rays from p at exactly the sweep's event angles."""
+    for start, sweep in wedges:
+        if sweep > math.pi + 1e-12:  # (a half-plane's is pi up to an ulp or two)
+            return None, None
+        end = start + sweep
+        # left of the direction of start, right of the direction of end
+        poly, labs, _ = _clip_convex(poly, labs, math.sin(start), -math.cos(start), 0.0, OBSTACLE)
+        if poly:
+            poly, labs, _ = _clip_convex(poly, labs, -math.sin(end), math.cos(end), 0.0, OBSTACLE)
+        if not poly:
+            break
+    return poly, labs
 
 
 def convex_room_ring(env: Environment, p, vor, vor_labels):
     """The cell in a Q_delta that is one small convex polygon: the Voronoi polygon
     clipped by every edge's half-plane (p sees all of a convex set), in plain floats.
+    p within tol of an edge is on the boundary: the edges through it are replaced by the
+    sides of its wedge of entering directions, as in the sweep.
 
-    Raises OutsideFreeSpaceError when p is farther than tol behind an edge's line (for
-    a convex polygon, that is farther than tol outside it)."""
+    Returns (None, None) when the wedge is not convex (it never is, but then the sweep
+    decides). Raises OutsideFreeSpaceError when p is farther than tol behind an edge's
+    line (for a convex polygon, that is farther than tol outside it)."""
     px, py = float(p[0]), float(p[1])
     tol = env.tol
-    poly, labs = vor, vor_labels
-    for ax, ay, dx, dy, length in env.convex_walls:
+    walls = []
+    near = []
+    for k, (ax, ay, dx, dy, length) in enumerate(env.convex_walls):
         ax, ay = ax - px, ay - py
         # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
         c = dy * ax - dx * ay
         if c < -tol * length:  # p = origin is behind the edge
             gap = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
-        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, c, OBSTACLE)
+        if c <= tol * length:
+            near.append(k)  # its line passes within tol of p: maybe through p
+        walls.append((dy, -dx, c))
+    poly, labs = vor, vor_labels
+    if near:
+        near = np.array(near)
+        dist = point_segment_distance(p, env.edge_a[near], env.edge_b[near])
+        on = near[dist <= tol]
+        if len(on):
+            poly, labs = _wedge_clip(poly, labs, _wedges_at(env, p, on, tol))
+            if poly is None:
+                return None, None
+            for k in sorted(on.tolist(), reverse=True):
+                del walls[k]
+    for nx, ny, c in walls:
+        if not poly:
+            break
+        poly, labs, _ = _clip_convex(poly, labs, nx, ny, c, OBSTACLE)
     return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
 
 
@@ -303,17 +382,20 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     ray ends at the first wall or at the polygon, whichever comes first: the sweep gives
     the clipped ring directly, each piece labelled by what it lies on.
     """
-    t0, t1 = _liang_barsky(walls.gap, walls.den)
-    front = walls.cross > -env.tol * np.maximum(walls.elen, 1e-300)
-    cand = front & ~walls.incident & (t1 > t0)
+    t0, t1 = walls.t0, walls.t1
+    cand = (walls.cross > -walls.tol_elen) & ~walls.incident & (t1 > t0)
     a, d = walls.a[cand], walls.d[cand]
-    inner_a = a + t0[cand, None] * d
-    inner_b = a + t1[cand, None] * d
-    v = np.asarray(vor, dtype=float)
-    vb = np.concatenate([v[1:], v[:1]])
-    a = np.concatenate([inner_a, v])
-    b = np.concatenate([inner_b, vb])
+    t0, t1 = t0[cand, None], t1[cand, None]
+    # an uncut end is the wall's own end, as the brute-force sweep sees it: a + 1 * d is
+    # an ulp off edge_b - p, which from p 1e-7 away moved the event by 1e-9 rad and
+    # opened a sliver between this wall and the next one through which a ray escaped.
+    # (The pieces reach 4 tol past the polygon: beyond its edge, never a first hit.)
+    inner_a = np.where(t0 > 0.0, a + t0 * d, a)
+    inner_b = np.where(t1 < 1.0, a + t1 * d, walls.b[cand])
+    v = np.array(vor, dtype=float)
     n_walls = len(inner_a)
+    a = np.concatenate([inner_a, v])
+    b = np.concatenate([inner_b, v[1:], v[:1]])
     # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
     # strictly inside the polygon, so its edges are never seen edge-on and need none
     t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])

@@ -54,12 +54,20 @@ class OutsideFreeSpaceError(ValueError):
 
 def point_segment_distance(p, a, b) -> np.ndarray:
     """Euclidean distance from point ``p`` to each segment ``[a_k, b_k]`` (vectorised)."""
-    d = b - a
-    w = p - a
+    a = np.asarray(a, dtype=float)
+    d = np.asarray(b, dtype=float) - a
     dd = np.einsum("ij,ij->i", d, d)
-    t = np.clip(np.einsum("ij,ij->i", w, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    c = a + t[:, None] * d
-    return np.hypot(c[:, 0] - p[0], c[:, 1] - p[1])
+    return _segment_distance(a - p, d, np.where(dd > 0, dd, 1.0))
+
+
+def _segment_distance(rel_a, d, dd) -> np.ndarray:
+    """Distance from the origin to each segment rel_a + t d, t in [0, 1] (``dd`` = |d|^2,
+    1 for a zero-length one). The brute-force view and the local cells both call this
+    on the same numbers (rows of ``Environment.edge_table``), so they call the same
+    edges incident to p and clamp hits to the same distances."""
+    t = np.clip(np.einsum("ij,ij->i", rel_a, d) / -dd, 0.0, 1.0)
+    c = rel_a + t[:, None] * d
+    return np.hypot(c[:, 0], c[:, 1])
 
 
 def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, float]]:
@@ -76,6 +84,7 @@ def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, f
     def following(k: int) -> int:
         return int(np.flatnonzero(prev == k)[0])
 
+    reflex = env.edge_reflex
     wedges: list[tuple[float, float]] = []
     seen_vertices: set[int] = set()
     for k in sorted(inc):
@@ -86,18 +95,21 @@ def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, f
         else:
             # p inside edge k: the half-plane from the direction of b[k] to that of a[k]
             along = math.atan2(b[k][1] - a[k][1], b[k][0] - a[k][0])
-            wedges.append(_wedge(p, along, along + math.pi, b[k], a[k]))
+            wedges.append(_wedge(p, along, along + math.pi, b[k], a[k],
+                                 not reflex[following(k)], not reflex[k]))
             continue
         if vertex_edge in seen_vertices:
             continue
         seen_vertices.add(vertex_edge)
         v, out_end, in_end = a[vertex_edge], b[vertex_edge], a[prev[vertex_edge]]
         wedges.append(_wedge(p, math.atan2(out_end[1] - v[1], out_end[0] - v[0]),
-                             math.atan2(in_end[1] - v[1], in_end[0] - v[0]), out_end, in_end))
+                             math.atan2(in_end[1] - v[1], in_end[0] - v[0]), out_end, in_end,
+                             not reflex[following(vertex_edge)], not reflex[prev[vertex_edge]]))
     return wedges
 
 
-def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]:
+def _wedge(p, out_v: float, in_v: float, out_end, in_end, out_convex: bool = False,
+           in_convex: bool = False) -> tuple[float, float]:
     """The wedge of directions entering Q_delta at a boundary point, from ``out_v``
     counter-clockwise to ``in_v`` (the directions of its sides, from the vertex or along
     the edge), as (start, sweep).
@@ -108,18 +120,30 @@ def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]
     (1e-9 rad for p 1e-7 along an edge, 3.6e-6 rad next to an edge 1e-5 long), and a ray
     in the sliver between them, covered by no edge, slipped past the corner into the
     outside. The narrower side either coincides with the event angle or puts the sliver
-    outside the wedge (seen as nothing)."""
+    outside the wedge (seen as nothing).
+
+    A far endpoint that is a convex vertex (``out_convex``/``in_convex``) always narrows
+    the side, by however much: past it the next edge turns into the free side, so the
+    directions between pass outside it. (p 4.4e-9 outside an edge and 9.7e-9 from its
+    convex end, just farther than tol: the side measured from p was 0.47 rad narrower,
+    and with a range the rays between, meeting no wall, saw 2 r of the outside.) Past a
+    reflex one the free space goes on, so only a narrowing below ``_SIDE_AGREES`` is
+    taken there."""
     out_p = math.atan2(out_end[1] - p[1], out_end[0] - p[0])
     in_p = math.atan2(in_end[1] - p[1], in_end[0] - p[0])
     d_out = _signed_gap(out_p, out_v)
     d_in = _signed_gap(in_p, in_v)
-    start = out_p if 0.0 < d_out < _SIDE_AGREES else out_v
-    end = in_p if -_SIDE_AGREES < d_in < 0.0 else in_v
+    full = (in_v - out_v) % _TWO_PI
+    start = out_p if 0.0 < d_out < (full if out_convex else _SIDE_AGREES) else out_v
+    end = in_p if -(full if in_convex else _SIDE_AGREES) < d_in < 0.0 else in_v
     if abs(d_out) < 1e-15:
         start = out_p  # the same direction: take the event angle's own value
     if abs(d_in) < 1e-15:
         end = in_p
-    return start, (end - start) % _TWO_PI
+    sweep = (end - start) % _TWO_PI
+    if _signed_gap(start, out_v) + _signed_gap(in_v, end) >= full:
+        sweep = 0.0  # both sides narrowed past each other: no direction enters
+    return start, sweep
 
 
 def _signed_gap(x: float, y: float) -> float:
@@ -317,8 +341,9 @@ class _View:
 
     def __init__(self, env: Environment, p, idx: np.ndarray):
         tol = env.tol
-        a, b = env.edge_a[idx], env.edge_b[idx]
-        dist = point_segment_distance(p, a, b)
+        rows = env.edge_table[idx]
+        a, b = rows[:, 0:2], rows[:, 2:4]
+        dist = _segment_distance(a - p, rows[:, 4:6], rows[:, 8])
         incident = dist <= tol
         if incident.any():
             self.wedges = _wedges_at(env, p, idx[incident], tol)
@@ -337,10 +362,8 @@ class _View:
         # block the thin span they cover, and the sweep clamps every hit to the edge's
         # own distances from p, so fp noise cannot put a hit at t ~ 0 (that collapsed
         # whole intervals onto p) nor hundreds of units away.
-        e = b - a
-        cross = e[:, 0] * (p[1] - a[:, 1]) - e[:, 1] * (p[0] - a[:, 0])
-        elen = np.hypot(e[:, 0], e[:, 1])
-        self.front = cross > -tol * np.maximum(elen, 1e-300)
+        cross = np.einsum("ij,ij->i", a - p, rows[:, 6:8])
+        self.front = cross > -rows[:, 10]
         self.idx, self.a, self.b, self.dist, self.incident = idx, a, b, dist, incident
 
 
