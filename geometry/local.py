@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from .environment import INDEX_MIN_EDGES, Environment
-from .visibility import (OutsideFreeSpaceError, _dedupe_keep, _segment_distance, _sweep,
+from .visibility import (_DEDUPE, OutsideFreeSpaceError, _dedupe_keep, _segment_distance, _sweep,
                          _wedges_at, point_segment_distance)
 
 __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
@@ -403,7 +403,7 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
     labels = np.full(len(pts), OBSTACLE, dtype=int)
     labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)
-    kept = np.flatnonzero(_dedupe_keep(pts, env.tol))
+    kept = np.flatnonzero(_dedupe_keep(pts, _DEDUPE * env.tol))
     # a dropped vertex repeats its predecessor: the kept edge ends on the last piece
     nxt = np.concatenate([kept[1:], kept[:1]])
     return pts[kept], labels[(nxt - 1) % len(pts)]

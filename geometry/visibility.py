@@ -44,6 +44,10 @@ _ANGLE_MERGE = 1e-12
 _SLIVER = 1e-9
 #: A wedge side measured from p is used when it narrows the wedge by less than this.
 _SIDE_AGREES = 0.1
+#: Ring vertices closer than this fraction of tol to their predecessor are one vertex
+#: (the same point computed two ways). Not tol itself: a corner next to an event less
+#: than tol / r away was dropped, cutting O(tol x wall) off the cell (1e-9 of it).
+_DEDUPE = 1e-6
 #: Sweeps with at most this many (interval, edge) pairs test every pair at once.
 _DENSE_PAIRS = 4096
 
@@ -226,7 +230,9 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
         # ray nearly parallel to an edge's line (whose intersection is ill-conditioned)
         # on the edge instead of hundreds of units away
         t_min = seg_dist
-        t_max = np.maximum(np.hypot(rel_a[:, 0], rel_a[:, 1]), np.hypot(rel_b[:, 0], rel_b[:, 1]))
+        r_a = np.hypot(rel_a[:, 0], rel_a[:, 1])
+        r_b = np.hypot(rel_b[:, 0], rel_b[:, 1])
+        t_max = np.maximum(r_a, r_b)
         # a front-facing edge subtends less than pi; a tiny negative difference (a
         # micro-edge or a nearly radial one) must give span 0, not 2 pi
         span = np.clip(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0, math.pi)
@@ -276,6 +282,15 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
                 tt = cae[he2] / (cos_b * e[he2, 1] - sin_b * e[he2, 0])
             tt = np.clip(tt, t_min[he2], t_max[he2])
             tt = np.where(np.isfinite(tt), tt, np.tile(hit_t, 2))
+            # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off
+            # its line, the intersection of a ray along the edge was 4e-8 past its end,
+            # past a convex corner and 1.6e-8 outside Q_delta
+            end_ang = np.concatenate([th_a[hit_edge], th_b[hit_edge]])
+            at_end = np.abs(np.mod(np.concatenate([lo[hit_ray], hi[hit_ray]]) - end_ang + math.pi,
+                                   _TWO_PI) - math.pi) <= _ANGLE_MERGE
+            if at_end.any():
+                r_end = np.concatenate([r_a[hit_edge], r_b[hit_edge]])
+                tt = np.where(at_end, r_end, tt)
             m = len(hit_ray)
             t_lo[hit_ray] = tt[:m]
             t_hi[hit_ray] = tt[m:]
@@ -415,4 +430,4 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
         candidates &= view.dist <= max_range
     pts, _ = _sweep(p, view.a[candidates], view.b[candidates], view.wedges, far,
                     view.dist[candidates])
-    return _dedupe_ring(pts, env.tol)
+    return _dedupe_ring(pts, _DEDUPE * env.tol)

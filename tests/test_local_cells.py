@@ -108,15 +108,8 @@ def test_culled_cells_equal_brute_force_and_keep_every_edge_that_matters(
         others = np.delete(agents, i, 0)
         cell = compute_cell(env, p, others, density=density, sensing_range=r)
         brute = compute_cell(env, p, others, density=density, sensing_range=r, cull=False)
-        # Known deviation: p within ~1e-8 of a vertex of Q_delta has a wedge of entering
-        # directions whose side is aligned to the far end of the next wall; cut short at
-        # the Voronoi polygon, that wall's piece no longer pins the side, and an fp sliver
-        # (< 1e-9 rad) there is seen by one construction and not the other: ~1e-9 of the
-        # area (hypothesis: 1.06e-9). Elsewhere the two agree to 1e-9.
-        at_vertex = np.hypot(*(env.edge_a - p).T).min() < 1e-6 * env.scale
         _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
-                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale,
-               rel=1e-8 if at_vertex else 1e-9)
+                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
         # every edge meeting the GEOS Voronoi cell (∩ the disc) was kept
         region = _geos_voronoi(agents, i, env) if len(others) else box(*env.free.bounds)
         if r is not None:
@@ -126,6 +119,64 @@ def test_culled_cells_equal_brute_force_and_keep_every_edge_that_matters(
         kept = set(local_walls(env, p, vor, halfplanes, r).idx.tolist())
         missing = set(matters.tolist()) - kept
         assert not missing, (i, sorted(missing))
+
+
+def _near_boundary(env, rng, kind, exponent):
+    """A point 10**exponent (relative to the scene) from the boundary of Q_delta: off a
+    vertex in a random direction, along an edge from its start, or off an edge's
+    interior on either side (on an arc too: arcs are runs of short edges); None when it
+    falls outside Q_delta by more than tol/2."""
+    k = int(rng.integers(env.n_edges))
+    a, b = env.edge_a[k], env.edge_b[k]
+    off = 10.0 ** exponent * env.scale
+    if kind == "vertex":
+        ang = rng.uniform(0, 2 * np.pi)
+        q = a + off * np.array([np.cos(ang), np.sin(ang)])
+    elif kind == "at vertex":
+        q = a.copy()
+    elif kind == "along edge":
+        q = a + min(off / np.hypot(*(b - a)), 0.5) * (b - a)
+    else:
+        n = np.array([-(b - a)[1], (b - a)[0]]) / np.hypot(*(b - a))
+        q = a + rng.uniform() * (b - a) + rng.choice([-1.0, 0.0, 1.0]) * off * n
+    return q if env.distance_to_free(q[None])[0] <= 0.5 * env.tol else None
+
+
+def _outside(env, cell) -> float:
+    xy = shapely.get_coordinates(cell.outline())
+    return float(shapely.distance(shapely.points(xy), env.free).max(initial=0.0))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rooms(), st.integers(0, 10), st.integers(0, 2**31), st.sampled_from([None, 0.8, 2.5]),
+       st.sampled_from([0, 1, 6]),
+       st.lists(st.tuples(st.sampled_from(["vertex", "at vertex", "along edge", "edge"]),
+                          st.floats(-11.0, -6.0)), min_size=1, max_size=4))
+def test_agents_a_hair_from_the_boundary_agree_with_brute_force(env, n, seed, r, n_gauss, near):
+    """Agents 1e-11 to 1e-6 (of the scene) from vertices, along and off edges and arcs,
+    among random ones: culled and brute-force cells agree to 1e-9 (area, mass, polar
+    moment, centroid, neighbours), and both stay inside Q_delta (GEOS; up to p's own
+    distance from it, and tol)."""
+    rng = np.random.default_rng(seed)
+    hair = [q for q in (_near_boundary(env, rng, kind, e) for kind, e in near) if q is not None]
+    assume(hair)
+    agents = _swarm(env, n, seed, 0)
+    agents = np.concatenate([np.asarray(hair), agents]) if len(agents) else np.asarray(hair)
+    keep = [i for i in range(len(agents))
+            if all(np.hypot(*(agents[i] - agents[j])) > 1e-6 for j in range(i))]
+    agents = agents[keep]
+    density = _mixture(seed, n_gauss) if n_gauss else Density.uniform()
+    for i in range(min(len(hair), len(agents))):
+        p, others = agents[i], np.delete(agents, i, 0)
+        cell = compute_cell(env, p, others, density=density, sensing_range=r)
+        brute = compute_cell(env, p, others, density=density, sensing_range=r, cull=False)
+        _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
+                      "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
+        # p itself may lie up to tol/2 outside, and is a vertex of its cell; p within tol
+        # of a reflex vertex is taken to be at it, and the wedge's sides through p (not
+        # through the vertex) may run up to tol outside (the code before did the same)
+        reach = float(env.distance_to_free(p[None])[0]) + env.tol
+        assert _outside(env, cell) < reach and _outside(env, brute) < reach
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
