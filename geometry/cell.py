@@ -188,7 +188,8 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     density = density or _UNIFORM
     p = _checked_point(env, position)
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
-    if not np.all(np.isfinite(nb)):
+    # one reduction: the sum is finite when every entry is (an overflow is re-checked)
+    if len(nb) and not math.isfinite(float(nb.sum())) and not np.isfinite(nb).all():
         raise ValueError("neighbour positions must be finite")
     r = None if sensing_range is None else float(sensing_range)
     if cull:
@@ -221,8 +222,15 @@ def _brute_force_ring(env, p, nb, r):
     return ring, labels
 
 
+#: Rings of up to this many vertices with a uniform density and no range are finished
+#: in plain floats (fewer than ~20 numpy calls of ~1 us each would cost more).
+_PLAIN_MAX = 64
+
+
 def _finish(env, p, ring, labels, density, r) -> Cell:
     """The range disc, the exact moments, rho and the neighbours of a ring (relative)."""
+    if r is None and density.is_uniform and 0 < len(ring) <= _PLAIN_MAX:
+        return _finish_plain(env, p, ring, labels, density.base)
     if len(ring) and r is not None:
         seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, r)
     else:
@@ -246,6 +254,39 @@ def _finish(env, p, ring, labels, density, r) -> Cell:
     return Cell(position=p, ring=ring + p, labels=labels, sensing_range=r,
                 seg_a=seg_a, seg_b=seg_b, seg_labels=seg_lab, arc_theta1=th1,
                 arc_theta2=th2, moments=mom, rho=rho, neighbor_index=nbr)
+
+
+def _finish_plain(env, p, ring, labels, base) -> Cell:
+    """_finish for a small ring, uniform density, no range: the same fan formulas
+    (:func:`geometry.density.region_moments`) summed in plain floats."""
+    pts = ring.tolist()
+    labs = labels.tolist()
+    n = len(pts)
+    area2 = mx6 = my6 = pol12 = rho2 = 0.0
+    tol2 = env.tol * env.tol
+    nbr = set()
+    bx, by = pts[0]
+    for i in range(n - 1, -1, -1):  # edge i: pts[i] -> pts[i + 1]
+        ax, ay = pts[i]
+        c = ax * by - ay * bx
+        area2 += c
+        mx6 += c * (ax + bx)
+        my6 += c * (ay + by)
+        pol12 += c * (ax * ax + ax * bx + bx * bx + ay * ay + ay * by + by * by)
+        rr = ax * ax + ay * ay
+        if rr > rho2:
+            rho2 = rr
+        lab = labs[i]
+        if lab >= 0 and (bx - ax) ** 2 + (by - ay) ** 2 > tol2:
+            nbr.add(lab)
+        bx, by = ax, ay
+    area = 0.5 * area2
+    mom = Moments(mass=base * area, first=np.array([base * mx6 / 6.0, base * my6 / 6.0]),
+                  polar=base * pol12 / 12.0, area=area)
+    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=None, seg_a=ring,
+                seg_b=np.concatenate([ring[1:], ring[:1]]), seg_labels=labels,
+                arc_theta1=_EMPTY, arc_theta2=_EMPTY, moments=mom, rho=math.sqrt(rho2),
+                neighbor_index=tuple(sorted(nbr)))
 
 
 _UNIFORM = Density.uniform()

@@ -384,7 +384,7 @@ class _View:
 
 def _checked_point(env: Environment, p) -> np.ndarray:
     p = np.asarray(p, dtype=float).reshape(2)
-    if not np.all(np.isfinite(p)):
+    if not (math.isfinite(p[0]) and math.isfinite(p[1])):
         raise ValueError(f"query point must be finite, got {p.tolist()}")
     if env.n_edges == 0:
         raise OutsideFreeSpaceError("Q_delta is empty")
