@@ -399,7 +399,7 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
     # strictly inside the polygon, so its edges are never seen edge-on and need none
     t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])
-    pts, hit = _sweep(np.zeros(2), a, b, walls.wedges, 0.0, t_min, n_walls)
+    pts, hit = _sweep(None, a, b, walls.wedges, 0.0, t_min, n_walls)
     edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
     labels = np.full(len(pts), OBSTACLE, dtype=int)
     labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)

@@ -50,6 +50,8 @@ _SIDE_AGREES = 0.1
 _DEDUPE = 1e-6
 #: Sweeps with at most this many (interval, edge) pairs test every pair at once.
 _DENSE_PAIRS = 4096
+#: Event angles every sweep has, so that no interval is wider than pi / 3.
+_FIXED = (-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3)
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -181,6 +183,7 @@ def _ranges(starts: np.ndarray, stops: np.ndarray, n_owners: int | None = None):
 def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | None = None):
     """One angular sweep over the front-facing edges [a, b]; returns (vertices, hit).
 
+    ``p`` None means the origin (a local cell's frame: no subtraction, no addition).
     ``seg_dist`` holds each edge's distance from ``p`` (the nearest a hit can be).
     ``hit[i]`` is the edge seen in interval ``i`` (between vertices ``2i`` and ``2i+1``),
     -1 where nothing is seen.
@@ -202,59 +205,57 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     """
     n_all = len(a)
     n_walls = n_all if n_walls is None else n_walls
-    rel_a = a - p
-    rel_b = b - p
-    th_a = np.arctan2(rel_a[:, 1], rel_a[:, 0])
-    th_b = np.arctan2(rel_b[:, 1], rel_b[:, 0])
-    fixed = [-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3]
+    origin = p is None
+    ab = np.concatenate((a, b))
+    rel = ab if origin else ab - p
+    th = np.arctan2(rel[:, 1], rel[:, 0])
+    th_a, th_b = th[:n_all], th[n_all:]
+    fixed = list(_FIXED)
     for start, sweep in wedges:
         fixed += [start, start + sweep]
-    # Voronoi edges chain head to tail: their start angles are all their events
-    wall_ang = _merge_angles(np.concatenate([th_a[:n_walls], th_b[:n_walls], fixed]))
-    ang = wall_ang if n_walls == n_all else _merge_angles(np.concatenate([wall_ang,
-                                                                          th_a[n_walls:]]))
-    lo = ang
-    hi = np.append(ang[1:], ang[0] + _TWO_PI)
-    mid = 0.5 * (lo + hi)
-    n_int = len(lo)
-    cos_lo, sin_lo = np.cos(lo), np.sin(lo)
-    cos_hi, sin_hi = np.cos(hi), np.sin(hi)
+    if n_walls == n_all:
+        ang = wall_ang = _merge_angles(np.concatenate((th, fixed)))
+    else:
+        wall_ang = _merge_angles(np.concatenate((th_a[:n_walls], th_b[:n_walls], fixed)))
+        ang = _merge_angles(np.concatenate((wall_ang, th_a[n_walls:])))
+    n_int = len(ang)
+    hi = np.concatenate((ang[1:], (ang[0] + _TWO_PI,)))
+    mid = 0.5 * (ang + hi)
+    lm = np.concatenate((ang, mid))
+    cs = np.cos(lm)
+    sn = np.sin(lm)
+    cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
     t_lo = np.full(n_int, far)
     t_hi = np.full(n_int, far)
     hit = np.full(n_int, -1)
-    wall_seen = np.zeros(n_int, dtype=bool)
+    wall_seen = None
     if n_all:
+        rel_a, rel_b = rel[:n_all], rel[n_all:]
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
-        # a hit on edge k lies between these distances from p; clamping to them keeps a
-        # ray nearly parallel to an edge's line (whose intersection is ill-conditioned)
-        # on the edge instead of hundreds of units away
         t_min = seg_dist
-        r_a = np.hypot(rel_a[:, 0], rel_a[:, 1])
-        r_b = np.hypot(rel_b[:, 0], rel_b[:, 1])
+        r_ab = np.hypot(rel[:, 0], rel[:, 1])
+        r_a, r_b = r_ab[:n_all], r_ab[n_all:]
         t_max = np.maximum(r_a, r_b)
-        # a front-facing edge subtends less than pi; a tiny negative difference (a
-        # micro-edge or a nearly radial one) must give span 0, not 2 pi
-        span = np.clip(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0, math.pi)
-        s0 = lo[0] + np.mod(th_a - lo[0], _TWO_PI)
+        span = np.minimum(np.maximum(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0), math.pi)
+        s0 = np.mod(th_a - ang[0], _TWO_PI) + ang[0]
         s1 = s0 + span
         i0 = np.searchsorted(mid, s0, side="right")
-        i1 = np.searchsorted(mid, s1, side="left")
-        j1 = np.searchsorted(mid, s1 - _TWO_PI, side="left")
-        cos_mid, sin_mid = np.cos(mid), np.sin(mid)
+        i01 = np.searchsorted(mid, np.concatenate((s1, s1 - _TWO_PI)), side="left")
+        i1, j1 = i01[:n_all], i01[n_all:]
         if n_int * n_all <= _DENSE_PAIRS:
             # few rays and edges: every pair at once (fewer numpy calls than the ranges)
             k = np.arange(n_int)[:, None]
             covered = ((k >= i0) & (k < i1)) | (k < j1)
-            den = cos_mid[:, None] * e[:, 1] - sin_mid[:, None] * e[:, 0]
+            den = np.outer(cos_mid, e[:, 1]) - np.outer(sin_mid, e[:, 0])
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = cae / den
-            t = np.where(covered & (den != 0) & (t > 0), np.clip(t, t_min, t_max), np.inf)
+            t = np.where(covered & (t > 0) & (den != 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
             if n_walls < n_all:
-                wall_seen = np.isfinite(t[:, :n_walls]).any(axis=1)
+                wall_seen = (t[:, :n_walls] < np.inf).any(axis=1)
             best = t.argmin(axis=1)
             best_t = t[np.arange(n_int), best]
-            hit_ray = np.flatnonzero(np.isfinite(best_t))
+            hit_ray = np.flatnonzero(best_t < np.inf)
             hit_edge, hit_t = best[hit_ray], best_t[hit_ray]
         else:
             ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
@@ -262,8 +263,9 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             den = cos_mid[ray] * e[edge, 1] - sin_mid[ray] * e[edge, 0]
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = cae[edge] / den
-            t = np.where((den != 0) & (t > 0), np.clip(t, t_min[edge], t_max[edge]), np.inf)
-            ok = np.isfinite(t)
+            t = np.where((den != 0) & (t > 0), np.minimum(np.maximum(t, t_min[edge]), t_max[edge]), np.inf)
+            ok = t < np.inf
+            wall_seen = np.zeros(n_int, dtype=bool)
             wall_seen[ray[ok & (edge < n_walls)]] = True
             order = np.lexsort((t, ray))
             ray_s = ray[order]
@@ -272,48 +274,56 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             sel = order[first]
             sel = sel[ok[sel]]
             hit_ray, hit_edge, hit_t = ray[sel], edge[sel], t[sel]
-        if len(hit_ray):
+        m = len(hit_ray)
+        if m:
             hit[hit_ray] = hit_edge
-            # the interval's bounding rays meet the edge's line at exact intersections
-            he2 = np.tile(hit_edge, 2)
-            cos_b = np.concatenate([cos_lo[hit_ray], cos_hi[hit_ray]])
-            sin_b = np.concatenate([sin_lo[hit_ray], sin_hi[hit_ray]])
+            # the interval's bounding rays (its own and the next one's start: the same
+            # direction, so neighbouring intervals share it) meet the edge's line at
+            # exact intersections
+            nxt = hit_ray + 1
+            nxt[nxt == n_int] = 0
+            he2 = np.concatenate((hit_edge, hit_edge))
+            r2 = np.concatenate((hit_ray, nxt))
             with np.errstate(divide="ignore", invalid="ignore"):
-                tt = cae[he2] / (cos_b * e[he2, 1] - sin_b * e[he2, 0])
-            tt = np.clip(tt, t_min[he2], t_max[he2])
-            tt = np.where(np.isfinite(tt), tt, np.tile(hit_t, 2))
+                tt = cae[he2] / (cs[r2] * e[he2, 1] - sn[r2] * e[he2, 0])
+            tt = np.minimum(np.maximum(tt, t_min[he2]), t_max[he2])
+            tt = np.where(np.isfinite(tt), tt, np.concatenate((hit_t, hit_t)))
             # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off
             # its line, the intersection of a ray along the edge was 4e-8 past its end,
             # past a convex corner and 1.6e-8 outside Q_delta
             end_ang = np.concatenate([th_a[hit_edge], th_b[hit_edge]])
-            at_end = np.abs(np.mod(np.concatenate([lo[hit_ray], hi[hit_ray]]) - end_ang + math.pi,
-                                   _TWO_PI) - math.pi) <= _ANGLE_MERGE
+            at_end = np.abs(np.mod(ang[r2] - end_ang + math.pi, _TWO_PI) - math.pi) <= _ANGLE_MERGE
             if at_end.any():
-                r_end = np.concatenate([r_a[hit_edge], r_b[hit_edge]])
-                tt = np.where(at_end, r_end, tt)
-            m = len(hit_ray)
+                tt = np.where(at_end, np.concatenate((r_a[hit_edge], r_b[hit_edge])), tt)
             t_lo[hit_ray] = tt[:m]
             t_hi[hit_ray] = tt[m:]
-    if n_walls == n_all:
+    if wall_seen is None:
         wall_seen = hit >= 0
     # a sliver no wall covers exists only by fp noise (the same point's angle computed
     # two ways): nothing is seen through it, whatever the range or the region
     if n_walls == n_all:
-        narrow = (hi - lo) < _SLIVER
+        narrow = (hi - ang) < _SLIVER
     else:
         k = np.searchsorted(wall_ang, mid, side="right")
-        w_hi = np.append(wall_ang, wall_ang[0] + _TWO_PI)[k]
-        w_lo = np.concatenate([[wall_ang[-1] - _TWO_PI], wall_ang])[k]
-        narrow = (w_hi - w_lo) < _SLIVER
-    blind = (narrow & ~wall_seen) | ~_in_wedges(mid, wedges)
-    t_lo[blind] = 0.0
-    t_hi[blind] = 0.0
-    hit[blind] = -1
-    pts = np.empty((2 * n_int, 2))
-    pts[0::2, 0] = p[0] + t_lo * cos_lo
-    pts[0::2, 1] = p[1] + t_lo * sin_lo
-    pts[1::2, 0] = p[0] + t_hi * cos_hi
-    pts[1::2, 1] = p[1] + t_hi * sin_hi
+        w_all = np.concatenate(((wall_ang[-1] - _TWO_PI,), wall_ang, (wall_ang[0] + _TWO_PI,)))
+        narrow = (w_all[k + 1] - w_all[k]) < _SLIVER
+    blind = narrow & ~wall_seen
+    if wedges:
+        blind |= ~_in_wedges(mid, wedges)
+    if blind.any():
+        t_lo[blind] = 0.0
+        t_hi[blind] = 0.0
+        hit[blind] = -1
+    pts = np.empty((n_int, 2, 2))
+    pts[:, 0, 0] = t_lo * cos_lo
+    pts[:, 0, 1] = t_lo * sin_lo
+    cos_hi = np.concatenate((cos_lo[1:], cos_lo[:1]))
+    sin_hi = np.concatenate((sin_lo[1:], sin_lo[:1]))
+    pts[:, 1, 0] = t_hi * cos_hi
+    pts[:, 1, 1] = t_hi * sin_hi
+    pts = pts.reshape(-1, 2)
+    if not origin:
+        pts += p
     return pts, hit
 
 
