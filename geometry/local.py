@@ -168,14 +168,14 @@ class LocalWalls:
     ulp of the coordinates: 1e-9 rad seen from 1e-7 away); ``dist``: distance from p
     (the brute-force view's numbers); ``incident``: within tol of p; ``cross``: a x d
     (positive where p sees the free side); ``elen``: |d|; ``tol_elen``: tol |d|;
-    ``t0``, ``t1``: the piece a + t d, t in [t0, t1], inside the Voronoi polygon widened
-    by 4 tol (Liang-Barsky); ``reflex_inside``: the start vertex is a reflex vertex of
+    ``gap``/``den``: the Liang-Barsky rows against the Voronoi polygon's half-planes
+    (not widened); ``reflex_inside``: the start vertex is a reflex vertex of
     Q_delta inside that polygon (∩ the disc); ``wedges``: the directions entering Q_delta
     when p is on its boundary.
     """
 
     __slots__ = ("idx", "a", "b", "d", "dist", "incident", "cross", "elen", "tol_elen",
-                 "t0", "t1", "reflex_inside", "wedges")
+                 "gap", "den", "reflex_inside", "wedges")
 
     def __init__(self, **fields):
         for name, value in fields.items():
@@ -220,8 +220,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         rows = table
     nrm, off = halfplanes
     # n . (x - p) <= c + margin |n|, written for x in map coordinates
-    wide_c = np.array([c + nx * px + ny * py + margin * math.hypot(nx, ny)
-                       for (nx, ny), c in zip(nrm, off)])
+    widen = [margin * math.hypot(nx, ny) for nx, ny in nrm]
+    wide_c = np.array([c + nx * px + ny * py + m for (nx, ny), c, m in zip(nrm, off, widen)])
     nt = np.array(nrm, dtype=float).T
     wide = wide_c - rows[:, 0:2] @ nt           # (edges, half-planes): c - n . a, widened
     den = rows[:, 4:6] @ nt
@@ -255,8 +255,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
             reflex &= (a * a).sum(1) <= reach * reach
     return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dist=dist,
                       incident=incident, cross=np.einsum("ij,ij->i", a, r_sel[:, 6:8]),
-                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], t0=t_in[sel], t1=t_out[sel],
-                      reflex_inside=reflex, wedges=wedges)
+                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], gap=wide[sel] - widen,
+                      den=den[sel], reflex_inside=reflex, wedges=wedges)
 
 
 _NONE_INCIDENT = np.zeros(4096, dtype=bool)
@@ -382,14 +382,16 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     ray ends at the first wall or at the polygon, whichever comes first: the sweep gives
     the clipped ring directly, each piece labelled by what it lies on.
     """
-    t0, t1 = walls.t0, walls.t1
+    # the pieces end on the polygon's edges, not 4 tol past them: a piece that reached
+    # past a nearly radial edge (a neighbour 2e-6 away) crossed it inside an interval
+    # between events, and the interval saw the edge beyond the wall, 0.04 outside
+    t0, t1 = _liang_barsky(walls.gap, walls.den)
     cand = (walls.cross > -walls.tol_elen) & ~walls.incident & (t1 > t0)
     a, d = walls.a[cand], walls.d[cand]
     t0, t1 = t0[cand, None], t1[cand, None]
     # an uncut end is the wall's own end, as the brute-force sweep sees it: a + 1 * d is
     # an ulp off edge_b - p, which from p 1e-7 away moved the event by 1e-9 rad and
-    # opened a sliver between this wall and the next one through which a ray escaped.
-    # (The pieces reach 4 tol past the polygon: beyond its edge, never a first hit.)
+    # opened a sliver between this wall and the next one through which a ray escaped
     inner_a = np.where(t0 > 0.0, a + t0 * d, a)
     inner_b = np.where(t1 < 1.0, a + t1 * d, walls.b[cand])
     v = np.array(vor, dtype=float)
