@@ -114,42 +114,40 @@ def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
 
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
-    if float((ring * ring).sum(1).max()) <= r * r:  # all inside: the disc is convex
-        return ring, np.concatenate([ring[1:], ring[:1]]), labels, _EMPTY, _EMPTY
+    aa = np.einsum("ij,ij->i", ring, ring)
+    b = np.concatenate([ring[1:], ring[:1]])
+    if float(aa.max()) <= r * r:  # all inside: the disc is convex
+        return ring, b, labels, _EMPTY, _EMPTY
     a = ring
-    b = np.roll(ring, -1, axis=0)
     d = b - a
-    qa = (d * d).sum(1)
-    qb = 2.0 * (a * d).sum(1)
-    qc = (a * a).sum(1) - r * r
-    disc = qb * qb - 4.0 * qa * qc
+    qa = np.einsum("ij,ij->i", d, d)
+    hb = np.einsum("ij,ij->i", a, d)            # half the linear coefficient
+    disc = hb * hb - qa * (aa - r * r)          # a quarter of the discriminant
     real = (disc > 0) & (qa > 0)
-    sq = np.sqrt(np.where(real, disc, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        s1 = np.where(real, (-qb - sq) / (2.0 * qa), 1.0)
-        s2 = np.where(real, (-qb + sq) / (2.0 * qa), 1.0)
-    s1 = np.clip(s1, 0.0, 1.0)
-    s2 = np.clip(s2, s1, 1.0)
+        sq = np.sqrt(np.where(real, disc, 0.0))
+        s1 = np.where(real, (-hb - sq) / qa, 1.0)
+        s2 = np.where(real, (-hb + sq) / qa, 1.0)
+    s1 = np.minimum(np.maximum(s1, 0.0), 1.0)
+    s2 = np.minimum(np.maximum(s2, s1), 1.0)
     # an end inside the disc is the vertex itself, not a + 1 * d: that differs from b by
     # an ulp, and the "outer piece" between them became an arc of 1e-10 rad and radius r
     # (r = 1e4: 2 % of the area, and rho = r)
-    p1 = np.where((s1 > 0.0)[:, None], a + s1[:, None] * d, a)
-    p2 = np.where((s2 < 1.0)[:, None], a + s2[:, None] * d, b)
+    cut1 = s1 > 0.0
+    cut2 = s2 < 1.0
+    p1 = np.where(cut1[:, None], a + s1[:, None] * d, a)
+    p2 = np.where(cut2[:, None], a + s2[:, None] * d, b)
     # inner piece [p1, p2]; outer pieces [a, p1] and [p2, b] become arcs
-    inner_len = (s2 - s1) * np.sqrt(qa)
-    keep = inner_len > 0
+    keep = s2 > s1
     seg_a, seg_b, seg_lab = p1[keep], p2[keep], labels[keep]
-
-    def arcs(u, v):
-        th1 = np.arctan2(u[:, 1], u[:, 0])
-        sweep = np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], (u * v).sum(1))
-        return th1, th1 + sweep
-
-    outer_u = np.concatenate([a, p2])
-    outer_v = np.concatenate([p1, b])
-    olen = np.hypot(*(outer_v - outer_u).T)
-    sel = (olen > 0) & np.concatenate([s1 > 0.0, s2 < 1.0])
-    th1, th2 = arcs(outer_u[sel], outer_v[sel])
+    sel = np.concatenate([cut1, cut2])
+    outer_u = np.concatenate([a, p2])[sel]
+    outer_v = np.concatenate([p1, b])[sel]
+    uv = outer_v - outer_u
+    sel = (uv[:, 0] != 0.0) | (uv[:, 1] != 0.0)
+    u, v = outer_u[sel], outer_v[sel]
+    th1 = np.arctan2(u[:, 1], u[:, 0])
+    th2 = th1 + np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], np.einsum("ij,ij->i", u, v))
     # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre) are no arcs:
     # counted, they would claim the cell reaches r there (rho, radial extent)
     nonzero = np.abs(th2 - th1) > 1e-12

@@ -111,43 +111,58 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
     on long walls cost panels only where they matter. Horizontal pieces (dy = 0) carry
     no weight in oint F dy and get no nodes.
     """
-    xs, ys, ws = [], [], []
+    n_arc = len(th1)
     if len(a):
         d = b - a
         tilted = d[:, 1] != 0
-        a, d = a[tilted], d[tilted]
+        if not tilted.all():
+            a, d = a[tilted], d[tilted]
         length = np.hypot(d[:, 0], d[:, 1])
-        s0 = np.zeros(len(a))
-        s1 = np.ones(len(a))
         if window is not None:
             my, half = window
             lo = (my - half - a[:, 1]) / d[:, 1]
             hi = (my + half - a[:, 1]) / d[:, 1]
             s0 = np.clip(np.minimum(lo, hi), 0, 1)
-            s1 = np.clip(np.maximum(lo, hi), 0, 1)
-        span = s1 - s0
-        keep = span > 0
-        a, d, length, s0, span = a[keep], d[keep], length[keep], s0[keep], span[keep]
-        npan = np.clip(np.ceil(span * length / h_panel), 1, _MAX_PANELS).astype(int)
-        seg, start, width = _panels(npan)
-        start = s0[seg] + span[seg] * start
-        width = span[seg] * width
-        s = start[:, None] + width[:, None] * _GL_S[None, :]
-        xs.append((a[seg, 0][:, None] + s * d[seg, 0][:, None]).ravel())
-        ys.append((a[seg, 1][:, None] + s * d[seg, 1][:, None]).ravel())
-        ws.append((width[:, None] * _GL_W[None, :] * d[seg, 1][:, None]).ravel())
-    if len(th1):
-        dth = th2 - th1
-        npan = np.clip(np.ceil(np.abs(dth) * r / h_panel), 1, _MAX_PANELS).astype(int)
-        arc, start, width = _panels(npan)
-        th = th1[arc][:, None] + (start[:, None] + width[:, None] * _GL_S[None, :]) * dth[arc][:, None]
-        xs.append((r * np.cos(th)).ravel())
-        ys.append((r * np.sin(th)).ravel())
-        # dy = r cos(theta) dtheta, dtheta = dth * ds
-        ws.append((width[:, None] * _GL_W[None, :] * dth[arc][:, None] * r * np.cos(th)).ravel())
-    if not xs:
+            span = np.clip(np.maximum(lo, hi), 0, 1) - s0
+            keep = span > 0
+            a, d, length, s0, span = a[keep], d[keep], length[keep], s0[keep], span[keep]
+            length = span * length
+    else:
+        d = a
+        length = np.zeros(0)
+        window = None
+    n_seg = len(a)
+    if n_seg + n_arc == 0:
         z = np.zeros(0)
         return z, z, z
+    dth = th2 - th1
+    lengths = np.concatenate((length, np.abs(dth) * r)) if n_arc else length
+    npan = np.minimum(np.maximum(np.ceil(lengths / h_panel), 1), _MAX_PANELS).astype(int)
+    piece, start, width = _panels(npan)
+    if window is not None:
+        ps = piece[:int(npan[:n_seg].sum())] if n_arc else piece
+        start = np.concatenate((s0[ps] + span[ps] * start[:len(ps)], start[len(ps):]))
+        width = np.concatenate((span[ps] * width[:len(ps)], width[len(ps):]))
+    s = start[:, None] + width[:, None] * _GL_S
+    w = width[:, None] * _GL_W
+    ns = int(npan[:n_seg].sum()) if n_arc else len(piece)
+    xs, ys, ws = [], [], []
+    if n_seg:
+        pc = piece[:ns]
+        ss = s[:ns]
+        xs.append((a[pc, 0][:, None] + ss * d[pc, 0][:, None]).ravel())
+        ys.append((a[pc, 1][:, None] + ss * d[pc, 1][:, None]).ravel())
+        ws.append((w[:ns] * d[pc, 1][:, None]).ravel())
+    if n_arc:
+        pa = piece[ns:] - n_seg
+        dt = dth[pa][:, None]
+        th = th1[pa][:, None] + s[ns:] * dt
+        c = np.cos(th)
+        xs.append((r * c).ravel())
+        ys.append((r * np.sin(th)).ravel())
+        ws.append((w[ns:] * dt * r * c).ravel())
+    if len(xs) == 1:
+        return xs[0], ys[0], ws[0]
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
 
 
@@ -167,8 +182,7 @@ def _gaussian_green(x, y, w, mean, var, peak):
     ``mean``, ``var`` (k, 2) and ``peak`` (k,): the components, relative to the origin of
     the node coordinates. Returns the sums over the components (mass, (fx, fy), polar).
     """
-    from scipy.special import erfc  # lazy: 20 MB of RSS that uniform-density agents never need
-
+    erfc = _erfc()
     mx, my = mean[:, 0], mean[:, 1]
     vx, vy = var[:, 0], var[:, 1]
     z = (x[:, None] - mx) * (1.0 / np.sqrt(2.0 * vx))
@@ -176,19 +190,37 @@ def _gaussian_green(x, y, w, mean, var, peak):
     side = np.where(x.mean() >= mx, 1.0, -1.0)
     dy = y[:, None] - my
     g = np.exp(dy * dy * (-0.5 / vy)) * np.outer(w, peak)
-    both = np.empty((len(x), 2, len(mx)))
+    k = len(peak)
+    both = np.empty((len(x), 2, k))
     both[:, 0] = g * erfc(side * z) * (-side * np.sqrt(0.5 * math.pi * vx))   # g E0
     both[:, 1] = g * np.exp(-z * z)                                           # g e^{-z^2}
     # one product gives every sum: rows 1, x, y, y^2 against g E0 and g e^{-z^2}
-    sums = np.stack([np.ones_like(x), x, y, y * y]) @ both.reshape(len(x), -1)
-    s0, s1 = sums.reshape(4, 2, -1)[:, 0], sums.reshape(4, 2, -1)[:, 1]
-    m0, ex0, ex1 = s0[0], s1[0], s1[1]
-    # with E1 = mx E0 - vx e^{-z^2} and E2 = (vx + mx^2) E0 - vx (x + mx) e^{-z^2}:
-    mass = m0.sum()
-    fx = (mx * m0 - vx * ex0).sum()
-    fy = s0[2].sum()
-    polar = ((vx + mx * mx) * m0 - vx * ex1 - vx * mx * ex0).sum() + s0[3].sum()
-    return float(mass), np.array([fx, fy]), float(polar)
+    sums = (np.stack([np.ones_like(x), x, y, y * y]) @ both.reshape(len(x), -1)).tolist()
+    # with E1 = mx E0 - vx e^{-z^2} and E2 = (vx + mx^2) E0 - vx (x + mx) e^{-z^2}
+    # (a handful of components: plain floats, summed in order as numpy would)
+    mass = fx = fy = polar = 0.0
+    for j, (cx, cv) in enumerate(zip(mx.tolist(), vx.tolist())):
+        m0, ex0, ex1 = sums[0][j], sums[0][k + j], sums[1][k + j]
+        mass += m0
+        fx += cx * m0 - cv * ex0
+        fy += sums[2][j]
+        polar += (cv + cx * cx) * m0 - cv * ex1 - cv * cx * ex0
+    polar += sum(sums[3][:k])
+    return mass, np.array([fx, fy]), polar
+
+
+def _erfc():
+    """scipy's erfc, imported on first use: 20 MB of RSS that uniform-density agents
+    never need."""
+    global _ERFC
+    if _ERFC is None:
+        from scipy.special import erfc
+
+        _ERFC = erfc
+    return _ERFC
+
+
+_ERFC = None
 
 
 #: Relative bound on what the skipped Gaussian components may add (see region_moments).
@@ -207,8 +239,7 @@ _SHARED_PANELS = 256
 def _box_mass(density: Density, o, lo, hi) -> np.ndarray:
     """Each component's integral over the box [lo, hi] (relative to o): closed form, a
     product of erfc differences, an upper bound of its integral over anything inside."""
-    from scipy.special import erfc
-
+    erfc = _erfc()
     s = np.sqrt(2.0 * density.variances)                    # (k, 2)
     z0 = (lo - (density.means - o)) / s
     z1 = (hi - (density.means - o)) / s
