@@ -113,7 +113,7 @@ def voronoi_polygon(p, rel, bounds):
                 break
             poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
             if cut:
-                rad2 = max(x * x + y * y for x, y in poly)
+                rad2 = max([x * x + y * y for x, y in poly])
         if stop or rest >= 4.0 * rad2:
             break
         # a farther neighbour may still cut: take the others, in order
@@ -177,9 +177,11 @@ class LocalWalls:
     __slots__ = ("idx", "a", "b", "d", "dist", "incident", "cross", "elen", "tol_elen",
                  "gap", "den", "reflex_inside", "wedges")
 
-    def __init__(self, **fields):
-        for name, value in fields.items():
-            setattr(self, name, value)
+    def __init__(self, *, idx, a, b, d, dist, incident, cross, elen, tol_elen, gap, den,
+                 reflex_inside, wedges):
+        self.idx, self.a, self.b, self.d, self.dist = idx, a, b, d, dist
+        self.incident, self.cross, self.elen, self.tol_elen = incident, cross, elen, tol_elen
+        self.gap, self.den, self.reflex_inside, self.wedges = gap, den, reflex_inside, wedges
 
 
 def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> LocalWalls:
@@ -266,13 +268,18 @@ _NONE_INCIDENT.flags.writeable = False
 def _liang_barsky(gap, den):
     """Parameter range [t_in, t_out] of segments a + t d, t in [0, 1], inside the
     half-planes n . x <= c, given gap = c - n . a and den = n . d (one row per segment);
-    t_in > t_out where a segment misses the polygon."""
+    t_in > t_out where a segment misses the polygon.
+
+    A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
+    empty when gap < 0: with den + 0.0 (no -0.0) the ratio is +inf or -inf there, and
+    the nan of gap = den = 0 (the segment on the line) is skipped by fmin/fmax."""
+    den = den + 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = gap / den
-    t_in = np.where(den < 0, ratio, 0.0).max(axis=1, initial=0.0)
-    t_out = np.where(den > 0, ratio, 1.0).min(axis=1, initial=1.0)
-    parallel_out = ((den == 0) & (gap < 0)).any(axis=1)
-    return t_in, np.where(parallel_out, -1.0, t_out)
+    entering = den < 0
+    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=1, initial=0.0)
+    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=1, initial=1.0)
+    return t_in, t_out
 
 
 def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
