@@ -94,11 +94,15 @@ def _fan(a: np.ndarray, b: np.ndarray, r: float, th1: np.ndarray, th2: np.ndarra
     mx, my = (c @ (a + b)) / 6.0
     polar = float(c @ (a * a + a * b + b * b).sum(1)) / 12.0
     if len(th1):
-        dth = th2 - th1
-        area += 0.5 * r * r * dth.sum()
-        mx += r ** 3 / 3.0 * (np.sin(th2) - np.sin(th1)).sum()
-        my += r ** 3 / 3.0 * (np.cos(th1) - np.cos(th2)).sum()
-        polar += 0.25 * r ** 4 * dth.sum()
+        m = len(th1)
+        th = np.concatenate((th1, th2))
+        sn = np.sin(th)
+        cs = np.cos(th)
+        dth = float((th2 - th1).sum())
+        area += 0.5 * r * r * dth
+        mx += r ** 3 / 3.0 * (sn[m:] - sn[:m]).sum()
+        my += r ** 3 / 3.0 * (cs[:m] - cs[m:]).sum()
+        polar += 0.25 * r ** 4 * dth
     return area, np.array([mx, my]), polar
 
 
@@ -288,7 +292,7 @@ def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.
         return Moments(mass=float(mass), first=first, polar=float(polar), area=float(area))
     k = len(density.peaks)
     if k <= _BOUND_MIN_COMPONENTS:  # bounding costs more than it saves
-        gm, gf, gp = _components(density, o, a, b, radius, th1, th2, np.arange(k))
+        gm, gf, gp = _components(density, o, a, b, radius, th1, th2, None)
         return Moments(mass=float(mass + gm), first=first + gf, polar=float(polar + gp),
                        area=float(area))
     lo = np.minimum(a.min(0, initial=np.inf), b.min(0, initial=np.inf))
@@ -319,15 +323,26 @@ def region_moments(density: Density, origin, seg_a, seg_b, *, radius: float = 0.
 
 
 def _components(density, o, a, b, r, th1, th2, which):
-    """Green's-theorem moments of the components ``which``: shared nodes for the wide
-    ones, windowed nodes of their own for narrow ones."""
-    means = density.means[which] - o
-    var = density.variances[which]
-    peaks = density.peaks[which]
+    """Green's-theorem moments of the components ``which`` (indices; None: all): shared
+    nodes for the wide ones, windowed nodes of their own for narrow ones."""
+    if which is None:  # all of them
+        means, var, peaks = density.means - o, density.variances, density.peaks
+    else:
+        means = density.means[which] - o
+        var = density.variances[which]
+        peaks = density.peaks[which]
     sig = np.sqrt(var.min(1))
-    perimeter = float(np.hypot(*(b - a).T).sum()) + float(np.abs(th2 - th1).sum()) * r
+    d = b - a
+    perimeter = float(np.hypot(d[:, 0], d[:, 1]).sum())
+    if len(th1):
+        perimeter += float(np.abs(th2 - th1).sum()) * r
     wide = _PANEL_SIGMAS * sig * _SHARED_PANELS >= perimeter
     mass, first, polar = 0.0, np.zeros(2), 0.0
+    if wide.all():
+        x, y, w = _nodes(a, b, r, th1, th2, _PANEL_SIGMAS * float(sig.min()))
+        if len(x):
+            mass, first, polar = _gaussian_green(x, y, w, means, var, peaks)
+        return mass, first, polar
     if wide.any():
         x, y, w = _nodes(a, b, r, th1, th2, _PANEL_SIGMAS * float(sig[wide].min()))
         if len(x):
