@@ -124,10 +124,10 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     hb = np.einsum("ij,ij->i", a, d)            # half the linear coefficient
     disc = hb * hb - qa * (aa - r * r)          # a quarter of the discriminant
     real = (disc > 0) & (qa > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sq = np.sqrt(np.where(real, disc, 0.0))
-        s1 = np.where(real, (-hb - sq) / qa, 1.0)
-        s2 = np.where(real, (-hb + sq) / qa, 1.0)
+    sq = np.sqrt(np.where(real, disc, 0.0))
+    qa = np.where(real, qa, 1.0)
+    s1 = np.where(real, (-hb - sq) / qa, 1.0)
+    s2 = np.where(real, (-hb + sq) / qa, 1.0)
     s1 = np.minimum(np.maximum(s1, 0.0), 1.0)
     s2 = np.minimum(np.maximum(s2, s1), 1.0)
     # an end inside the disc is the vertex itself, not a + 1 * d: that differs from b by

@@ -409,9 +409,11 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     # strictly inside the polygon, so its edges are never seen edge-on and need none
     t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])
     pts, hit = _sweep(None, a, b, walls.wedges, 0.0, t_min, n_walls)
-    edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
-    labels = np.full(len(pts), OBSTACLE, dtype=int)
-    labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)
+    # what each interval saw (the last entry, for hit = -1: nothing)
+    edge_label = np.array([OBSTACLE] * n_walls + list(vor_labels) + [OBSTACLE])
+    labels = np.empty(len(pts), dtype=int)
+    labels.fill(OBSTACLE)
+    labels[0::2] = edge_label[hit]
     kept = np.flatnonzero(_dedupe_keep(pts, _DEDUPE * env.tol))
     # a dropped vertex repeats its predecessor: the kept edge ends on the last piece
     nxt = np.concatenate([kept[1:], kept[:1]])

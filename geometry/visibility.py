@@ -225,9 +225,11 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     cs = np.cos(lm)
     sn = np.sin(lm)
     cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
-    t_lo = np.full(n_int, far)
-    t_hi = np.full(n_int, far)
-    hit = np.full(n_int, -1)
+    t_lo = np.empty(n_int)
+    t_lo.fill(far)
+    t_hi = t_lo.copy()
+    hit = np.empty(n_int, dtype=np.intp)
+    hit.fill(-1)
     wall_seen = None
     if n_all:
         rel_a, rel_b = rel[:n_all], rel[n_all:]
@@ -248,9 +250,9 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             k = np.arange(n_int)[:, None]
             covered = ((k >= i0) & (k < i1)) | (k < j1)
             den = np.outer(cos_mid, e[:, 1]) - np.outer(sin_mid, e[:, 0])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = cae / den
-            t = np.where(covered & (t > 0) & (den != 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
+            # a ray parallel to an edge (den 0) gives t = 0, which is no hit
+            t = cae / np.where(den != 0, den, np.inf)
+            t = np.where(covered & (t > 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
             if n_walls < n_all:
                 wall_seen = (t[:, :n_walls] < np.inf).any(axis=1)
             best = t.argmin(axis=1)
@@ -261,9 +263,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
                                 np.concatenate([i1, j1]), n_all)
             den = cos_mid[ray] * e[edge, 1] - sin_mid[ray] * e[edge, 0]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = cae[edge] / den
-            t = np.where((den != 0) & (t > 0), np.minimum(np.maximum(t, t_min[edge]), t_max[edge]), np.inf)
+            t = cae[edge] / np.where(den != 0, den, np.inf)  # parallel: t = 0, no hit
+            t = np.where(t > 0, np.minimum(np.maximum(t, t_min[edge]), t_max[edge]), np.inf)
             ok = t < np.inf
             wall_seen = np.zeros(n_int, dtype=bool)
             wall_seen[ray[ok & (edge < n_walls)]] = True
@@ -284,8 +285,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             nxt[nxt == n_int] = 0
             he2 = np.concatenate((hit_edge, hit_edge))
             r2 = np.concatenate((hit_ray, nxt))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = cae[he2] / (cs[r2] * e[he2, 1] - sn[r2] * e[he2, 0])
+            den2 = cs[r2] * e[he2, 1] - sn[r2] * e[he2, 0]
+            tt = cae[he2] / np.where(den2 != 0, den2, np.nan)  # parallel: the mid-ray's t
             tt = np.minimum(np.maximum(tt, t_min[he2]), t_max[he2])
             tt = np.where(np.isfinite(tt), tt, np.concatenate((hit_t, hit_t)))
             # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off
@@ -341,8 +342,8 @@ def _merge_angles(ang: np.ndarray) -> np.ndarray:
 def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
     """Which ring vertices to keep: those more than tol from their predecessor (one, at
     least)."""
-    step = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T)
-    keep = step > tol
+    step = pts - np.concatenate((pts[-1:], pts[:-1]))
+    keep = np.einsum("ij,ij->i", step, step) > tol * tol
     if not keep.any():
         keep[0] = True
     return keep
