@@ -178,11 +178,22 @@ class Environment:
             self._cache["table"] = out
         return out
 
+    @property
+    def edge_columns(self) -> np.ndarray:
+        """``edge_table`` transposed (one contiguous row per column): what a product
+        with a few half-planes reads, and reduces along the short axis."""
+        out = self._cache.get("columns")
+        if out is None:
+            out = np.ascontiguousarray(self.edge_table.T)
+            out.flags.writeable = False
+            self._cache["columns"] = out
+        return out
+
     def warm(self) -> "Environment":
         """Build the lazy caches now (the reflex flags, the convex walls, the edge table,
         the edge index): a process about to fork workers does it once instead of once
         per worker."""
-        _ = self.edge_reflex, self.convex_walls, self.edge_table, self.free_bounds
+        _ = self.edge_reflex, self.convex_walls, self.edge_columns, self.free_bounds
         if self.n_edges:
             a, b = self.edge_a[0], self.edge_a[0]
             self.edges_in_box(float(a[0]), float(a[1]), float(b[0]), float(b[1]))

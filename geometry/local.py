@@ -105,15 +105,20 @@ def voronoi_polygon(p, rel, bounds):
             cand = zip(order, sub.tolist(), (sub[:, 0] * sub[:, 0] + sub[:, 1] * sub[:, 1]).tolist())
         else:
             cand = ((j, pts[j], d2[j]) for j in order)
+        stale = False  # rad2 is an upper bound until recomputed (cuts only shrink)
         for j, (nx, ny), dj in cand:
             if dj == 0.0:
                 continue
+            if dj >= 4.0 * rad2 and stale:
+                rad2 = max([x * x + y * y for x, y in poly])
+                stale = False
             if dj >= 4.0 * rad2:
                 stop = True  # sorted by distance: nobody farther can cut the polygon
                 break
             poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
-            if cut:
-                rad2 = max([x * x + y * y for x, y in poly])
+            stale = stale or cut
+        if stale:
+            rad2 = max([x * x + y * y for x, y in poly])
         if stop or rest >= 4.0 * rad2:
             break
         # a farther neighbour may still cut: take the others, in order
@@ -168,8 +173,8 @@ class LocalWalls:
     ulp of the coordinates: 1e-9 rad seen from 1e-7 away); ``dist``: distance from p
     (the brute-force view's numbers); ``incident``: within tol of p; ``cross``: a x d
     (positive where p sees the free side); ``elen``: |d|; ``tol_elen``: tol |d|;
-    ``gap``/``den``: the Liang-Barsky rows against the Voronoi polygon's half-planes
-    (not widened); ``reflex_inside``: the start vertex is a reflex vertex of
+    ``gap``/``den``: the Liang-Barsky columns against the Voronoi polygon's half-planes
+    (not widened; one row per half-plane); ``reflex_inside``: the start vertex is a reflex vertex of
     Q_delta inside that polygon (∩ the disc); ``wedges``: the directions entering Q_delta
     when p is on its boundary.
     """
@@ -206,7 +211,6 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     tol = env.tol
     margin = 4.0 * tol
     px, py = float(p[0]), float(p[1])
-    table = env.edge_table
     if env.n_edges > INDEX_MIN_EDGES:
         xs = [x for x, _ in vor]
         ys = [y for _, y in vor]
@@ -216,20 +220,22 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
             bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
         idx = env.edges_in_box(px + bx0 - margin, py + by0 - margin,
                                px + bx1 + margin, py + by1 + margin)
-        rows = table[idx]
+        cols = env.edge_columns[:, idx]
     else:
         idx = None  # every edge: a box query costs more than it culls
-        rows = table
+        cols = env.edge_columns
     nrm, off = halfplanes
-    # n . (x - p) <= c + margin |n|, written for x in map coordinates
+    # n . (x - p) <= c + margin |n|, written for x in map coordinates; the rows are
+    # half-planes and the columns edges, so the reductions run along the short axis
     widen = [margin * math.hypot(nx, ny) for nx, ny in nrm]
-    wide_c = np.array([c + nx * px + ny * py + m for (nx, ny), c, m in zip(nrm, off, widen)])
-    nt = np.array(nrm, dtype=float).T
-    wide = wide_c - rows[:, 0:2] @ nt           # (edges, half-planes): c - n . a, widened
-    den = rows[:, 4:6] @ nt
+    half = np.array([(nx, ny, c + nx * px + ny * py + m, m)
+                     for (nx, ny), c, m in zip(nrm, off, widen)])
+    nxy = half[:, 0:2]
+    wide = half[:, 2:3] - nxy @ cols[0:2]       # (half-planes, edges): c - n . a, widened
+    den = nxy @ cols[4:6]
     t_in, t_out = _liang_barsky(wide, den)
     sel = np.flatnonzero(t_in <= t_out)
-    r_sel = rows[sel]
+    r_sel = env.edge_table[sel if idx is None else idx[sel]]
     rel = r_sel[:, 0:4] - (px, py, px, py)
     dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
     if sensing_range is not None:
@@ -250,15 +256,16 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         incident = _NONE_INCIDENT[:len(dist)] if len(dist) <= len(_NONE_INCIDENT) \
             else np.zeros(len(dist), dtype=bool)
         wedges = []
+    wide = wide[:, sel]
     reflex = r_sel[:, 11] > 0.0
     if reflex.any():  # the start vertex in the widened polygon (∩ the disc)
-        reflex &= (wide[sel] >= 0).all(axis=1)
+        reflex &= (wide >= 0).all(axis=0)
         if sensing_range is not None:
             reflex &= (a * a).sum(1) <= reach * reach
     return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dist=dist,
                       incident=incident, cross=np.einsum("ij,ij->i", a, r_sel[:, 6:8]),
-                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], gap=wide[sel] - widen,
-                      den=den[sel], reflex_inside=reflex, wedges=wedges)
+                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], gap=wide - half[:, 3:4],
+                      den=den[:, sel], reflex_inside=reflex, wedges=wedges)
 
 
 _NONE_INCIDENT = np.zeros(4096, dtype=bool)
@@ -267,8 +274,8 @@ _NONE_INCIDENT.flags.writeable = False
 
 def _liang_barsky(gap, den):
     """Parameter range [t_in, t_out] of segments a + t d, t in [0, 1], inside the
-    half-planes n . x <= c, given gap = c - n . a and den = n . d (one row per segment);
-    t_in > t_out where a segment misses the polygon.
+    half-planes n . x <= c, given gap = c - n . a and den = n . d (one row per
+    half-plane, one column per segment); t_in > t_out where a segment misses the polygon.
 
     A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
     empty when gap < 0: with den + 0.0 (no -0.0) the ratio is +inf or -inf there, and
@@ -277,8 +284,8 @@ def _liang_barsky(gap, den):
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = gap / den
     entering = den < 0
-    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=1, initial=0.0)
-    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=1, initial=1.0)
+    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=0, initial=0.0)
+    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=0, initial=1.0)
     return t_in, t_out
 
 

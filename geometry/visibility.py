@@ -71,9 +71,10 @@ def _segment_distance(rel_a, d, dd) -> np.ndarray:
     1 for a zero-length one). The brute-force view and the local cells both call this
     on the same numbers (rows of ``Environment.edge_table``), so they call the same
     edges incident to p and clamp hits to the same distances."""
-    t = np.clip(np.einsum("ij,ij->i", rel_a, d) / -dd, 0.0, 1.0)
-    c = rel_a + t[:, None] * d
-    return np.hypot(c[:, 0], c[:, 1])
+    rx, ry = rel_a[:, 0], rel_a[:, 1]
+    dx, dy = d[:, 0], d[:, 1]
+    t = np.minimum(np.maximum((rx * dx + ry * dy) / -dd, 0.0), 1.0)
+    return np.hypot(rx + t * dx, ry + t * dy)
 
 
 def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, float]]:
