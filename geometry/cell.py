@@ -221,8 +221,8 @@ def _brute_force_ring(env, p, nb, r):
 
 
 #: Rings of up to this many vertices with a uniform density and no range are finished
-#: in plain floats (fewer than ~20 numpy calls of ~1 us each would cost more).
-_PLAIN_MAX = 64
+#: in plain floats (~20 numpy calls of ~1 us each cost more; a longer loop costs more).
+_PLAIN_MAX = 32
 
 
 def _finish(env, p, ring, labels, density, r) -> Cell:

@@ -278,11 +278,9 @@ def _liang_barsky(gap, den):
     half-plane, one column per segment); t_in > t_out where a segment misses the polygon.
 
     A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
-    empty when gap < 0: with den + 0.0 (no -0.0) the ratio is +inf or -inf there, and
-    the nan of gap = den = 0 (the segment on the line) is skipped by fmin/fmax."""
-    den = den + 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = gap / den
+    empty when gap < 0: its ratio is set to +inf or -inf instead of divided."""
+    ratio = np.where(gap >= 0.0, np.inf, -np.inf)  # kept by den = 0 (no warning raised)
+    np.divide(gap, den, out=ratio, where=den != 0.0)
     entering = den < 0
     t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=0, initial=0.0)
     t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=0, initial=1.0)

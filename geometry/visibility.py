@@ -250,7 +250,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             # few rays and edges: every pair at once (fewer numpy calls than the ranges)
             k = np.arange(n_int)[:, None]
             covered = ((k >= i0) & (k < i1)) | (k < j1)
-            den = np.outer(cos_mid, e[:, 1]) - np.outer(sin_mid, e[:, 0])
+            den = cos_mid[:, None] * e[:, 1] - sin_mid[:, None] * e[:, 0]
             # a ray parallel to an edge (den 0) gives t = 0, which is no hit
             t = cae / np.where(den != 0, den, np.inf)
             t = np.where(covered & (t > 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
@@ -332,9 +332,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
 def _merge_angles(ang: np.ndarray) -> np.ndarray:
     """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped."""
     ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
-    keep = np.ones(len(ang), dtype=bool)
-    keep[1:] = np.diff(ang) > _ANGLE_MERGE
-    ang = ang[keep]
+    ang = ang[np.concatenate(((True,), ang[1:] - ang[:-1] > _ANGLE_MERGE))]
     if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
         ang = ang[:-1]
     return ang
