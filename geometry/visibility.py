@@ -226,11 +226,10 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     cs = np.cos(lm)
     sn = np.sin(lm)
     cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
-    t_lo = np.empty(n_int)
-    t_lo.fill(far)
-    t_hi = t_lo.copy()
-    hit = np.empty(n_int, dtype=np.intp)
-    hit.fill(-1)
+    # an interval's end ray is the next one's start ray (the same direction, not
+    # cos(a + 2 pi)): [start rays | end rays]
+    cos2 = np.concatenate((cos_lo, cos_lo[1:], cos_lo[:1]))
+    sin2 = np.concatenate((sin_lo, sin_lo[1:], sin_lo[:1]))
     wall_seen = None
     if n_all:
         rel_a, rel_b = rel[:n_all], rel[n_all:]
@@ -240,9 +239,10 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
         r_ab = np.hypot(rel[:, 0], rel[:, 1])
         r_a, r_b = r_ab[:n_all], r_ab[n_all:]
         t_max = np.maximum(r_a, r_b)
-        span = np.minimum(np.maximum(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0), math.pi)
+        # a front-facing edge subtends less than pi; a tiny negative difference (a
+        # micro-edge or a nearly radial one) must give span 0, not 2 pi
         s0 = np.mod(th_a - ang[0], _TWO_PI) + ang[0]
-        s1 = s0 + span
+        s1 = s0 + np.maximum(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0)
         i0 = np.searchsorted(mid, s0, side="right")
         i01 = np.searchsorted(mid, np.concatenate((s1, s1 - _TWO_PI)), side="left")
         i1, j1 = i01[:n_all], i01[n_all:]
@@ -254,12 +254,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             # a ray parallel to an edge (den 0) gives t = 0, which is no hit
             t = cae / np.where(den != 0, den, np.inf)
             t = np.where(covered & (t > 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
-            if n_walls < n_all:
-                wall_seen = (t[:, :n_walls] < np.inf).any(axis=1)
             best = t.argmin(axis=1)
-            best_t = t[np.arange(n_int), best]
-            hit_ray = np.flatnonzero(best_t < np.inf)
-            hit_edge, hit_t = best[hit_ray], best_t[hit_ray]
+            best_t = t.min(axis=1)
         else:
             ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
                                 np.concatenate([i1, j1]), n_all)
@@ -267,62 +263,69 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             t = cae[edge] / np.where(den != 0, den, np.inf)  # parallel: t = 0, no hit
             t = np.where(t > 0, np.minimum(np.maximum(t, t_min[edge]), t_max[edge]), np.inf)
             ok = t < np.inf
-            wall_seen = np.zeros(n_int, dtype=bool)
-            wall_seen[ray[ok & (edge < n_walls)]] = True
             order = np.lexsort((t, ray))
             ray_s = ray[order]
-            first = np.ones(len(ray_s), dtype=bool)
-            first[1:] = ray_s[1:] != ray_s[:-1]
+            first = np.concatenate(((True,), ray_s[1:] != ray_s[:-1]))
             sel = order[first]
             sel = sel[ok[sel]]
-            hit_ray, hit_edge, hit_t = ray[sel], edge[sel], t[sel]
-        m = len(hit_ray)
-        if m:
-            hit[hit_ray] = hit_edge
-            # the interval's bounding rays (its own and the next one's start: the same
-            # direction, so neighbouring intervals share it) meet the edge's line at
-            # exact intersections
-            nxt = hit_ray + 1
-            nxt[nxt == n_int] = 0
-            he2 = np.concatenate((hit_edge, hit_edge))
-            r2 = np.concatenate((hit_ray, nxt))
-            den2 = cs[r2] * e[he2, 1] - sn[r2] * e[he2, 0]
-            tt = cae[he2] / np.where(den2 != 0, den2, np.nan)  # parallel: the mid-ray's t
-            tt = np.minimum(np.maximum(tt, t_min[he2]), t_max[he2])
-            tt = np.where(np.isfinite(tt), tt, np.concatenate((hit_t, hit_t)))
-            # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off
-            # its line, the intersection of a ray along the edge was 4e-8 past its end,
-            # past a convex corner and 1.6e-8 outside Q_delta
-            end_ang = np.concatenate([th_a[hit_edge], th_b[hit_edge]])
-            at_end = np.abs(np.mod(ang[r2] - end_ang + math.pi, _TWO_PI) - math.pi) <= _ANGLE_MERGE
-            if at_end.any():
-                tt = np.where(at_end, np.concatenate((r_a[hit_edge], r_b[hit_edge])), tt)
-            t_lo[hit_ray] = tt[:m]
-            t_hi[hit_ray] = tt[m:]
-    if wall_seen is None:
-        wall_seen = hit >= 0
+            best = np.zeros(n_int, dtype=np.intp)
+            best[ray[sel]] = edge[sel]
+            best_t = np.empty(n_int)
+            best_t.fill(np.inf)
+            best_t[ray[sel]] = t[sel]
+        seen = best_t < np.inf
+        hit = np.where(seen, best, -1)
+        # the interval's bounding rays meet its edge's line at exact intersections
+        # (computed for every interval, kept where it sees an edge)
+        he2 = np.concatenate((best, best))
+        den2 = cos2 * e[he2, 1] - sin2 * e[he2, 0]
+        tt = cae[he2] / np.where(den2 != 0, den2, np.nan)  # parallel: the mid-ray's t
+        tt = np.minimum(np.maximum(tt, t_min[he2]), t_max[he2])
+        tt = np.where(np.isfinite(tt), tt, np.concatenate((best_t, best_t)))
+        # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off its
+        # line, the intersection of a ray along the edge was 4e-8 past its end, past a
+        # convex corner and 1.6e-8 outside Q_delta
+        at_end = np.abs(np.mod(np.concatenate((ang, hi)) - np.concatenate((th_a[best], th_b[best]))
+                               + math.pi, _TWO_PI) - math.pi) <= _ANGLE_MERGE
+        if at_end.any():
+            tt = np.where(at_end, np.concatenate((r_a[best], r_b[best])), tt)
+        tt = np.where(np.concatenate((seen, seen)), tt, far)
+    else:
+        hit = np.full(n_int, -1)
+        tt = np.full(2 * n_int, float(far))
+        seen = hit >= 0
     # a sliver no wall covers exists only by fp noise (the same point's angle computed
     # two ways): nothing is seen through it, whatever the range or the region
     if n_walls == n_all:
         narrow = (hi - ang) < _SLIVER
     else:
-        k = np.searchsorted(wall_ang, mid, side="right")
-        w_all = np.concatenate(((wall_ang[-1] - _TWO_PI,), wall_ang, (wall_ang[0] + _TWO_PI,)))
-        narrow = (w_all[k + 1] - w_all[k]) < _SLIVER
-    blind = narrow & ~wall_seen
+        gaps = np.concatenate((wall_ang[1:], (wall_ang[0] + _TWO_PI,))) - wall_ang
+        if (gaps < _SLIVER).any():
+            k = np.searchsorted(wall_ang, mid, side="right")
+            w_all = np.concatenate(((wall_ang[-1] - _TWO_PI,), wall_ang,
+                                    (wall_ang[0] + _TWO_PI,)))
+            narrow = (w_all[k + 1] - w_all[k]) < _SLIVER
+        else:
+            narrow = None
+    blind = None
+    if narrow is not None and narrow.any():
+        if n_walls == n_all:
+            wall_seen = seen
+        elif n_int * n_all <= _DENSE_PAIRS:
+            wall_seen = (t[:, :n_walls] < np.inf).any(axis=1)
+        else:
+            wall_seen = np.zeros(n_int, dtype=bool)
+            wall_seen[ray[ok & (edge < n_walls)]] = True
+        blind = narrow & ~wall_seen
     if wedges:
-        blind |= ~_in_wedges(mid, wedges)
-    if blind.any():
-        t_lo[blind] = 0.0
-        t_hi[blind] = 0.0
+        out = ~_in_wedges(mid, wedges)
+        blind = out if blind is None else blind | out
+    if blind is not None and blind.any():
+        tt[np.concatenate((blind, blind))] = 0.0
         hit[blind] = -1
     pts = np.empty((n_int, 2, 2))
-    pts[:, 0, 0] = t_lo * cos_lo
-    pts[:, 0, 1] = t_lo * sin_lo
-    cos_hi = np.concatenate((cos_lo[1:], cos_lo[:1]))
-    sin_hi = np.concatenate((sin_lo[1:], sin_lo[:1]))
-    pts[:, 1, 0] = t_hi * cos_hi
-    pts[:, 1, 1] = t_hi * sin_hi
+    pts[:, :, 0] = (tt * cos2).reshape(2, n_int).T
+    pts[:, :, 1] = (tt * sin2).reshape(2, n_int).T
     pts = pts.reshape(-1, 2)
     if not origin:
         pts += p
