@@ -21,7 +21,7 @@ import numpy as np
 
 from .density import Density, Moments, region_moments
 from .environment import Environment
-from .local import OBSTACLE, local_ring
+from .local import OBSTACLE, _clip_halfplane, local_ring
 from .visibility import _checked_point, visibility_polygon
 
 __all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
@@ -84,32 +84,6 @@ class Cell:
             disc = Point(*self.position).buffer(self.sensing_range, quad_segs=arc_segments)
             poly = poly.intersection(disc)
         return poly
-
-
-def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
-                    offset: float, label: int):
-    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, vectorised, labels carried."""
-    s = ring @ normal - offset
-    inside = s <= 0
-    if inside.all():
-        return ring, labels
-    if not inside.any():
-        return ring[:0], labels[:0]
-    nxt = np.roll(np.arange(len(ring)), -1)
-    s_next = s[nxt]
-    crossing = inside != inside[nxt]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(crossing, s / (s - s_next), 0.0)
-    x = ring + f[:, None] * (ring[nxt] - ring)
-    exiting = crossing & inside
-    pts = np.empty((len(ring), 2, 2))
-    pts[:, 0] = ring
-    pts[:, 1] = x
-    lab = np.empty((len(ring), 2), dtype=labels.dtype)
-    lab[:, 0] = labels
-    lab[:, 1] = np.where(exiting, label, labels)
-    keep = np.stack([inside, crossing], axis=1)
-    return pts[keep], lab[keep]
 
 
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):

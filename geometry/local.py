@@ -27,7 +27,7 @@ import numpy as np
 
 from .environment import INDEX_MIN_EDGES, Environment
 from .visibility import (_DEDUPE, OutsideFreeSpaceError, _dedupe_keep, _segment_distance, _sweep,
-                         _wedges_at, point_segment_distance)
+                         _wedges_at, point_segment_distance, visibility_polygon)
 
 __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
            "convex_room_ring", "swept_ring", "local_ring"]
@@ -36,14 +36,22 @@ __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_r
 OBSTACLE = -1
 #: Neighbours sorted in full only when the nearest ones leave doubt (see voronoi_polygon).
 _NEAREST_FIRST = 24
+#: With a sensing range, a cell whose disc at most this many Voronoi bisectors reach is
+#: built from the visibility polygon within range (ranged_ring), not by the local sweep.
+_RANGED_CLIPS = 4
 
 
 def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
                sensing_range: float | None):
     """The cell of p (relative ring, labels) from the given neighbours (absolute)."""
-    vor, vor_labels, halfplanes = voronoi_polygon(p, neighbors - p, env.free_bounds)
+    rel = neighbors - p
+    vor, vor_labels, halfplanes = voronoi_polygon(p, rel, env.free_bounds)
     if env.convex_walls is not None:
         ring, labels = convex_room_ring(env, p, vor, vor_labels)
+        if ring is not None:
+            return ring, labels
+    if sensing_range is not None:
+        ring, labels = ranged_ring(env, p, rel, vor_labels, sensing_range)
         if ring is not None:
             return ring, labels
     walls = local_walls(env, p, vor, halfplanes, sensing_range)
@@ -51,6 +59,62 @@ def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
     if ring is None:
         ring, labels = swept_ring(env, vor, vor_labels, walls)
     return ring, labels
+
+
+def ranged_ring(env: Environment, p, rel, vor_labels, r: float):
+    """The cell built as the brute force builds it, when the sensing disc is what limits
+    it: the visibility polygon within range r (the edges near the disc only, from the
+    map's index), clipped by the bisectors of the Voronoi polygon that reach into the
+    disc, nearest first. (None, None) when more than ``_RANGED_CLIPS`` do: then the
+    polygon limits the cell and the local sweep costs less.
+
+    Only the Voronoi polygon's own bisectors can cut the cell (it lies inside the
+    polygon), and only those nearer than r to p can cut the disc; the brute force clips
+    by the same ones, in the same order, so both give the same cell."""
+    used = sorted({lab for lab in vor_labels if lab >= 0})
+    # the brute force's own distances (np.hypot), so that both clip the same way
+    dists = np.hypot(rel[used, 0], rel[used, 1]).tolist() if used else []
+    near = [(dist, j) for dist, j in zip(dists, used) if dist < 2.0 * r]
+    if len(near) > _RANGED_CLIPS:
+        return None, None
+    ring = visibility_polygon(env, p, max_range=r) - p
+    labels = np.full(len(ring), OBSTACLE, dtype=int)
+    if near:
+        rad = min(float(np.hypot(ring[:, 0], ring[:, 1]).max(initial=0.0)), r)
+        for dist, j in sorted(near):
+            if dist >= 2.0 * rad:
+                break  # sorted by distance: nobody farther can cut the cell
+            ring, labels = _clip_halfplane(ring, labels, rel[j], 0.5 * dist ** 2, int(j))
+            if len(ring) == 0:
+                break
+            rad = min(float(np.hypot(ring[:, 0], ring[:, 1]).max()), r)
+    return ring, labels
+
+
+def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
+                    offset: float, label: int):
+    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, vectorised, labels carried."""
+    s = ring @ normal - offset
+    inside = s <= 0
+    if inside.all():
+        return ring, labels
+    if not inside.any():
+        return ring[:0], labels[:0]
+    nxt = np.roll(np.arange(len(ring)), -1)
+    s_next = s[nxt]
+    crossing = inside != inside[nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(crossing, s / (s - s_next), 0.0)
+    x = ring + f[:, None] * (ring[nxt] - ring)
+    exiting = crossing & inside
+    pts = np.empty((len(ring), 2, 2))
+    pts[:, 0] = ring
+    pts[:, 1] = x
+    lab = np.empty((len(ring), 2), dtype=labels.dtype)
+    lab[:, 0] = labels
+    lab[:, 1] = np.where(exiting, label, labels)
+    keep = np.stack([inside, crossing], axis=1)
+    return pts[keep], lab[keep]
 
 
 def voronoi_polygon(p, rel, bounds):

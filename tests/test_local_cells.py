@@ -3,6 +3,7 @@ that do not share their code: the cells recorded before the rewrite (commit cbc7
 the brute-force sweep over every edge, GEOS (Voronoi polygons, intersections, distances)
 and closed-form Gaussian integrals."""
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from test_cells import _rect_gauss
 from viscover.control.problem import parse_scenario
 from viscover.geometry import Density, build_environment, compute_cell, region_moments
 from viscover.geometry.checks import InputError, check_region
+from viscover.geometry import local
 from viscover.geometry.local import convex_ring, local_walls, voronoi_polygon
 from viscover.tools.scenegen import swarm_scenario
 
@@ -97,16 +99,17 @@ def _geos_voronoi(agents, i, env):
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(rooms(), st.integers(1, 14), st.integers(0, 3), st.integers(0, 2**31),
-       st.sampled_from([None, 0.8, 2.5]), st.sampled_from([0, 1, 6]))
+       st.sampled_from([None, 0.8, 2.5]), st.sampled_from([0, 1, 6]), st.booleans())
 def test_culled_cells_equal_brute_force_and_keep_every_edge_that_matters(
-        env, n, on_boundary, seed, r, n_gauss):
+        env, n, on_boundary, seed, r, n_gauss, ranged):
     agents = _swarm(env, n, seed, on_boundary)
     assume(len(agents) >= 1)
     density = _mixture(seed, n_gauss) if n_gauss else Density.uniform()
     segs = shapely.linestrings(np.stack([env.edge_a, env.edge_b], axis=1))
     for i, p in enumerate(agents):
         others = np.delete(agents, i, 0)
-        cell = compute_cell(env, p, others, density=density, sensing_range=r)
+        with _ranged_cells(ranged):
+            cell = compute_cell(env, p, others, density=density, sensing_range=r)
         brute = compute_cell(env, p, others, density=density, sensing_range=r, cull=False)
         _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
                       "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
@@ -142,6 +145,18 @@ def _near_boundary(env, rng, kind, exponent):
     return q if env.distance_to_free(q[None])[0] <= 0.5 * env.tol else None
 
 
+@contextlib.contextmanager
+def _ranged_cells(allowed: bool):
+    """With ``allowed`` False, cells with a range always take the local sweep (not the
+    visibility polygon within range, which the brute force also builds)."""
+    saved = local._RANGED_CLIPS
+    local._RANGED_CLIPS = saved if allowed else -1
+    try:
+        yield
+    finally:
+        local._RANGED_CLIPS = saved
+
+
 def _outside(env, cell) -> float:
     xy = shapely.get_coordinates(cell.outline())
     return float(shapely.distance(shapely.points(xy), env.free).max(initial=0.0))
@@ -151,8 +166,9 @@ def _outside(env, cell) -> float:
 @given(rooms(), st.integers(0, 10), st.integers(0, 2**31), st.sampled_from([None, 0.8, 2.5]),
        st.sampled_from([0, 1, 6]),
        st.lists(st.tuples(st.sampled_from(["vertex", "at vertex", "along edge", "edge"]),
-                          st.floats(-11.0, -6.0)), min_size=1, max_size=4))
-def test_agents_a_hair_from_the_boundary_agree_with_brute_force(env, n, seed, r, n_gauss, near):
+                          st.floats(-11.0, -6.0)), min_size=1, max_size=4), st.booleans())
+def test_agents_a_hair_from_the_boundary_agree_with_brute_force(env, n, seed, r, n_gauss, near,
+                                                                 ranged):
     """Agents 1e-11 to 1e-6 (of the scene) from vertices, along and off edges and arcs,
     among random ones: culled and brute-force cells agree to 1e-9 (area, mass, polar
     moment, centroid, neighbours), and both stay inside Q_delta (GEOS; up to p's own
@@ -168,7 +184,8 @@ def test_agents_a_hair_from_the_boundary_agree_with_brute_force(env, n, seed, r,
     density = _mixture(seed, n_gauss) if n_gauss else Density.uniform()
     for i in range(min(len(hair), len(agents))):
         p, others = agents[i], np.delete(agents, i, 0)
-        cell = compute_cell(env, p, others, density=density, sensing_range=r)
+        with _ranged_cells(ranged):
+            cell = compute_cell(env, p, others, density=density, sensing_range=r)
         brute = compute_cell(env, p, others, density=density, sensing_range=r, cull=False)
         _agree(cell, {"area": brute.area, "mass": brute.mass, "polar": brute.polar_moment,
                       "centroid": brute.centroid, "neighbors": brute.neighbor_index}, env.scale)
