@@ -91,9 +91,23 @@ def ranged_ring(env: Environment, p, rel, vor_labels, r: float):
     return ring, labels
 
 
+#: Rings of up to this many vertices are clipped by a half-plane in plain floats.
+_PLAIN_CLIP = 48
+
+
 def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
                     offset: float, label: int):
-    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, vectorised, labels carried."""
+    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, labels carried (vectorised
+    for long rings, in plain floats for short ones, like :func:`_clip_convex`)."""
+    if len(ring) == 0:
+        return ring, labels
+    if len(ring) <= _PLAIN_CLIP:
+        nx, ny = float(normal[0]), float(normal[1])
+        poly, labs, cut = _clip_convex(ring.tolist(), labels.tolist(), nx, ny, float(offset),
+                                       label)
+        if not cut:
+            return ring, labels
+        return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=labels.dtype)
     s = ring @ normal - offset
     inside = s <= 0
     if inside.all():
