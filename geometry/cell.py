@@ -98,12 +98,11 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     hb = np.einsum("ij,ij->i", a, d)            # half the linear coefficient
     disc = hb * hb - qa * (aa - r * r)          # a quarter of the discriminant
     real = (disc > 0) & (qa > 0)
-    sq = np.sqrt(np.where(real, disc, 0.0))
-    qa = np.where(real, qa, 1.0)
-    s1 = np.where(real, (-hb - sq) / qa, 1.0)
-    s2 = np.where(real, (-hb + sq) / qa, 1.0)
-    s1 = np.minimum(np.maximum(s1, 0.0), 1.0)
-    s2 = np.minimum(np.maximum(s2, s1), 1.0)
+    # both roots at once (1 where the line misses the circle: the edge is outside)
+    roots = np.where(real, (_ROOT_SIGNS * np.sqrt(np.where(real, disc, 0.0)) - hb)
+                     / np.where(real, qa, 1.0), 1.0)
+    s1 = np.minimum(np.maximum(roots[0], 0.0), 1.0)
+    s2 = np.minimum(np.maximum(roots[1], s1), 1.0)
     # an end inside the disc is the vertex itself, not a + 1 * d: that differs from b by
     # an ulp, and the "outer piece" between them became an arc of 1e-10 rad and radius r
     # (r = 1e4: 2 % of the area, and rho = r)
@@ -113,19 +112,19 @@ def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     p2 = np.where(cut2[:, None], a + s2[:, None] * d, b)
     # inner piece [p1, p2]; outer pieces [a, p1] and [p2, b] become arcs
     keep = s2 > s1
-    seg_a, seg_b, seg_lab = p1[keep], p2[keep], labels[keep]
     sel = np.concatenate([cut1, cut2])
-    outer_u = np.concatenate([a, p2])[sel]
-    outer_v = np.concatenate([p1, b])[sel]
-    uv = outer_v - outer_u
-    sel = (uv[:, 0] != 0.0) | (uv[:, 1] != 0.0)
-    u, v = outer_u[sel], outer_v[sel]
+    u = np.concatenate([a, p2])[sel]
+    v = np.concatenate([p1, b])[sel]
     th1 = np.arctan2(u[:, 1], u[:, 0])
     th2 = th1 + np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], np.einsum("ij,ij->i", u, v))
-    # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre) are no arcs:
-    # counted, they would claim the cell reaches r there (rho, radial extent)
+    # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre, or one of
+    # length 0) are no arcs: counted, they would claim the cell reaches r there (rho,
+    # radial extent)
     nonzero = np.abs(th2 - th1) > 1e-12
-    return seg_a, seg_b, seg_lab, th1[nonzero], th2[nonzero]
+    return p1[keep], p2[keep], labels[keep], th1[nonzero], th2[nonzero]
+
+
+_ROOT_SIGNS = np.array([[-1.0], [1.0]])
 
 
 def compute_cell(env: Environment, position, neighbors, *, density: Density | None = None,

@@ -141,6 +141,8 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
         return z, z, z
     dth = th2 - th1
     lengths = np.concatenate((length, np.abs(dth) * r)) if n_arc else length
+    if window is None and float(lengths.max()) <= h_panel:
+        return _single_panels(a, d, r, th1, dth)
     npan = np.minimum(np.maximum(np.ceil(lengths / h_panel), 1), _MAX_PANELS).astype(int)
     piece, start, width = _panels(npan)
     if window is not None:
@@ -170,6 +172,26 @@ def _nodes(a, b, r, th1, th2, h_panel, window=None):
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
 
 
+def _single_panels(a, d, r, th1, dth):
+    """_nodes when every piece is one panel (shorter than h_panel): the same nodes,
+    without the panel bookkeeping."""
+    xs, ys, ws = [], [], []
+    if len(a):
+        xs.append((a[:, 0][:, None] + _GL_S * d[:, 0][:, None]).ravel())
+        ys.append((a[:, 1][:, None] + _GL_S * d[:, 1][:, None]).ravel())
+        ws.append((_GL_W * d[:, 1][:, None]).ravel())
+    if len(th1):
+        dt = dth[:, None]
+        th = th1[:, None] + _GL_S * dt
+        c = np.cos(th)
+        xs.append((r * c).ravel())
+        ys.append((r * np.sin(th)).ravel())
+        ws.append((_GL_W * dt * r * c).ravel())
+    if len(xs) == 1:
+        return xs[0], ys[0], ws[0]
+    return np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
+
+
 def _panels(npan: np.ndarray):
     """Piece index, start and width (fractions of the piece) of ``npan[k]`` equal panels
     on each piece k."""
@@ -187,6 +209,9 @@ def _gaussian_green(x, y, w, mean, var, peak):
     the node coordinates. Returns the sums over the components (mass, (fx, fy), polar).
     """
     erfc = _erfc()
+    if len(peak) == 1:
+        return _gaussian_green_one(erfc, x, y, w, *mean[0].tolist(), *var[0].tolist(),
+                                   float(peak[0]))
     mx, my = mean[:, 0], mean[:, 1]
     vx, vy = var[:, 0], var[:, 1]
     z = (x[:, None] - mx) * (1.0 / np.sqrt(2.0 * vx))
@@ -211,6 +236,21 @@ def _gaussian_green(x, y, w, mean, var, peak):
         polar += (cv + cx * cx) * m0 - cv * ex1 - cv * cx * ex0
     polar += sum(sums[3][:k])
     return mass, np.array([fx, fy]), polar
+
+
+def _gaussian_green_one(erfc, x, y, w, mx, my, vx, vy, peak):
+    """_gaussian_green for one component (the same sums, on 1-d arrays)."""
+    z = (x - mx) * (1.0 / math.sqrt(2.0 * vx))
+    side = 1.0 if float(x.mean()) >= mx else -1.0
+    dy = y - my
+    g = np.exp(dy * dy * (-0.5 / vy)) * (w * peak)
+    ge0 = g * erfc(side * z) * (-side * math.sqrt(0.5 * math.pi * vx))   # g E0
+    gez = g * np.exp(-z * z)                                             # g e^{-z^2}
+    m0, ex0 = float(ge0.sum()), float(gez.sum())
+    ex1 = float(x @ gez)
+    fy = float(y @ ge0)
+    polar = (vx + mx * mx) * m0 - vx * ex1 - vx * mx * ex0 + float((y * y) @ ge0)
+    return m0, np.array([mx * m0 - vx * ex0, fy]), polar
 
 
 def _erfc():
