@@ -27,9 +27,16 @@ RECORDED = json.loads((Path(__file__).parent / "data" / "cells_before.json").rea
 
 
 def _agree(cell, ref, scale, *, rel=1e-9):
-    """Area, mass, polar moment (relative), centroid (relative to the scene), neighbours."""
+    """Area, mass, polar moment (relative), centroid (relative to the scene), neighbours.
+
+    Area and polar moment are relative down to a cell of 1e-12 scene^2, and so is the
+    mass (at the cell's own mean density): below that a cell is a sliver whose corners
+    are intersections of nearly parallel lines, and the two constructions' corners
+    differ by some 40 ulps of the coordinates (a cell of 2e-11 at a vertex: 1.6e-9 of
+    its mass), which no order of operations avoids."""
     assert cell.area == pytest.approx(ref["area"], rel=rel, abs=1e-12 * scale ** 2)
-    assert cell.mass == pytest.approx(ref["mass"], rel=rel, abs=1e-300)
+    density = ref["mass"] / ref["area"] if ref["area"] > 0 else 0.0
+    assert cell.mass == pytest.approx(ref["mass"], rel=rel, abs=1e-12 * scale ** 2 * density + 1e-300)
     assert cell.polar_moment == pytest.approx(ref["polar"], rel=rel, abs=1e-12 * scale ** 4)
     assert np.hypot(*(cell.centroid - np.asarray(ref["centroid"]))) <= rel * scale
     assert list(cell.neighbor_index) == list(ref["neighbors"])
