@@ -476,13 +476,15 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     # past a nearly radial edge (a neighbour 2e-6 away) crossed it inside an interval
     # between events, and the interval saw the edge beyond the wall, 0.04 outside
     t0, t1 = _liang_barsky(walls.gap, walls.den)
-    cand = (walls.cross > -walls.tol_elen) & ~walls.incident & (t1 > t0)
+    cand = (walls.cross > -walls.tol_elen) & (t1 > t0)
+    if walls.wedges:
+        cand &= ~walls.incident
     a, d = walls.a[cand], walls.d[cand]
     t0, t1 = t0[cand, None], t1[cand, None]
     # an uncut end is the wall's own end, as the brute-force sweep sees it: a + 1 * d is
     # an ulp off edge_b - p, which from p 1e-7 away moved the event by 1e-9 rad and
     # opened a sliver between this wall and the next one through which a ray escaped
-    inner_a = np.where(t0 > 0.0, a + t0 * d, a)
+    inner_a = a + t0 * d  # t0 = 0 gives a itself, exactly
     inner_b = np.where(t1 < 1.0, a + t1 * d, walls.b[cand])
     v = np.array(vor, dtype=float)
     n_walls = len(inner_a)
@@ -490,7 +492,7 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     b = np.concatenate([inner_b, v[1:], v[:1]])
     # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
     # strictly inside the polygon, so its edges are never seen edge-on and need none
-    t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])
+    t_min = np.concatenate([walls.dist[cand], _NONE_INCIDENT[:len(v)]])  # zeros
     pts, hit = _sweep(None, a, b, walls.wedges, 0.0, t_min, n_walls)
     # what each interval saw (the last entry, for hit = -1: nothing)
     edge_label = np.array([OBSTACLE] * n_walls + list(vor_labels) + [OBSTACLE])
