@@ -36,6 +36,8 @@ __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_r
 OBSTACLE = -1
 #: Neighbours sorted in full only when the nearest ones leave doubt (see voronoi_polygon).
 _NEAREST_FIRST = 24
+#: voronoi_polygon's half-planes start with the box's four sides.
+_BOX_SIDES = 4
 #: With a sensing range, a cell whose disc at most this many Voronoi bisectors reach is
 #: built from the visibility polygon within range (ranged_ring), not by the local sweep.
 _RANGED_CLIPS = 4
@@ -302,19 +304,21 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     else:
         idx = None  # every edge: a box query costs more than it culls
         cols = env.edge_columns
-    nrm, off = halfplanes
-    # n . (x - p) <= c + margin |n|, written for x in map coordinates; the rows are
-    # half-planes and the columns edges, so the reductions run along the short axis
-    widen = [margin * math.hypot(nx, ny) for nx, ny in nrm]
-    half = np.array([(nx, ny, c + nx * px + ny * py + m, m)
-                     for (nx, ny), c, m in zip(nrm, off, widen)])
+    # the bisectors only: the box sides lie outside Q_delta's bounds (padded), so no edge
+    # is ever cut by them. n . (x - p) <= c + margin |n|, written for x in map
+    # coordinates; the rows are half-planes and the columns edges, so the reductions run
+    # along the short axis
+    nrm, off = halfplanes[0][_BOX_SIDES:], halfplanes[1][_BOX_SIDES:]
+    half = np.array([(nx, ny, c + nx * px + ny * py + m, m) for (nx, ny), c, m in
+                     ((n, c, margin * math.hypot(*n)) for n, c in zip(nrm, off))],
+                    dtype=float).reshape(-1, 4)
     nxy = half[:, 0:2]
     wide = half[:, 2:3] - nxy @ cols[0:2]       # (half-planes, edges): c - n . a, widened
     den = nxy @ cols[4:6]
     t_in, t_out = _liang_barsky(wide, den)
     sel = np.flatnonzero(t_in <= t_out)
     r_sel = env.edge_table[sel if idx is None else idx[sel]]
-    rel = r_sel[:, 0:4] - (px, py, px, py)
+    rel = r_sel[:, 0:4] - np.concatenate((p, p))
     dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
     if sensing_range is not None:
         reach = sensing_range + margin
