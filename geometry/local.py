@@ -8,13 +8,21 @@ not what the map costs. Then, in the agent's frame (p at the origin):
 
 * where Q_delta is one small convex polygon, the cell is the Voronoi polygon clipped by
   its edges, in plain floats (:func:`convex_room_ring`);
+* with a sensing range that at most ``_RANGED_CLIPS`` of the polygon's bisectors reach,
+  the disc limits the cell: the visibility polygon within range (the edges near the
+  disc, from the map's index), clipped by those bisectors (:func:`ranged_ring`);
 * where Q_delta is convex inside the polygon (no reflex vertex there, no edge facing
   away from p), the cell is the polygon clipped by the half-planes of those edges, with
   no sweep (:func:`convex_ring`);
 * otherwise one angular sweep over the edges' pieces inside the polygon and the
   polygon's own edges gives the clipped ring directly (:func:`swept_ring`).
 
-Both return (ring, labels) relative to p, counter-clockwise, with ``labels[k]`` naming
+p within tol of dQ_delta is on the boundary, for all of them as for the brute force:
+the walls through p give way to the sides of its wedge of entering directions
+(:func:`geometry.visibility._wedges_at`), so every path and the brute force cut the
+cell along the same rays.
+
+All return (ring, labels) relative to p, counter-clockwise, with ``labels[k]`` naming
 the source of edge ``ring[k] -> ring[k+1]``: a neighbour index, or OBSTACLE. No I/O;
 inputs are never modified.
 """
@@ -30,7 +38,7 @@ from .visibility import (_DEDUPE, OutsideFreeSpaceError, _dedupe_keep, _segment_
                          _wedges_at, point_segment_distance, visibility_polygon)
 
 __all__ = ["OBSTACLE", "LocalWalls", "voronoi_polygon", "local_walls", "convex_ring",
-           "convex_room_ring", "swept_ring", "local_ring"]
+           "convex_room_ring", "ranged_ring", "swept_ring", "local_ring"]
 
 #: Edge label of a visibility (environment or shadow) edge, and of the polygon's box.
 OBSTACLE = -1
@@ -447,8 +455,10 @@ def convex_room_ring(env: Environment, p, vor, vor_labels):
         if c < -tol * length:  # p = origin is behind the edge
             gap = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
-        if c <= tol * length:
-            near.append(k)  # its line passes within tol of p: maybe through p
+        if c <= 2.0 * tol * length:
+            # its line passes within tol of p (with room for rounding): maybe through p;
+            # the brute force's own distance decides
+            near.append(k)
         walls.append((dy, -dx, c))
     poly, labs = vor, vor_labels
     if near:
