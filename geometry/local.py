@@ -48,7 +48,7 @@ _NEAREST_FIRST = 24
 _BOX_SIDES = 4
 #: With a sensing range, a cell whose disc at most this many Voronoi bisectors reach is
 #: built from the visibility polygon within range (ranged_ring), not by the local sweep.
-_RANGED_CLIPS = 4
+_RANGED_CLIPS = 2
 
 
 def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
