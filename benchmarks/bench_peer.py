@@ -168,8 +168,12 @@ def _cgal_calculator(pyvispoly, env):
         ring(comp.exterior.coords), [ring(h.coords) for h in comp.interiors]))
 
 
-def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
-    """CGAL visibility + GEOS intersection vs viscover, per agent-cell (ms), per scene."""
+def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> list[dict]:
+    """CGAL visibility + GEOS intersection vs viscover, per agent-cell (ms), per scene.
+
+    ``clock`` times both sides (both run on this one thread): wall-clock time by
+    default; ``time.thread_time`` counts only this thread's CPU, which a machine shared
+    with other jobs disturbs less."""
     import pyvispoly
     import shapely
     from shapely.geometry import Point, Polygon
@@ -184,11 +188,11 @@ def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
         frame = shapely.box(*env.free.bounds).buffer(env.scale)
         t_peer, t_ours = [], []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0 = clock()
             vor = list(shapely.voronoi_polygons(shapely.MultiPoint(pos), extend_to=frame).geoms)
-            shared = (time.perf_counter() - t0) / len(pos)
+            shared = (clock() - t0) / len(pos)
             for i, p in enumerate(pos):
-                t0 = time.perf_counter()
+                t0 = clock()
                 vis = calc.compute_visibility_polygon(pyvispoly.Point(float(p[0]), float(p[1])))
                 seen = Polygon([(float(q.x()), float(q.y())) for q in vis.boundary()])
                 mine = next(c for c in vor if c.contains(Point(p[0], p[1])))
@@ -196,11 +200,11 @@ def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
                 if r is not None:
                     cell = cell.intersection(Point(p[0], p[1]).buffer(r, quad_segs=16))
                 _ = (cell.area, cell.centroid)
-                t_peer.append(time.perf_counter() - t0 + shared)
+                t_peer.append(clock() - t0 + shared)
                 others = np.delete(pos, i, axis=0)
-                t0 = time.perf_counter()
+                t0 = clock()
                 compute_cell(env, p, others, density=pb.density, sensing_range=r)
-                t_ours.append(time.perf_counter() - t0)
+                t_ours.append(clock() - t0)
         rows.append({"scene": path.split("/")[-1][:-5], "edges": env.n_edges,
                      "agents": len(pos), "pipeline": float(np.median(t_peer)) * 1e3,
                      "viscover": float(np.median(t_ours)) * 1e3})
@@ -212,6 +216,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="16,32,64", help="CoverageControl robot counts")
     ap.add_argument("--steps", type=int, default=10, help="CoverageControl steps timed")
     ap.add_argument("--repeat", type=int, default=7, help="pipeline passes over the agents")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time the pipeline comparison in this thread's CPU time, not wall-clock")
     args = ap.parse_args(argv)
     sizes = tuple(int(s) for s in args.sizes.split(","))
     print("CoverageControl's default problem (1024 x 1024, 32 Gaussians), ms per robot-step "
@@ -237,9 +243,10 @@ def main(argv=None) -> int:
                   f"{q:.2f}x, {'met' if q <= 1.0 else 'MISSED'}")
     print()
     print("CGAL (pyvispoly) visibility + GEOS intersection from Python vs viscover, ms per "
-          "agent-cell, shipped scenes:")
+          f"agent-cell ({'CPU' if args.cpu_time else 'wall-clock'} time), shipped scenes:")
     try:
-        prow = pipeline_rows(repeat=args.repeat)
+        prow = pipeline_rows(repeat=args.repeat,
+                             clock=time.thread_time if args.cpu_time else time.perf_counter)
     except ImportError as exc:
         print(f"pyvispoly is not installed here ({exc}); `pip install pyvispoly` to compare.")
         prow = []
