@@ -50,6 +50,8 @@ _SIDE_AGREES = 0.1
 _DEDUPE = 1e-6
 #: Sweeps with at most this many (interval, edge) pairs test every pair at once.
 _DENSE_PAIRS = 4096
+#: d @ _NORMAL is (d_y, -d_x).
+_NORMAL = np.array([[0.0, -1.0], [1.0, 0.0]])
 #: Event angles every sweep has, so that no interval is wider than pi / 3.
 _FIXED = (-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3)
 
@@ -213,7 +215,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     th_a, th_b = th[:n_all], th[n_all:]
     fixed = list(_FIXED)
     for start, sweep in wedges:
-        fixed += [start, start + sweep]
+        fixed += [_wrap(start), _wrap(start + sweep)]
     if n_walls == n_all:
         ang = wall_ang = _merge_angles(np.concatenate((th, fixed)))
     else:
@@ -223,8 +225,10 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     hi = np.concatenate((ang[1:], (ang[0] + _TWO_PI,)))
     mid = 0.5 * (ang + hi)
     lm = np.concatenate((ang, mid))
-    cs = np.cos(lm)
-    sn = np.sin(lm)
+    trig = np.empty((2 * n_int, 2))  # rows (cos, sin): starts, then midpoints
+    np.cos(lm, out=trig[:, 0])
+    np.sin(lm, out=trig[:, 1])
+    cs, sn = trig[:, 0], trig[:, 1]
     cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
     # an interval's end ray is the next one's start ray (the same direction, not
     # cos(a + 2 pi)): [start rays | end rays]
@@ -250,12 +254,13 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
             # few rays and edges: every pair at once (fewer numpy calls than the ranges)
             k = np.arange(n_int)[:, None]
             covered = ((k >= i0) & (k < i1)) | (k < j1)
-            den = cos_mid[:, None] * e[:, 1] - sin_mid[:, None] * e[:, 0]
+            # cos e_y - sin e_x for every (ray, edge): one product with the edges' normals
+            den = trig[n_int:] @ (e @ _NORMAL).T
             # a ray parallel to an edge (den 0) gives t = 0, which is no hit
             t = cae / np.where(den != 0, den, np.inf)
             t = np.where(covered & (t > 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
             best = t.argmin(axis=1)
-            best_t = t.min(axis=1)
+            best_t = t[k[:, 0], best]
         else:
             ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
                                 np.concatenate([i1, j1]), n_all)
@@ -333,12 +338,23 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
 
 
 def _merge_angles(ang: np.ndarray) -> np.ndarray:
-    """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped."""
-    ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
+    """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped.
+
+    The input must lie in [-pi, pi] (arctan2's range; other angles go through
+    :func:`_wrap` first): an angle is kept as it is, not as (a + pi) mod 2 pi - pi, which
+    is an ulp of pi away from it, so an event is the very angle of its endpoint."""
+    ang = np.sort(ang)
+    if ang[-1] >= math.pi:  # pi itself is -pi
+        ang = np.concatenate((ang[ang >= math.pi] - _TWO_PI, ang[ang < math.pi]))
     ang = ang[np.concatenate(((True,), ang[1:] - ang[:-1] > _ANGLE_MERGE))]
     if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
         ang = ang[:-1]
     return ang
+
+
+def _wrap(angle: float) -> float:
+    """An angle in [-pi, pi) (as numpy's mod would give it)."""
+    return (angle + math.pi) % _TWO_PI - math.pi
 
 
 def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
