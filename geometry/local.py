@@ -324,13 +324,13 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     wide = half[:, 2:3] - nxy @ cols[0:2]       # (half-planes, edges): c - n . a, widened
     den = nxy @ cols[4:6]
     t_in, t_out = _liang_barsky(wide, den)
-    sel = np.flatnonzero(t_in <= t_out)
+    sel = (t_in <= t_out).nonzero()[0]
     r_sel = env.edge_table[sel if idx is None else idx[sel]]
     rel = r_sel[:, 0:4] - np.concatenate((p, p))
     dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
     if sensing_range is not None:
         reach = sensing_range + margin
-        near = np.flatnonzero(dist <= reach)
+        near = (dist <= reach).nonzero()[0]
         sel, r_sel, rel, dist = sel[near], r_sel[near], rel[near], dist[near]
     a = rel[:, 0:2]
     idx = sel if idx is None else idx[sel]
@@ -353,7 +353,7 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         if sensing_range is not None:
             reflex &= (a * a).sum(1) <= reach * reach
     return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dist=dist,
-                      incident=incident, cross=np.einsum("ij,ij->i", a, r_sel[:, 6:8]),
+                      incident=incident, cross=a[:, 0] * r_sel[:, 6] + a[:, 1] * r_sel[:, 7],
                       elen=r_sel[:, 9], tol_elen=r_sel[:, 10], gap=wide - half[:, 3:4],
                       den=den[:, sel], reflex_inside=reflex, wedges=wedges)
 
@@ -513,7 +513,7 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     labels = np.empty(len(pts), dtype=int)
     labels.fill(OBSTACLE)
     labels[0::2] = edge_label[hit]
-    kept = np.flatnonzero(_dedupe_keep(pts, _DEDUPE * env.tol))
+    kept = _dedupe_keep(pts, _DEDUPE * env.tol).nonzero()[0]
     # a dropped vertex repeats its predecessor: the kept edge ends on the last piece
     nxt = np.concatenate([kept[1:], kept[:1]])
     return pts[kept], labels[(nxt - 1) % len(pts)]

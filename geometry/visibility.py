@@ -361,7 +361,7 @@ def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
     """Which ring vertices to keep: those more than tol from their predecessor (one, at
     least)."""
     step = pts - np.concatenate((pts[-1:], pts[:-1]))
-    keep = np.einsum("ij,ij->i", step, step) > tol * tol
+    keep = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] > tol * tol
     if not keep.any():
         keep[0] = True
     return keep
@@ -406,7 +406,8 @@ class _View:
         # block the thin span they cover, and the sweep clamps every hit to the edge's
         # own distances from p, so fp noise cannot put a hit at t ~ 0 (that collapsed
         # whole intervals onto p) nor hundreds of units away.
-        cross = np.einsum("ij,ij->i", a - p, rows[:, 6:8])
+        rel = a - p
+        cross = rel[:, 0] * rows[:, 6] + rel[:, 1] * rows[:, 7]
         self.front = cross > -rows[:, 10]
         self.idx, self.a, self.b, self.dist, self.incident = idx, a, b, dist, incident
 
