@@ -173,7 +173,8 @@ def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> li
 
     ``clock`` times both sides (both run on this one thread): wall-clock time by
     default; ``time.thread_time`` counts only this thread's CPU, which a machine shared
-    with other jobs disturbs less."""
+    with other jobs disturbs less. The two alternate in going first for each agent (the
+    second of a pair runs on warmer caches: ~5 % on the small scenes)."""
     import pyvispoly
     import shapely
     from shapely.geometry import Point, Polygon
@@ -187,24 +188,36 @@ def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> li
         r = pb.scenario.sensing_range
         frame = shapely.box(*env.free.bounds).buffer(env.scale)
         t_peer, t_ours = [], []
-        for _ in range(repeat):
+
+        def peer(p):
+            t0 = clock()
+            vis = calc.compute_visibility_polygon(pyvispoly.Point(float(p[0]), float(p[1])))
+            seen = Polygon([(float(q.x()), float(q.y())) for q in vis.boundary()])
+            mine = next(c for c in vor if c.contains(Point(p[0], p[1])))
+            cell = seen.intersection(mine)
+            if r is not None:
+                cell = cell.intersection(Point(p[0], p[1]).buffer(r, quad_segs=16))
+            _ = (cell.area, cell.centroid)
+            t_peer.append(clock() - t0 + shared)
+
+        def ours(p, others):
+            t0 = clock()
+            compute_cell(env, p, others, density=pb.density, sensing_range=r)
+            t_ours.append(clock() - t0)
+
+        for k in range(repeat):
             t0 = clock()
             vor = list(shapely.voronoi_polygons(shapely.MultiPoint(pos), extend_to=frame).geoms)
             shared = (clock() - t0) / len(pos)
             for i, p in enumerate(pos):
-                t0 = clock()
-                vis = calc.compute_visibility_polygon(pyvispoly.Point(float(p[0]), float(p[1])))
-                seen = Polygon([(float(q.x()), float(q.y())) for q in vis.boundary()])
-                mine = next(c for c in vor if c.contains(Point(p[0], p[1])))
-                cell = seen.intersection(mine)
-                if r is not None:
-                    cell = cell.intersection(Point(p[0], p[1]).buffer(r, quad_segs=16))
-                _ = (cell.area, cell.centroid)
-                t_peer.append(clock() - t0 + shared)
                 others = np.delete(pos, i, axis=0)
-                t0 = clock()
-                compute_cell(env, p, others, density=pb.density, sensing_range=r)
-                t_ours.append(clock() - t0)
+                # alternate who goes first: the second call of a pair runs on warmer caches
+                if (k + i) % 2:
+                    ours(p, others)
+                    peer(p)
+                else:
+                    peer(p)
+                    ours(p, others)
         rows.append({"scene": path.split("/")[-1][:-5], "edges": env.n_edges,
                      "agents": len(pos), "pipeline": float(np.median(t_peer)) * 1e3,
                      "viscover": float(np.median(t_ours)) * 1e3})
