@@ -229,27 +229,23 @@ def _clip_convex(poly, labs, nx, ny, c, label):
     if max(s) <= 0.0:
         return poly, labs, False
     out, out_lab = [], []
-    m = len(poly)
-    for i in range(m):
-        k = i + 1 if i + 1 < m else 0
-        si, sk = s[i], s[k]
+    add, add_lab = out.append, out_lab.append
+    for (xi, yi), (xk, yk), si, sk, lab in zip(poly, poly[1:] + poly[:1], s, s[1:] + s[:1], labs):
         if si <= 0.0:
-            out.append(poly[i])
+            add((xi, yi))
             if sk <= 0.0:
-                out_lab.append(labs[i])
+                add_lab(lab)
             elif si == 0.0:  # leaving at vertex i itself: the new edge starts there
-                out_lab.append(label)
+                add_lab(label)
             else:  # leaving: the crossing starts the new edge
-                out_lab.append(labs[i])
+                add_lab(lab)
                 f = si / (si - sk)
-                (xi, yi), (xk, yk) = poly[i], poly[k]
-                out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-                out_lab.append(label)
+                add((xi + f * (xk - xi), yi + f * (yk - yi)))
+                add_lab(label)
         elif sk < 0.0:  # entering: the crossing continues edge i (at vertex k: nothing)
             f = si / (si - sk)
-            (xi, yi), (xk, yk) = poly[i], poly[k]
-            out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-            out_lab.append(labs[i])
+            add((xi + f * (xk - xi), yi + f * (yk - yi)))
+            add_lab(lab)
     return out, out_lab, True
 
 
@@ -267,14 +263,22 @@ class LocalWalls:
     when p is on its boundary.
     """
 
-    __slots__ = ("idx", "a", "b", "d", "dist", "incident", "cross", "elen", "tol_elen",
+    __slots__ = ("idx", "a", "b", "d", "dd", "_dist", "incident", "cross", "elen", "tol_elen",
                  "gap", "den", "reflex_inside", "wedges")
 
-    def __init__(self, *, idx, a, b, d, dist, incident, cross, elen, tol_elen, gap, den,
+    def __init__(self, *, idx, a, b, d, dd, dist, incident, cross, elen, tol_elen, gap, den,
                  reflex_inside, wedges):
-        self.idx, self.a, self.b, self.d, self.dist = idx, a, b, d, dist
+        self.idx, self.a, self.b, self.d, self.dd, self._dist = idx, a, b, d, dd, dist
         self.incident, self.cross, self.elen, self.tol_elen = incident, cross, elen, tol_elen
         self.gap, self.den, self.reflex_inside, self.wedges = gap, den, reflex_inside, wedges
+
+    @property
+    def dist(self) -> np.ndarray:
+        """Each wall's distance from p (the brute-force view's formula and numbers),
+        computed on first use when no wall's line came within tol of p."""
+        if self._dist is None:
+            self._dist = _segment_distance(self.a, self.d, self.dd)
+        return self._dist
 
 
 def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> LocalWalls:
@@ -327,14 +331,22 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     sel = (t_in <= t_out).nonzero()[0]
     r_sel = env.edge_table[sel if idx is None else idx[sel]]
     rel = r_sel[:, 0:4] - np.concatenate((p, p))
-    dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
+    a = rel[:, 0:2]
+    cross = a[:, 0] * r_sel[:, 6] + a[:, 1] * r_sel[:, 7]
     if sensing_range is not None:
+        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
         reach = sensing_range + margin
         near = (dist <= reach).nonzero()[0]
-        sel, r_sel, rel, dist = sel[near], r_sel[near], rel[near], dist[near]
-    a = rel[:, 0:2]
+        sel, r_sel, rel, dist, cross = sel[near], r_sel[near], rel[near], dist[near], cross[near]
+        a = rel[:, 0:2]
+    elif (np.abs(cross) <= 2.0 * r_sel[:, 10]).any():
+        # an edge's line passes within tol of p (with room for rounding): the brute
+        # force's own distances decide which are incident
+        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
+    else:
+        dist = None  # no edge within tol: the sweep computes them if it needs them
     idx = sel if idx is None else idx[sel]
-    if len(dist) and float(dist.min()) <= tol:
+    if dist is not None and len(dist) and float(dist.min()) <= tol:
         incident = dist <= tol
         wedges = _wedges_at(env, p, idx[incident], tol)
     else:
@@ -343,8 +355,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         if not shapely.contains_xy(env.free, px, py):
             gap_out = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap_out:.3g}")
-        incident = _NONE_INCIDENT[:len(dist)] if len(dist) <= len(_NONE_INCIDENT) \
-            else np.zeros(len(dist), dtype=bool)
+        incident = _NONE_INCIDENT[:len(sel)] if len(sel) <= len(_NONE_INCIDENT) \
+            else np.zeros(len(sel), dtype=bool)
         wedges = []
     wide = wide[:, sel]
     reflex = r_sel[:, 11] > 0.0
@@ -352,10 +364,10 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         reflex &= (wide >= 0).all(axis=0)
         if sensing_range is not None:
             reflex &= (a * a).sum(1) <= reach * reach
-    return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dist=dist,
-                      incident=incident, cross=a[:, 0] * r_sel[:, 6] + a[:, 1] * r_sel[:, 7],
-                      elen=r_sel[:, 9], tol_elen=r_sel[:, 10], gap=wide - half[:, 3:4],
-                      den=den[:, sel], reflex_inside=reflex, wedges=wedges)
+    return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dd=r_sel[:, 8], dist=dist,
+                      incident=incident, cross=cross, elen=r_sel[:, 9], tol_elen=r_sel[:, 10],
+                      gap=wide - half[:, 3:4], den=den[:, sel], reflex_inside=reflex,
+                      wedges=wedges)
 
 
 _NONE_INCIDENT = np.zeros(4096, dtype=bool)
