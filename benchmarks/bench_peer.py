@@ -226,17 +226,26 @@ def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> li
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="16,32,64", help="CoverageControl robot counts")
+    ap.add_argument("--sizes", default="16,32,64",
+                    help="CoverageControl robot counts ('' skips CoverageControl)")
     ap.add_argument("--steps", type=int, default=10, help="CoverageControl steps timed")
     ap.add_argument("--repeat", type=int, default=7, help="pipeline passes over the agents")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time the pipeline comparison in this thread's CPU time, not wall-clock")
     args = ap.parse_args(argv)
-    sizes = tuple(int(s) for s in args.sizes.split(","))
+    sizes = tuple(int(s) for s in args.sizes.split(",") if s)
+    # the pipeline first: once CoverageControl has run, its idle OpenMP threads spin on
+    # the two cores for a while, and the single-threaded timings after it swung by 2x
+    try:
+        prow = pipeline_rows(repeat=args.repeat,
+                             clock=time.thread_time if args.cpu_time else time.perf_counter)
+        missing_vispoly = None
+    except ImportError as exc:
+        prow, missing_vispoly = [], exc
     print("CoverageControl's default problem (1024 x 1024, 32 Gaussians), ms per robot-step "
           "/ per agent-cell:")
     try:
-        rows = coveragecontrol_rows(sizes, steps=args.steps)
+        rows = coveragecontrol_rows(sizes, steps=args.steps) if sizes else []
     except ImportError as exc:
         print(f"coverage-control is not installed here ({exc}); "
               "`pip install coverage-control` to compare.")
@@ -257,12 +266,9 @@ def main(argv=None) -> int:
     print()
     print("CGAL (pyvispoly) visibility + GEOS intersection from Python vs viscover, ms per "
           f"agent-cell ({'CPU' if args.cpu_time else 'wall-clock'} time), shipped scenes:")
-    try:
-        prow = pipeline_rows(repeat=args.repeat,
-                             clock=time.thread_time if args.cpu_time else time.perf_counter)
-    except ImportError as exc:
-        print(f"pyvispoly is not installed here ({exc}); `pip install pyvispoly` to compare.")
-        prow = []
+    if missing_vispoly is not None:
+        print(f"pyvispoly is not installed here ({missing_vispoly}); `pip install pyvispoly` to "
+              "compare.")
     if prow:
         print("| scene | Q_δ edges | agents | CGAL + GEOS | viscover | ratio |")
         print("|---|---|---|---|---|---|")
