@@ -169,7 +169,7 @@ def _outside(env, cell) -> float:
     return float(shapely.distance(shapely.points(xy), env.free).max(initial=0.0))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(rooms(), st.integers(0, 10), st.integers(0, 2**31), st.sampled_from([None, 0.8, 2.5]),
        st.sampled_from([0, 1, 6]),
        st.lists(st.tuples(st.sampled_from(["vertex", "at vertex", "along edge", "edge"]),
