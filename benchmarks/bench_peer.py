@@ -168,8 +168,13 @@ def _cgal_calculator(pyvispoly, env):
         ring(comp.exterior.coords), [ring(h.coords) for h in comp.interiors]))
 
 
-def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
-    """CGAL visibility + GEOS intersection vs viscover, per agent-cell (ms), per scene."""
+def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> list[dict]:
+    """CGAL visibility + GEOS intersection vs viscover, per agent-cell (ms), per scene.
+
+    ``clock`` times both sides (both run on this one thread): wall-clock time by
+    default; ``time.thread_time`` counts only this thread's CPU, which a machine shared
+    with other jobs disturbs less. The two alternate in going first for each agent (the
+    second of a pair runs on warmer caches: ~5 % on the small scenes)."""
     import pyvispoly
     import shapely
     from shapely.geometry import Point, Polygon
@@ -183,24 +188,36 @@ def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
         r = pb.scenario.sensing_range
         frame = shapely.box(*env.free.bounds).buffer(env.scale)
         t_peer, t_ours = [], []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
+
+        def peer(p):
+            t0 = clock()
+            vis = calc.compute_visibility_polygon(pyvispoly.Point(float(p[0]), float(p[1])))
+            seen = Polygon([(float(q.x()), float(q.y())) for q in vis.boundary()])
+            mine = next(c for c in vor if c.contains(Point(p[0], p[1])))
+            cell = seen.intersection(mine)
+            if r is not None:
+                cell = cell.intersection(Point(p[0], p[1]).buffer(r, quad_segs=16))
+            _ = (cell.area, cell.centroid)
+            t_peer.append(clock() - t0 + shared)
+
+        def ours(p, others):
+            t0 = clock()
+            compute_cell(env, p, others, density=pb.density, sensing_range=r)
+            t_ours.append(clock() - t0)
+
+        for k in range(repeat):
+            t0 = clock()
             vor = list(shapely.voronoi_polygons(shapely.MultiPoint(pos), extend_to=frame).geoms)
-            shared = (time.perf_counter() - t0) / len(pos)
+            shared = (clock() - t0) / len(pos)
             for i, p in enumerate(pos):
-                t0 = time.perf_counter()
-                vis = calc.compute_visibility_polygon(pyvispoly.Point(float(p[0]), float(p[1])))
-                seen = Polygon([(float(q.x()), float(q.y())) for q in vis.boundary()])
-                mine = next(c for c in vor if c.contains(Point(p[0], p[1])))
-                cell = seen.intersection(mine)
-                if r is not None:
-                    cell = cell.intersection(Point(p[0], p[1]).buffer(r, quad_segs=16))
-                _ = (cell.area, cell.centroid)
-                t_peer.append(time.perf_counter() - t0 + shared)
                 others = np.delete(pos, i, axis=0)
-                t0 = time.perf_counter()
-                compute_cell(env, p, others, density=pb.density, sensing_range=r)
-                t_ours.append(time.perf_counter() - t0)
+                # alternate who goes first: the second call of a pair runs on warmer caches
+                if (k + i) % 2:
+                    ours(p, others)
+                    peer(p)
+                else:
+                    peer(p)
+                    ours(p, others)
         rows.append({"scene": path.split("/")[-1][:-5], "edges": env.n_edges,
                      "agents": len(pos), "pipeline": float(np.median(t_peer)) * 1e3,
                      "viscover": float(np.median(t_ours)) * 1e3})
@@ -209,15 +226,26 @@ def pipeline_rows(paths=None, *, repeat: int = 7) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="16,32,64", help="CoverageControl robot counts")
+    ap.add_argument("--sizes", default="16,32,64",
+                    help="CoverageControl robot counts ('' skips CoverageControl)")
     ap.add_argument("--steps", type=int, default=10, help="CoverageControl steps timed")
     ap.add_argument("--repeat", type=int, default=7, help="pipeline passes over the agents")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time the pipeline comparison in this thread's CPU time, not wall-clock")
     args = ap.parse_args(argv)
-    sizes = tuple(int(s) for s in args.sizes.split(","))
+    sizes = tuple(int(s) for s in args.sizes.split(",") if s)
+    # the pipeline first: once CoverageControl has run, its idle OpenMP threads spin on
+    # the two cores for a while, and the single-threaded timings after it swung by 2x
+    try:
+        prow = pipeline_rows(repeat=args.repeat,
+                             clock=time.thread_time if args.cpu_time else time.perf_counter)
+        missing_vispoly = None
+    except ImportError as exc:
+        prow, missing_vispoly = [], exc
     print("CoverageControl's default problem (1024 x 1024, 32 Gaussians), ms per robot-step "
           "/ per agent-cell:")
     try:
-        rows = coveragecontrol_rows(sizes, steps=args.steps)
+        rows = coveragecontrol_rows(sizes, steps=args.steps) if sizes else []
     except ImportError as exc:
         print(f"coverage-control is not installed here ({exc}); "
               "`pip install coverage-control` to compare.")
@@ -237,12 +265,10 @@ def main(argv=None) -> int:
                   f"{q:.2f}x, {'met' if q <= 1.0 else 'MISSED'}")
     print()
     print("CGAL (pyvispoly) visibility + GEOS intersection from Python vs viscover, ms per "
-          "agent-cell, shipped scenes:")
-    try:
-        prow = pipeline_rows(repeat=args.repeat)
-    except ImportError as exc:
-        print(f"pyvispoly is not installed here ({exc}); `pip install pyvispoly` to compare.")
-        prow = []
+          f"agent-cell ({'CPU' if args.cpu_time else 'wall-clock'} time), shipped scenes:")
+    if missing_vispoly is not None:
+        print(f"pyvispoly is not installed here ({missing_vispoly}); `pip install pyvispoly` to "
+              "compare.")
     if prow:
         print("| scene | Q_δ edges | agents | CGAL + GEOS | viscover | ratio |")
         print("|---|---|---|---|---|---|")

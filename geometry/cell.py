@@ -21,7 +21,7 @@ import numpy as np
 
 from .density import Density, Moments, region_moments
 from .environment import Environment
-from .local import OBSTACLE, coincident_radius, local_ring
+from .local import OBSTACLE, _clip_halfplane, coincident_radius, local_ring
 from .visibility import _checked_point, visibility_polygon
 
 __all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sector_support",
@@ -86,74 +86,45 @@ class Cell:
         return poly
 
 
-def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
-                    offset: float, label: int):
-    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, vectorised, labels carried."""
-    s = ring @ normal - offset
-    inside = s <= 0
-    if inside.all():
-        return ring, labels
-    if not inside.any():
-        return ring[:0], labels[:0]
-    nxt = np.roll(np.arange(len(ring)), -1)
-    s_next = s[nxt]
-    crossing = inside != inside[nxt]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(crossing, s / (s - s_next), 0.0)
-    x = ring + f[:, None] * (ring[nxt] - ring)
-    exiting = crossing & inside
-    pts = np.empty((len(ring), 2, 2))
-    pts[:, 0] = ring
-    pts[:, 1] = x
-    lab = np.empty((len(ring), 2), dtype=labels.dtype)
-    lab[:, 0] = labels
-    lab[:, 1] = np.where(exiting, label, labels)
-    keep = np.stack([inside, crossing], axis=1)
-    return pts[keep], lab[keep]
-
-
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
-    if float((ring * ring).sum(1).max()) <= r * r:  # all inside: the disc is convex
-        return ring, np.concatenate([ring[1:], ring[:1]]), labels, _EMPTY, _EMPTY
+    aa = np.einsum("ij,ij->i", ring, ring)
+    b = np.concatenate([ring[1:], ring[:1]])
+    if float(aa.max()) <= r * r:  # all inside: the disc is convex
+        return ring, b, labels, _EMPTY, _EMPTY
     a = ring
-    b = np.roll(ring, -1, axis=0)
     d = b - a
-    qa = (d * d).sum(1)
-    qb = 2.0 * (a * d).sum(1)
-    qc = (a * a).sum(1) - r * r
-    disc = qb * qb - 4.0 * qa * qc
+    qa = np.einsum("ij,ij->i", d, d)
+    hb = np.einsum("ij,ij->i", a, d)            # half the linear coefficient
+    disc = hb * hb - qa * (aa - r * r)          # a quarter of the discriminant
     real = (disc > 0) & (qa > 0)
-    sq = np.sqrt(np.where(real, disc, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s1 = np.where(real, (-qb - sq) / (2.0 * qa), 1.0)
-        s2 = np.where(real, (-qb + sq) / (2.0 * qa), 1.0)
-    s1 = np.clip(s1, 0.0, 1.0)
-    s2 = np.clip(s2, s1, 1.0)
+    # both roots at once (1 where the line misses the circle: the edge is outside)
+    roots = np.where(real, (_ROOT_SIGNS * np.sqrt(np.where(real, disc, 0.0)) - hb)
+                     / np.where(real, qa, 1.0), 1.0)
+    s1 = np.minimum(np.maximum(roots[0], 0.0), 1.0)
+    s2 = np.minimum(np.maximum(roots[1], s1), 1.0)
     # an end inside the disc is the vertex itself, not a + 1 * d: that differs from b by
     # an ulp, and the "outer piece" between them became an arc of 1e-10 rad and radius r
     # (r = 1e4: 2 % of the area, and rho = r)
-    p1 = np.where((s1 > 0.0)[:, None], a + s1[:, None] * d, a)
-    p2 = np.where((s2 < 1.0)[:, None], a + s2[:, None] * d, b)
+    cut1 = s1 > 0.0
+    cut2 = s2 < 1.0
+    p1 = np.where(cut1[:, None], a + s1[:, None] * d, a)
+    p2 = np.where(cut2[:, None], a + s2[:, None] * d, b)
     # inner piece [p1, p2]; outer pieces [a, p1] and [p2, b] become arcs
-    inner_len = (s2 - s1) * np.sqrt(qa)
-    keep = inner_len > 0
-    seg_a, seg_b, seg_lab = p1[keep], p2[keep], labels[keep]
-
-    def arcs(u, v):
-        th1 = np.arctan2(u[:, 1], u[:, 0])
-        sweep = np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], (u * v).sum(1))
-        return th1, th1 + sweep
-
-    outer_u = np.concatenate([a, p2])
-    outer_v = np.concatenate([p1, b])
-    olen = np.hypot(*(outer_v - outer_u).T)
-    sel = (olen > 0) & np.concatenate([s1 > 0.0, s2 < 1.0])
-    th1, th2 = arcs(outer_u[sel], outer_v[sel])
-    # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre) are no arcs:
-    # counted, they would claim the cell reaches r there (rho, radial extent)
+    keep = s2 > s1
+    sel = np.concatenate([cut1, cut2])
+    u = np.concatenate([a, p2])[sel]
+    v = np.concatenate([p1, b])[sel]
+    th1 = np.arctan2(u[:, 1], u[:, 0])
+    th2 = th1 + np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], np.einsum("ij,ij->i", u, v))
+    # fp leftovers (a ~1e-16 "outer piece" at a vertex equal to the centre, or one of
+    # length 0) are no arcs: counted, they would claim the cell reaches r there (rho,
+    # radial extent)
     nonzero = np.abs(th2 - th1) > 1e-12
-    return seg_a, seg_b, seg_lab, th1[nonzero], th2[nonzero]
+    return p1[keep], p2[keep], labels[keep], th1[nonzero], th2[nonzero]
+
+
+_ROOT_SIGNS = np.array([[-1.0], [1.0]])
 
 
 def compute_cell(env: Environment, position, neighbors, *, density: Density | None = None,
@@ -190,7 +161,8 @@ def compute_cell(env: Environment, position, neighbors, *, density: Density | No
     density = density or _UNIFORM
     p = _checked_point(env, position)
     nb = np.asarray(neighbors, dtype=float).reshape(-1, 2)
-    if not np.all(np.isfinite(nb)):
+    # one reduction: the sum is finite when every entry is (an overflow is re-checked)
+    if len(nb) and not math.isfinite(float(nb.sum())) and not np.isfinite(nb).all():
         raise ValueError("neighbour positions must be finite")
     r = None if sensing_range is None else float(sensing_range)
     if cull:
@@ -224,8 +196,15 @@ def _brute_force_ring(env, p, nb, r):
     return ring, labels
 
 
+#: Rings of up to this many vertices with a uniform density and no range are finished
+#: in plain floats (~20 numpy calls of ~1 us each cost more; a longer loop costs more).
+_PLAIN_MAX = 32
+
+
 def _finish(env, p, ring, labels, density, r) -> Cell:
     """The range disc, the exact moments, rho and the neighbours of a ring (relative)."""
+    if r is None and density.is_uniform and 0 < len(ring) <= _PLAIN_MAX:
+        return _finish_plain(env, p, ring, labels, density.base)
     if len(ring) and r is not None:
         seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, r)
     else:
@@ -249,6 +228,39 @@ def _finish(env, p, ring, labels, density, r) -> Cell:
     return Cell(position=p, ring=ring + p, labels=labels, sensing_range=r,
                 seg_a=seg_a, seg_b=seg_b, seg_labels=seg_lab, arc_theta1=th1,
                 arc_theta2=th2, moments=mom, rho=rho, neighbor_index=nbr)
+
+
+def _finish_plain(env, p, ring, labels, base) -> Cell:
+    """_finish for a small ring, uniform density, no range: the same fan formulas
+    (:func:`geometry.density.region_moments`) summed in plain floats."""
+    pts = ring.tolist()
+    labs = labels.tolist()
+    n = len(pts)
+    area2 = mx6 = my6 = pol12 = rho2 = 0.0
+    tol2 = env.tol * env.tol
+    nbr = set()
+    bx, by = pts[0]
+    for i in range(n - 1, -1, -1):  # edge i: pts[i] -> pts[i + 1]
+        ax, ay = pts[i]
+        c = ax * by - ay * bx
+        area2 += c
+        mx6 += c * (ax + bx)
+        my6 += c * (ay + by)
+        pol12 += c * (ax * ax + ax * bx + bx * bx + ay * ay + ay * by + by * by)
+        rr = ax * ax + ay * ay
+        if rr > rho2:
+            rho2 = rr
+        lab = labs[i]
+        if lab >= 0 and (bx - ax) ** 2 + (by - ay) ** 2 > tol2:
+            nbr.add(lab)
+        bx, by = ax, ay
+    area = 0.5 * area2
+    mom = Moments(mass=base * area, first=np.array([base * mx6 / 6.0, base * my6 / 6.0]),
+                  polar=base * pol12 / 12.0, area=area)
+    return Cell(position=p, ring=ring + p, labels=labels, sensing_range=None, seg_a=ring,
+                seg_b=np.concatenate([ring[1:], ring[:1]]), seg_labels=labels,
+                arc_theta1=_EMPTY, arc_theta2=_EMPTY, moments=mom, rho=math.sqrt(rho2),
+                neighbor_index=tuple(sorted(nbr)))
 
 
 _UNIFORM = Density.uniform()
@@ -362,9 +374,10 @@ def compute_voronoi_cell(env: Environment, position, neighbors, *, density: Dens
                      [minx - pad, maxy + pad]]) - p
     labels = np.full(4, OBSTACLE, dtype=int)
     rel = nb - p
+    same2 = coincident_radius(env.free.bounds) ** 2  # as in the VLVC constructions
     for j in np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable"):
         d2 = float(rel[j] @ rel[j])
-        if d2 == 0:
+        if d2 <= same2:
             continue
         ring, labels = _clip_halfplane(ring, labels, rel[j], 0.5 * d2, int(j))
     convex = Polygon(ring + p)

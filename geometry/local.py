@@ -8,13 +8,21 @@ not what the map costs. Then, in the agent's frame (p at the origin):
 
 * where Q_delta is one small convex polygon, the cell is the Voronoi polygon clipped by
   its edges, in plain floats (:func:`convex_room_ring`);
+* with a sensing range that at most ``_RANGED_CLIPS`` of the polygon's bisectors reach,
+  the disc limits the cell: the visibility polygon within range (the edges near the
+  disc, from the map's index), clipped by those bisectors (:func:`ranged_ring`);
 * where Q_delta is convex inside the polygon (no reflex vertex there, no edge facing
   away from p), the cell is the polygon clipped by the half-planes of those edges, with
   no sweep (:func:`convex_ring`);
 * otherwise one angular sweep over the edges' pieces inside the polygon and the
   polygon's own edges gives the clipped ring directly (:func:`swept_ring`).
 
-Both return (ring, labels) relative to p, counter-clockwise, with ``labels[k]`` naming
+p within tol of dQ_delta is on the boundary, for all of them as for the brute force:
+the walls through p give way to the sides of its wedge of entering directions
+(:func:`geometry.visibility._wedges_at`), so every path and the brute force cut the
+cell along the same rays.
+
+All return (ring, labels) relative to p, counter-clockwise, with ``labels[k]`` naming
 the source of edge ``ring[k] -> ring[k+1]``: a neighbour index, or OBSTACLE. No I/O;
 inputs are never modified.
 """
@@ -25,11 +33,13 @@ import math
 
 import numpy as np
 
-from .environment import Environment
-from .visibility import OutsideFreeSpaceError, _dedupe_keep, _sweep, _wedges_at
+from .environment import INDEX_MIN_EDGES, Environment
+from .visibility import (_DEDUPE, OutsideFreeSpaceError, _dedupe_keep, _segment_distance, _sweep,
+                         _wedges_at, point_segment_distance, visibility_polygon)
 
 __all__ = ["OBSTACLE", "COINCIDENT", "LocalWalls", "coincident_radius", "voronoi_polygon",
-           "local_walls", "convex_ring", "convex_room_ring", "swept_ring", "local_ring"]
+           "local_walls", "convex_ring", "convex_room_ring", "ranged_ring", "swept_ring",
+           "local_ring"]
 
 #: Edge label of a visibility (environment or shadow) edge, and of the polygon's box.
 OBSTACLE = -1
@@ -45,19 +55,101 @@ def coincident_radius(bounds) -> float:
     """Distance under which a neighbour counts as standing on the agent (see COINCIDENT)."""
     minx, miny, maxx, maxy = bounds
     return COINCIDENT * max(maxx - minx, maxy - miny)
+#: voronoi_polygon's half-planes start with the box's four sides.
+_BOX_SIDES = 4
+#: With a sensing range, a cell whose disc at most this many Voronoi bisectors reach is
+#: built from the visibility polygon within range (ranged_ring), not by the local sweep.
+_RANGED_CLIPS = 2
 
 
 def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
                sensing_range: float | None):
     """The cell of p (relative ring, labels) from the given neighbours (absolute)."""
-    vor, vor_labels, halfplanes = voronoi_polygon(p, neighbors - p, env.free.bounds)
+    rel = neighbors - p
+    vor, vor_labels, halfplanes = voronoi_polygon(p, rel, env.free_bounds)
     if env.convex_walls is not None:
-        return convex_room_ring(env, p, vor, vor_labels)
+        ring, labels = convex_room_ring(env, p, vor, vor_labels)
+        if ring is not None:
+            return ring, labels
+    if sensing_range is not None:
+        ring, labels = ranged_ring(env, p, rel, vor_labels, sensing_range)
+        if ring is not None:
+            return ring, labels
     walls = local_walls(env, p, vor, halfplanes, sensing_range)
     ring, labels = convex_ring(env, vor, vor_labels, walls)
     if ring is None:
         ring, labels = swept_ring(env, vor, vor_labels, walls)
     return ring, labels
+
+
+def ranged_ring(env: Environment, p, rel, vor_labels, r: float):
+    """The cell built as the brute force builds it, when the sensing disc is what limits
+    it: the visibility polygon within range r (the edges near the disc only, from the
+    map's index), clipped by the bisectors of the Voronoi polygon that reach into the
+    disc, nearest first. (None, None) when more than ``_RANGED_CLIPS`` do: then the
+    polygon limits the cell and the local sweep costs less.
+
+    Only the Voronoi polygon's own bisectors can cut the cell (it lies inside the
+    polygon), and only those nearer than r to p can cut the disc; the brute force clips
+    by the same ones, in the same order, so both give the same cell."""
+    used = sorted({lab for lab in vor_labels if lab >= 0})
+    # the brute force's own distances (np.hypot), so that both clip the same way
+    dists = np.hypot(rel[used, 0], rel[used, 1]).tolist() if used else []
+    near = [(dist, j) for dist, j in zip(dists, used) if dist < 2.0 * r]
+    if len(near) > _RANGED_CLIPS:
+        return None, None
+    ring = visibility_polygon(env, p, max_range=r) - p
+    labels = np.full(len(ring), OBSTACLE, dtype=int)
+    if near:
+        rad = min(float(np.hypot(ring[:, 0], ring[:, 1]).max(initial=0.0)), r)
+        for dist, j in sorted(near):
+            if dist >= 2.0 * rad:
+                break  # sorted by distance: nobody farther can cut the cell
+            ring, labels = _clip_halfplane(ring, labels, rel[j], 0.5 * dist ** 2, int(j))
+            if len(ring) == 0:
+                break
+            rad = min(float(np.hypot(ring[:, 0], ring[:, 1]).max()), r)
+    return ring, labels
+
+
+#: Rings of up to this many vertices are clipped by a half-plane in plain floats.
+_PLAIN_CLIP = 48
+
+
+def _clip_halfplane(ring: np.ndarray, labels: np.ndarray, normal: np.ndarray,
+                    offset: float, label: int):
+    """Keep {x : x . normal <= offset}; Sutherland-Hodgman, labels carried (vectorised
+    for long rings, in plain floats for short ones, like :func:`_clip_convex`)."""
+    if len(ring) == 0:
+        return ring, labels
+    if len(ring) <= _PLAIN_CLIP:
+        nx, ny = float(normal[0]), float(normal[1])
+        poly, labs, cut = _clip_convex(ring.tolist(), labels.tolist(), nx, ny, float(offset),
+                                       label)
+        if not cut:
+            return ring, labels
+        return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=labels.dtype)
+    s = ring @ normal - offset
+    inside = s <= 0
+    if inside.all():
+        return ring, labels
+    if not inside.any():
+        return ring[:0], labels[:0]
+    nxt = np.roll(np.arange(len(ring)), -1)
+    s_next = s[nxt]
+    crossing = inside != inside[nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(crossing, s / (s - s_next), 0.0)
+    x = ring + f[:, None] * (ring[nxt] - ring)
+    exiting = crossing & inside
+    pts = np.empty((len(ring), 2, 2))
+    pts[:, 0] = ring
+    pts[:, 1] = x
+    lab = np.empty((len(ring), 2), dtype=labels.dtype)
+    lab[:, 0] = labels
+    lab[:, 1] = np.where(exiting, label, labels)
+    keep = np.stack([inside, crossing], axis=1)
+    return pts[keep], lab[keep]
 
 
 def voronoi_polygon(p, rel, bounds):
@@ -91,39 +183,53 @@ def voronoi_polygon(p, rel, bounds):
     box_c = [-y0, x1, y1, -x0]
     n = len(rel)
     if n == 0:
-        return poly, labs, (np.array(box_n), np.array(box_c))
-    d2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
-    if n > _NEAREST_FIRST:
-        part = np.argpartition(d2, _NEAREST_FIRST)
-        head = part[:_NEAREST_FIRST]
-        order = head[np.argsort(d2[head], kind="stable")]
-        rest = float(d2[part[_NEAREST_FIRST]])  # the nearest of the others
-    else:
-        order = np.argsort(d2, kind="stable")
+        return poly, labs, (box_n, box_c)
+    if n <= _NEAREST_FIRST:
+        pts = rel.tolist()
+        d2 = [x * x + y * y for x, y in pts]
+        order = sorted(range(n), key=d2.__getitem__)  # stable, as argsort(kind="stable")
         rest = math.inf
+    else:
+        d2a = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
+        part = np.argpartition(d2a, _NEAREST_FIRST)
+        head = part[:_NEAREST_FIRST]
+        order = head[np.argsort(d2a[head], kind="stable")].tolist()
+        rest = float(d2a[part[_NEAREST_FIRST]])  # the nearest of the others
+        pts = d2 = None
     rad2 = max(x * x + y * y for x, y in poly)
     same2 = coincident_radius(bounds) ** 2
     while True:
         stop = False
-        for j, (nx, ny), dj in zip(order.tolist(), rel[order].tolist(), d2[order].tolist()):
+        if pts is None:
+            sub = rel[order]
+            cand = zip(order, sub.tolist(), (sub[:, 0] * sub[:, 0] + sub[:, 1] * sub[:, 1]).tolist())
+        else:
+            cand = ((j, pts[j], d2[j]) for j in order)
+        stale = False  # rad2 is an upper bound until recomputed (cuts only shrink)
+        for j, (nx, ny), dj in cand:
             if dj <= same2:
                 continue
+            if dj >= 4.0 * rad2 and stale:
+                rad2 = max([x * x + y * y for x, y in poly])
+                stale = False
             if dj >= 4.0 * rad2:
                 stop = True  # sorted by distance: nobody farther can cut the polygon
                 break
             poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
-            if cut:
-                rad2 = max(x * x + y * y for x, y in poly)
+            stale = stale or cut
+        if stale:
+            rad2 = max([x * x + y * y for x, y in poly])
         if stop or rest >= 4.0 * rad2:
             break
         # a farther neighbour may still cut: take the others, in order
-        full = np.argsort(d2, kind="stable")
-        order = full[~np.isin(full, order)]
+        full = np.argsort(d2a, kind="stable")
+        order = full[~np.isin(full, order)].tolist()
         rest = math.inf
     used = sorted({lab for lab in labs if lab >= 0})
-    nrm = box_n + [(float(rel[j, 0]), float(rel[j, 1])) for j in used]
-    off = box_c + [0.5 * float(d2[j]) for j in used]
-    return poly, labs, (np.array(nrm), np.array(off))
+    sel = rel[used].tolist() if pts is None else [pts[j] for j in used]
+    nrm = box_n + [(x, y) for x, y in sel]
+    off = box_c + [0.5 * (x * x + y * y) for x, y in sel]
+    return poly, labs, (nrm, off)
 
 
 def _clip_convex(poly, labs, nx, ny, c, label):
@@ -135,47 +241,56 @@ def _clip_convex(poly, labs, nx, ny, c, label):
     if max(s) <= 0.0:
         return poly, labs, False
     out, out_lab = [], []
-    m = len(poly)
-    for i in range(m):
-        k = i + 1 if i + 1 < m else 0
-        si, sk = s[i], s[k]
+    add, add_lab = out.append, out_lab.append
+    for (xi, yi), (xk, yk), si, sk, lab in zip(poly, poly[1:] + poly[:1], s, s[1:] + s[:1], labs):
         if si <= 0.0:
-            out.append(poly[i])
+            add((xi, yi))
             if sk <= 0.0:
-                out_lab.append(labs[i])
+                add_lab(lab)
             elif si == 0.0:  # leaving at vertex i itself: the new edge starts there
-                out_lab.append(label)
+                add_lab(label)
             else:  # leaving: the crossing starts the new edge
-                out_lab.append(labs[i])
+                add_lab(lab)
                 f = si / (si - sk)
-                (xi, yi), (xk, yk) = poly[i], poly[k]
-                out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-                out_lab.append(label)
+                add((xi + f * (xk - xi), yi + f * (yk - yi)))
+                add_lab(label)
         elif sk < 0.0:  # entering: the crossing continues edge i (at vertex k: nothing)
             f = si / (si - sk)
-            (xi, yi), (xk, yk) = poly[i], poly[k]
-            out.append((xi + f * (xk - xi), yi + f * (yk - yi)))
-            out_lab.append(labs[i])
+            add((xi + f * (xk - xi), yi + f * (yk - yi)))
+            add_lab(lab)
     return out, out_lab, True
 
 
 class LocalWalls:
     """The edges of Q_delta that can change one cell, in the agent's frame.
 
-    ``idx``: their indices into the map's edge arrays; ``a``, ``d``: start and direction
-    (relative to p); ``dist``: distance from p; ``incident``: within tol of p;
-    ``cross``: a x d (positive where p sees the free side); ``elen``: |d|;
-    ``gap``/``den``: the Liang-Barsky rows against the Voronoi polygon's half-planes;
-    ``reflex_inside``: the start vertex is a reflex vertex of Q_delta inside the polygon
-    (∩ the disc); ``wedges``: the directions entering Q_delta when p is on its boundary.
+    ``idx``: their indices into the map's edge arrays; ``a``, ``b``, ``d``: start, end and
+    direction (relative to p; ``b`` is ``edge_b - p``, not ``a + d``, which differs by an
+    ulp of the coordinates: 1e-9 rad seen from 1e-7 away); ``dist``: distance from p
+    (the brute-force view's numbers); ``incident``: within tol of p; ``cross``: a x d
+    (positive where p sees the free side); ``elen``: |d|; ``tol_elen``: tol |d|;
+    ``gap``/``den``: the Liang-Barsky columns against the Voronoi polygon's half-planes
+    (not widened; one row per half-plane); ``reflex_inside``: the start vertex is a reflex vertex of
+    Q_delta inside that polygon (∩ the disc); ``wedges``: the directions entering Q_delta
+    when p is on its boundary.
     """
 
-    __slots__ = ("idx", "a", "d", "dist", "incident", "cross", "elen", "gap", "den",
-                 "reflex_inside", "wedges")
+    __slots__ = ("idx", "a", "b", "d", "dd", "_dist", "incident", "cross", "elen", "tol_elen",
+                 "gap", "den", "reflex_inside", "wedges")
 
-    def __init__(self, **fields):
-        for name, value in fields.items():
-            setattr(self, name, value)
+    def __init__(self, *, idx, a, b, d, dd, dist, incident, cross, elen, tol_elen, gap, den,
+                 reflex_inside, wedges):
+        self.idx, self.a, self.b, self.d, self.dd, self._dist = idx, a, b, d, dd, dist
+        self.incident, self.cross, self.elen, self.tol_elen = incident, cross, elen, tol_elen
+        self.gap, self.den, self.reflex_inside, self.wedges = gap, den, reflex_inside, wedges
+
+    @property
+    def dist(self) -> np.ndarray:
+        """Each wall's distance from p (the brute-force view's formula and numbers),
+        computed on first use when no wall's line came within tol of p."""
+        if self._dist is None:
+            self._dist = _segment_distance(self.a, self.d, self.dd)
+        return self._dist
 
 
 def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> LocalWalls:
@@ -189,7 +304,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     up to ``INDEX_MIN_EDGES`` edges take them all); each is clipped against
     ``halfplanes`` (Liang-Barsky: exact normals, where those of vor's own edges point
     anywhere once an edge is nearly zero) and, with a range, tested against the disc.
-    With few agents vor is the whole box and nothing is culled.
+    With few agents vor is the whole box and nothing is culled. Everything about the
+    kept edges comes from one gather of the map's ``edge_table``.
 
     Raises
     ------
@@ -198,65 +314,91 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     """
     tol = env.tol
     margin = 4.0 * tol
-    xs = [x for x, _ in vor]
-    ys = [y for _, y in vor]
-    bx0, bx1, by0, by1 = min(xs), max(xs), min(ys), max(ys)
-    if sensing_range is not None:
-        bx0, by0 = max(bx0, -sensing_range), max(by0, -sensing_range)
-        bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
-    idx = env.edges_in_box(p[0] + bx0 - margin, p[1] + by0 - margin,
-                           p[0] + bx1 + margin, p[1] + by1 + margin)
-    a = env.edge_a[idx] - p
-    d = env.edge_b[idx] - env.edge_a[idx]
-    nrm, off = halfplanes
-    gap = off - a @ nrm.T                       # (edges, half-planes): c - n . a
-    den = d @ nrm.T
-    wide = gap + margin * np.hypot(nrm[:, 0], nrm[:, 1])
+    px, py = float(p[0]), float(p[1])
+    if env.n_edges > INDEX_MIN_EDGES:
+        xs = [x for x, _ in vor]
+        ys = [y for _, y in vor]
+        bx0, bx1, by0, by1 = min(xs), max(xs), min(ys), max(ys)
+        if sensing_range is not None:
+            bx0, by0 = max(bx0, -sensing_range), max(by0, -sensing_range)
+            bx1, by1 = min(bx1, sensing_range), min(by1, sensing_range)
+        idx = env.edges_in_box(px + bx0 - margin, py + by0 - margin,
+                               px + bx1 + margin, py + by1 + margin)
+        cols = env.edge_columns[:, idx]
+    else:
+        idx = None  # every edge: a box query costs more than it culls
+        cols = env.edge_columns
+    # the bisectors only: the box sides lie outside Q_delta's bounds (padded), so no edge
+    # is ever cut by them. n . (x - p) <= c + margin |n|, written for x in map
+    # coordinates; the rows are half-planes and the columns edges, so the reductions run
+    # along the short axis
+    nrm, off = halfplanes[0][_BOX_SIDES:], halfplanes[1][_BOX_SIDES:]
+    half = np.array([(nx, ny, c + nx * px + ny * py + m, m) for (nx, ny), c, m in
+                     ((n, c, margin * math.hypot(*n)) for n, c in zip(nrm, off))],
+                    dtype=float).reshape(-1, 4)
+    nxy = half[:, 0:2]
+    wide = half[:, 2:3] - nxy @ cols[0:2]       # (half-planes, edges): c - n . a, widened
+    den = nxy @ cols[4:6]
     t_in, t_out = _liang_barsky(wide, den)
-    sel = np.flatnonzero(t_in <= t_out)
-    a, d = a[sel], d[sel]
-    dist = _distance_to_origin(a, d)
-    inside_a = (wide[sel] >= 0).all(axis=1)     # start vertex in the widened polygon
+    sel = (t_in <= t_out).nonzero()[0]
+    r_sel = env.edge_table[sel if idx is None else idx[sel]]
+    rel = r_sel[:, 0:4] - np.concatenate((p, p))
+    a = rel[:, 0:2]
+    cross = a[:, 0] * r_sel[:, 6] + a[:, 1] * r_sel[:, 7]
     if sensing_range is not None:
+        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
         reach = sensing_range + margin
-        near = dist <= reach
-        sel, a, d, dist = sel[near], a[near], d[near], dist[near]
-        inside_a = inside_a[near] & ((a * a).sum(1) <= reach * reach)
-    idx = idx[sel]
-    incident = dist <= tol
-    if incident.any():
+        near = (dist <= reach).nonzero()[0]
+        sel, r_sel, rel, dist, cross = sel[near], r_sel[near], rel[near], dist[near], cross[near]
+        a = rel[:, 0:2]
+    elif (np.abs(cross) <= 2.0 * r_sel[:, 10]).any():
+        # an edge's line passes within tol of p (with room for rounding): the brute
+        # force's own distances decide which are incident
+        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
+    else:
+        dist = None  # no edge within tol: the sweep computes them if it needs them
+    idx = sel if idx is None else idx[sel]
+    if dist is not None and len(dist) and float(dist.min()) <= tol:
+        incident = dist <= tol
         wedges = _wedges_at(env, p, idx[incident], tol)
     else:
         import shapely  # local: keeps the hot path free of the import lookup
 
-        if not shapely.contains_xy(env.free, p[0], p[1]):
+        if not shapely.contains_xy(env.free, px, py):
             gap_out = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap_out:.3g}")
+        incident = _NONE_INCIDENT[:len(sel)] if len(sel) <= len(_NONE_INCIDENT) \
+            else np.zeros(len(sel), dtype=bool)
         wedges = []
-    return LocalWalls(idx=idx, a=a, d=d, dist=dist, incident=incident,
-                      cross=a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0],
-                      elen=np.hypot(d[:, 0], d[:, 1]), gap=gap[sel], den=den[sel],
-                      reflex_inside=env.edge_reflex[idx] & inside_a, wedges=wedges)
+    wide = wide[:, sel]
+    reflex = r_sel[:, 11] > 0.0
+    if reflex.any():  # the start vertex in the widened polygon (∩ the disc)
+        reflex &= (wide >= 0).all(axis=0)
+        if sensing_range is not None:
+            reflex &= (a * a).sum(1) <= reach * reach
+    return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dd=r_sel[:, 8], dist=dist,
+                      incident=incident, cross=cross, elen=r_sel[:, 9], tol_elen=r_sel[:, 10],
+                      gap=wide - half[:, 3:4], den=den[:, sel], reflex_inside=reflex,
+                      wedges=wedges)
 
 
-def _distance_to_origin(a, d):
-    """Distance from the origin to each segment a + t d, t in [0, 1]."""
-    dd = (d * d).sum(1)
-    t = np.clip(-(a * d).sum(1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    c = a + t[:, None] * d
-    return np.hypot(c[:, 0], c[:, 1])
+_NONE_INCIDENT = np.zeros(4096, dtype=bool)
+_NONE_INCIDENT.flags.writeable = False
 
 
 def _liang_barsky(gap, den):
     """Parameter range [t_in, t_out] of segments a + t d, t in [0, 1], inside the
-    half-planes n . x <= c, given gap = c - n . a and den = n . d (one row per segment);
-    t_in > t_out where a segment misses the polygon."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = gap / den
-    t_in = np.where(den < 0, ratio, 0.0).max(axis=1, initial=0.0)
-    t_out = np.where(den > 0, ratio, 1.0).min(axis=1, initial=1.0)
-    parallel_out = ((den == 0) & (gap < 0)).any(axis=1)
-    return t_in, np.where(parallel_out, -1.0, t_out)
+    half-planes n . x <= c, given gap = c - n . a and den = n . d (one row per
+    half-plane, one column per segment); t_in > t_out where a segment misses the polygon.
+
+    A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
+    empty when gap < 0: its ratio is set to +inf or -inf instead of divided."""
+    ratio = np.where(gap >= 0.0, np.inf, -np.inf)  # kept by den = 0 (no warning raised)
+    np.divide(gap, den, out=ratio, where=den != 0.0)
+    entering = den < 0
+    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=0, initial=0.0)
+    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=0, initial=1.0)
+    return t_in, t_out
 
 
 def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
@@ -269,40 +411,94 @@ def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     sees, so the cell is W clipped by the half-planes of those edges. p within tol of
     two walls that do not meet (a neck) goes to the sweep, as does any doubt (flat
     vertices, edges seen edge-on).
+
+    p within tol of a wall is on the boundary, as the sweep takes it: the walls through
+    p are replaced by the sides of the wedge of directions entering Q_delta there
+    (:func:`_wedge_clip`), so both give the same cell.
     """
-    back = (walls.cross < env.tol * walls.elen) & ~walls.incident
-    if back.any() or walls.reflex_inside.any():
+    back = walls.cross < walls.tol_elen
+    if walls.reflex_inside.any() or (back.any() and (back & ~walls.incident).any()):
         return None, None
     on = walls.idx[walls.incident]
     prev = env.edge_prev
     if len(on) > 2 or (len(on) == 2 and prev[on[0]] != on[1] and prev[on[1]] != on[0]):
         return None, None
     poly, labs = vor, vor_labels
-    for (ax, ay), (dx, dy) in zip(walls.a.tolist(), walls.d.tolist()):
-        # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
-        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, dy * ax - dx * ay, OBSTACLE)
+    if len(on):
+        poly, labs = _wedge_clip(poly, labs, walls.wedges)
+        if poly is None:
+            return None, None
+        keep = ~walls.incident
+        a, d = walls.a[keep], walls.d[keep]
+    else:
+        a, d = walls.a, walls.d
+    for (ax, ay), (dx, dy) in zip(a.tolist(), d.tolist()):
         if not poly:
             break
+        # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
+        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, dy * ax - dx * ay, OBSTACLE)
     return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
+
+
+def _wedge_clip(poly, labs, wedges):
+    """Keep the directions of every wedge (start, sweep) from the origin (p); None when
+    one is wider than pi (not convex: the sweep handles it).
+
+    The brute-force sweep sees nothing outside the wedges: the cell is cut along the
+    wedges' sides, rays from p at exactly the sweep's event angles."""
+    for start, sweep in wedges:
+        if sweep > math.pi + 1e-12:  # (a half-plane's is pi up to an ulp or two)
+            return None, None
+        end = start + sweep
+        # left of the direction of start, right of the direction of end
+        poly, labs, _ = _clip_convex(poly, labs, math.sin(start), -math.cos(start), 0.0, OBSTACLE)
+        if poly:
+            poly, labs, _ = _clip_convex(poly, labs, -math.sin(end), math.cos(end), 0.0, OBSTACLE)
+        if not poly:
+            break
+    return poly, labs
 
 
 def convex_room_ring(env: Environment, p, vor, vor_labels):
     """The cell in a Q_delta that is one small convex polygon: the Voronoi polygon
     clipped by every edge's half-plane (p sees all of a convex set), in plain floats.
+    p within tol of an edge is on the boundary: the edges through it are replaced by the
+    sides of its wedge of entering directions, as in the sweep.
 
-    Raises OutsideFreeSpaceError when p is farther than tol behind an edge's line (for
-    a convex polygon, that is farther than tol outside it)."""
+    Returns (None, None) when the wedge is not convex (it never is, but then the sweep
+    decides). Raises OutsideFreeSpaceError when p is farther than tol behind an edge's
+    line (for a convex polygon, that is farther than tol outside it)."""
     px, py = float(p[0]), float(p[1])
     tol = env.tol
-    poly, labs = vor, vor_labels
-    for ax, ay, dx, dy, length in env.convex_walls:
+    walls = []
+    near = []
+    for k, (ax, ay, dx, dy, length) in enumerate(env.convex_walls):
         ax, ay = ax - px, ay - py
         # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
         c = dy * ax - dx * ay
         if c < -tol * length:  # p = origin is behind the edge
             gap = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
-        poly, labs, _ = _clip_convex(poly, labs, dy, -dx, c, OBSTACLE)
+        if c <= 2.0 * tol * length:
+            # its line passes within tol of p (with room for rounding): maybe through p;
+            # the brute force's own distance decides
+            near.append(k)
+        walls.append((dy, -dx, c))
+    poly, labs = vor, vor_labels
+    if near:
+        near = np.array(near)
+        dist = point_segment_distance(p, env.edge_a[near], env.edge_b[near])
+        on = near[dist <= tol]
+        if len(on):
+            poly, labs = _wedge_clip(poly, labs, _wedges_at(env, p, on, tol))
+            if poly is None:
+                return None, None
+            for k in sorted(on.tolist(), reverse=True):
+                del walls[k]
+    for nx, ny, c in walls:
+        if not poly:
+            break
+        poly, labs, _ = _clip_convex(poly, labs, nx, ny, c, OBSTACLE)
     return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
 
 
@@ -314,25 +510,34 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     ray ends at the first wall or at the polygon, whichever comes first: the sweep gives
     the clipped ring directly, each piece labelled by what it lies on.
     """
+    # the pieces end on the polygon's edges, not 4 tol past them: a piece that reached
+    # past a nearly radial edge (a neighbour 2e-6 away) crossed it inside an interval
+    # between events, and the interval saw the edge beyond the wall, 0.04 outside
     t0, t1 = _liang_barsky(walls.gap, walls.den)
-    front = walls.cross > -env.tol * np.maximum(walls.elen, 1e-300)
-    cand = front & ~walls.incident & (t1 > t0)
+    cand = (walls.cross > -walls.tol_elen) & (t1 > t0)
+    if walls.wedges:
+        cand &= ~walls.incident
     a, d = walls.a[cand], walls.d[cand]
-    inner_a = a + t0[cand, None] * d
-    inner_b = a + t1[cand, None] * d
-    v = np.asarray(vor, dtype=float)
-    vb = np.concatenate([v[1:], v[:1]])
-    a = np.concatenate([inner_a, v])
-    b = np.concatenate([inner_b, vb])
+    t0, t1 = t0[cand, None], t1[cand, None]
+    # an uncut end is the wall's own end, as the brute-force sweep sees it: a + 1 * d is
+    # an ulp off edge_b - p, which from p 1e-7 away moved the event by 1e-9 rad and
+    # opened a sliver between this wall and the next one through which a ray escaped
+    inner_a = a + t0 * d  # t0 = 0 gives a itself, exactly
+    inner_b = np.where(t1 < 1.0, a + t1 * d, walls.b[cand])
+    v = np.array(vor, dtype=float)
     n_walls = len(inner_a)
+    a = np.concatenate([inner_a, v])
+    b = np.concatenate([inner_b, v[1:], v[:1]])
     # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
     # strictly inside the polygon, so its edges are never seen edge-on and need none
-    t_min = np.concatenate([walls.dist[cand], np.zeros(len(v))])
-    pts, hit = _sweep(np.zeros(2), a, b, walls.wedges, 0.0, t_min, n_walls)
-    edge_label = np.concatenate([np.full(n_walls, OBSTACLE), np.asarray(vor_labels, dtype=int)])
-    labels = np.full(len(pts), OBSTACLE, dtype=int)
-    labels[0::2] = np.where(hit >= 0, edge_label[hit], OBSTACLE)
-    kept = np.flatnonzero(_dedupe_keep(pts, env.tol))
+    t_min = np.concatenate([walls.dist[cand], _NONE_INCIDENT[:len(v)]])  # zeros
+    pts, hit = _sweep(None, a, b, walls.wedges, 0.0, t_min, n_walls)
+    # what each interval saw (the last entry, for hit = -1: nothing)
+    edge_label = np.array([OBSTACLE] * n_walls + list(vor_labels) + [OBSTACLE])
+    labels = np.empty(len(pts), dtype=int)
+    labels.fill(OBSTACLE)
+    labels[0::2] = edge_label[hit]
+    kept = _dedupe_keep(pts, _DEDUPE * env.tol).nonzero()[0]
     # a dropped vertex repeats its predecessor: the kept edge ends on the last piece
     nxt = np.concatenate([kept[1:], kept[:1]])
     return pts[kept], labels[(nxt - 1) % len(pts)]

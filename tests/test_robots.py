@@ -48,17 +48,26 @@ def _quiet(caplog):
 # -- the default is today's point robot, bit for bit ---------------------------------------
 @pytest.mark.parametrize("scene", sorted(GOLDEN["simulate"]))
 def test_default_simulation_is_the_trajectory_of_before(scene):
-    res = simulate(load_scenario(scene), steps=GOLDEN["steps"])
-    assert [p.tolist() for p in res.positions] == GOLDEN["simulate"][scene]
+    # GOLDEN was recorded before the robot models landed. The geometry has been reworked
+    # since (its contract: cells agree to 1e-9), so the trajectory of before holds to 1e-9,
+    # and the default robot is today's point robot bit for bit.
+    plain = simulate(load_scenario(scene), steps=GOLDEN["steps"])
+    _close(plain.positions, GOLDEN["simulate"][scene])
     res = simulate(load_scenario(scene), steps=GOLDEN["steps"], robot=RobotModel())
-    assert [p.tolist() for p in res.positions] == GOLDEN["simulate"][scene]
+    assert [p.tolist() for p in res.positions] == [p.tolist() for p in plain.positions]
+
+
+def _close(got, want, tol=1e-9):
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    assert got.shape == want.shape
+    assert np.abs(got - want).max() <= tol
 
 
 @pytest.mark.parametrize("scene", sorted(GOLDEN["memory"]))
 def test_default_distributed_run_is_the_trajectory_of_before(scene):
     s = run_in_memory(opts(scene, steps=GOLDEN["steps"]), workers=1)
-    assert s["trajectory"] == GOLDEN["memory"][scene]["trajectory"]
-    assert s["final_positions"] == GOLDEN["memory"][scene]["final_positions"]
+    _close(s["trajectory"], GOLDEN["memory"][scene]["trajectory"])  # see above: to 1e-9
+    _close(s["final_positions"], GOLDEN["memory"][scene]["final_positions"])
     assert s["ticks"] == GOLDEN["memory"][scene]["ticks"]
 
 
