@@ -5,6 +5,7 @@ counted; with and without the zenoh ACL, and against a rogue holding one agent's
 
 import json
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -153,6 +154,17 @@ def test_with_the_zenoh_acl_too(tmp_path):
     assert att["recorder"]["junk"] == 0 and att["recorder"]["unauthenticated"] == 0
 
 
+def _cmdline_after_exec(pid: int, timeout: float = 20.0) -> bytes:
+    """The daemon's command line, once it has one: just after the fork, /proc still shows
+    the parent's (pytest's) until the child has exec'd."""
+    deadline = time.monotonic() + timeout
+    while True:
+        line = open(f"/proc/{pid}/cmdline", "rb").read()
+        if b"agentd" in line or b"worldsim" in line or time.monotonic() > deadline:
+            return line
+        time.sleep(0.02)
+
+
 def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path, capfd):
     d = scenario_dict("scene_a_convex")
     path = tmp_path / "s.json"
@@ -163,7 +175,7 @@ def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path
     secrets_hex = set()
     try:
         with launch:
-            cmdlines = [open(f"/proc/{p.pid}/cmdline", "rb").read()
+            cmdlines = [_cmdline_after_exec(p.pid)
                         for p in [launch.world, *launch.agents.values()]]
             for f in sorted(launch.summary_path.parent.glob("key-*.json")):
                 doc = json.loads(f.read_text())

@@ -79,8 +79,13 @@ def test_the_position_messages_are_the_same_tick_by_tick_sender_by_recipient(bot
 @pytest.mark.parametrize("kind", ["state", "cmd", "disc", "world", "tick", "stats"])
 def test_every_other_kind_of_message_is_the_same(both, kind):
     z, m = _by_kind(both["zenoh"][2], kind), _by_kind(both["memory"][2], kind)
-    if kind == "stats":  # cumulative counters: the same totals, sent at the same ticks
-        assert z.keys() == m.keys()
+    if kind == "stats":
+        # cumulative counters, sent at the same ticks; their values may differ in what the
+        # bus did before lockstep began (a retried discovery on a loaded machine), so the
+        # totals are compared where they are decided: the summaries' per-agent counters
+        def ticks(c):
+            return Counter((topic, json.loads(content)["tick"]) for topic, content in c.elements())
+        assert ticks(z) == ticks(m)
         return
     assert z == m, kind
 
