@@ -20,12 +20,14 @@ def write_scenario(tmp_path):
     return _write
 
 
-#: Fixtures that record a real distributed run: a test using one is an integration test.
-_RUN_FIXTURES = {"recorded", "lockstep_runs", "small_mcap"}
+#: Fixtures that record a real distributed run, or simulate every shipped scene to
+#: convergence (test_simulation's ``converged_runs``): a test using one is an integration test.
+_RUN_FIXTURES = {"recorded", "lockstep_runs", "small_mcap", "converged_runs"}
 
 
 def pytest_collection_modifyitems(config, items):
-    """``pytest -m "not integration"`` is the fast subset: no routers, no processes."""
+    """``pytest -m "not integration"`` is the fast subset: no routers, no processes, no
+    whole runs of many steps (those carry the marker in their modules)."""
     for item in items:
         if _RUN_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.integration)

@@ -14,6 +14,7 @@ from viscover.worldsim.simulate import simulate, step_all
 from viscover.cli import main
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_exact_decreases_h_where_vlvc_raises_it():
     """scene_c, the paper's Fig. 10: over the first 1.2 s vlvc's H_vis rises; gradient
     descent with dt = 0.002 decreases it at every step (agent 4, pulled to the bottom
@@ -27,6 +28,7 @@ def test_exact_decreases_h_where_vlvc_raises_it():
     assert H[-1] < 0.5 * H[0] and H[-1] < min(vlvc.H_vis)
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_exact_fixed_point_is_stationary():
     """scene_b_range (D = r): the run converges, and where it stops dH/dp ~ 0 (the
     convergence test is |dH/dp| / 2M < tolerance), far below where it started."""

@@ -61,6 +61,7 @@ def _check_claim(know: Knowledge, P: np.ndarray, i: int) -> int:
 
 @pytest.mark.parametrize("seed,loss,sensing_range", [(0, 0.0, None), (1, 0.1, None),
                                                      (2, 0.05, 2.5), (3, 0.2, None)])
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_completeness_claim_holds_on_a_random_swarm(seed, loss, sensing_range):
     rng = np.random.default_rng(seed)
     n, ticks = 24, 60

@@ -174,6 +174,7 @@ def _outside(env, cell) -> float:
        st.sampled_from([0, 1, 6]),
        st.lists(st.tuples(st.sampled_from(["vertex", "at vertex", "along edge", "edge"]),
                           st.floats(-11.0, -6.0)), min_size=1, max_size=4), st.booleans())
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_agents_a_hair_from_the_boundary_agree_with_brute_force(env, n, seed, r, n_gauss, near,
                                                                  ranged):
     """Agents 1e-11 to 1e-6 (of the scene) from vertices, along and off edges and arcs,

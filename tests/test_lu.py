@@ -166,6 +166,7 @@ def test_target_is_projected_into_the_region():
             assert reg.distance(Point(*c)) == pytest.approx(np.hypot(*(c - t)), rel=1e-9)
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 @pytest.mark.parametrize("name,steps", [("scene_b", 400), ("scene_c", 150)])
 def test_lu_run_stays_in_q_delta(name, steps):
     pb = problem(name)

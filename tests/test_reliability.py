@@ -44,6 +44,7 @@ _VALID = [m.encode(x) for x in (
 @settings(max_examples=300, deadline=None)
 @given(st.one_of(_json.map(lambda v: json.dumps(v).encode()), st.binary(max_size=200)),
        st.sampled_from(list(m.MODELS.values()) + [None]))
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_decoders_never_raise_anything_but_decode_error(payload, model):
     try:
         out = m.decode(payload, model)

@@ -63,6 +63,7 @@ def _close(got, want, tol=1e-9):
     assert np.abs(got - want).max() <= tol
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 @pytest.mark.parametrize("scene", sorted(GOLDEN["memory"]))
 def test_default_distributed_run_is_the_trajectory_of_before(scene):
     s = run_in_memory(opts(scene, steps=GOLDEN["steps"]), workers=1)
@@ -114,6 +115,7 @@ def _rk4(p, th, u, dt, l, vmax, wmax, n=4000):
     return x
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 @pytest.mark.parametrize("vmax,wmax", [(None, None), (0.5, None), (None, 3.0), (0.4, 2.0)])
 def test_the_unicycle_step_is_the_ode_and_its_lookahead_point_stays_on_the_ray(vmax, wmax):
     rng = np.random.default_rng(7)
@@ -131,6 +133,7 @@ def test_the_unicycle_step_is_the_ode_and_its_lookahead_point_stays_on_the_ray(v
             assert np.allclose(dz, u * dt, atol=1e-14)  # the diffeomorphism is exact
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 @pytest.mark.parametrize("scene", SCENES)
 def test_unicycle_axle_centres_never_leave_q_delta(scene):
     """Theorem 1 for a disc robot of radius delta centred on its axle: its agent keeps
@@ -145,6 +148,7 @@ def test_unicycle_axle_centres_never_leave_q_delta(scene):
     assert agent_problem(pb, rb.agent_margin).env.in_true_free_space(z).all()
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_a_distributed_unicycle_run_equals_the_simulation():
     rb = RobotModel(dynamics="unicycle", vmax=0.3, wmax=3.0)
     s = run_in_memory(opts("scene_a", steps=50, robot=rb), workers=1)
@@ -214,6 +218,7 @@ def test_random_configurations_the_barrier_keeps_its_promises():
     assert acted > 0
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_without_the_barrier_robots_touch_with_it_they_do_not():
     pb = _crowd()
     free = simulate(pb, steps=150)
@@ -236,6 +241,7 @@ def test_the_barrier_runs_in_worldsim_the_same_as_in_the_simulation(tmp_path):
     assert sum(t.barrier for t in seen) == s["barrier_acts"]
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_unicycle_barrier_keeps_axle_centres_2r_apart():
     pb = _crowd()
     rb = RobotModel(dynamics="unicycle", safety="barrier", vmax=0.8, wmax=4.0)
@@ -255,6 +261,7 @@ def test_noise_is_seeded_and_the_distributed_run_equals_the_simulation():
     assert np.abs(np.array(s["trajectory"]) - np.array(a.positions)).max() <= 1e-9
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_noise_pushes_robots_out_and_the_margin_bound_keeps_them_in():
     """sigma = 0.05 is a third of delta: robots sliding along walls leave Q_delta; with
     delta' = delta + noise_margin(...) none does."""
@@ -386,6 +393,7 @@ def test_over_zenoh_realtime_with_loss_and_delay_stays_in_q_delta(tmp_path):
     assert z["ticks"] > 0
 
 
+@pytest.mark.integration  # a whole run, many steps: not in the fast subset
 def test_under_loss_every_certified_cell_is_the_central_one():
     """A lost position once left a contact 'known' (its discovery query had reached us)
     while the cell was computed without it, under a valid-looking certificate. Every

@@ -16,15 +16,15 @@ SCENES = ["scene_a_convex", "scene_a", "scene_b", "scene_b_range", "scene_c", "o
 
 
 @pytest.fixture(scope="module")
-def runs():
+def converged_runs():
     return {name: (load_scenario(ROOT / "scenarios" / f"{name}.json"),
                    simulate(load_scenario(ROOT / "scenarios" / f"{name}.json"), steps=1500))
             for name in SCENES}
 
 
 @pytest.mark.parametrize("name", SCENES)
-def test_theorem1_and_convergence(runs, name):
-    pb, res = runs[name]
+def test_theorem1_and_convergence(converged_runs, name):
+    pb, res = converged_runs[name]
     assert res.violations == 0
     assert res.converged, f"{name}: max|c-p| = {res.errors[-1]}"
     # independent check of Theorem 1 on every recorded configuration (exact GEOS distance)
@@ -40,8 +40,8 @@ def test_theorem1_and_convergence(runs, name):
 
 
 @pytest.mark.parametrize("name", ["scene_a_convex", "scene_a"])
-def test_h_vis_decreases_on_scene_a(runs, name):
-    _, res = runs[name]
+def test_h_vis_decreases_on_scene_a(converged_runs, name):
+    _, res = converged_runs[name]
     H = np.asarray(res.H_vis)
     assert np.all(np.diff(H) <= 1e-9 * H[0]), np.diff(H).max()
     assert H[-1] < 0.2 * H[0]
