@@ -72,7 +72,7 @@ def _check_held(ref, att, rogue, mcap):
     assert att["recorder"]["junk"] >= 20 and att["recorder"]["oversized"] >= 5  # zenoh may drop a few big puts
     assert att["recorder"]["unauthenticated"] > 0
     assert att["recorder"]["duplicates"] > 0                 # the replays, recorded once
-    assert att["recorder"]["recorded"] == ref["recorder"]["recorded"]
+    assert _without_stats(att, mcap) == ref["recorded_without_stats"]  # the run, none of the rogue's
     # the recording holds the run, not the noise
     log = read_run(mcap)
     assert {r.kind for r in log.records} <= {"state", "cmd", "pos", "stats", "disc", "world",
@@ -86,9 +86,16 @@ def _check_held(ref, att, rogue, mcap):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The undisturbed run (open router, default keys)."""
-    s, _, _ = _run(tmp_path_factory.mktemp("ref"), "ref")
+    s, _, mcap = _run(tmp_path_factory.mktemp("ref"), "ref")
     assert s["authentication"] == "agent" and s["ticks"] == STEPS
+    s["recorded_without_stats"] = _without_stats(s, mcap)
     return s
+
+
+def _without_stats(summary, mcap) -> int:
+    """Messages recorded, less the agents' stats: an agent whose counters moved after its
+    last stats (it counted a rogue's messages) sends one more on exit."""
+    return summary["recorder"]["recorded"] - sum(1 for _ in read_run(mcap).by_kind("stats"))
 
 
 def test_an_outsider_on_an_open_router_changes_nothing(tmp_path, reference):
