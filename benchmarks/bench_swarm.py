@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import resource
 import statistics
 import tempfile
@@ -112,7 +113,8 @@ def main(argv=None) -> int:
     add_arguments(ap)
     args = ap.parse_args(argv)
     ns = [int(x) for x in args.agents.split(",")]
-    rows = run_bench(ns, args.steps, workers=args.workers, sensing_range=args.sensing_range)
+    rows = run_bench(ns, args.steps, workers=args.workers, sensing_range=args.sensing_range,
+                     out=(lambda line: print(line, file=sys.stderr)) if args.json else print)
     if args.json:
         print(json.dumps(rows, indent=1))
     return 0

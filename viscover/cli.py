@@ -139,6 +139,11 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _to_stderr(line: str) -> None:
+    """Progress lines where ``--json`` keeps stdout for the document."""
+    print(line, file=sys.stderr, flush=True)
+
+
 def cmd_bench(args) -> int:
     from viscover.benchmarks import bench_cells
 
@@ -155,7 +160,8 @@ def cmd_bench(args) -> int:
 
         ns = [int(x) for x in (args.agents or "64,256,1024").split(",")]
         rows = bench_swarm.run_bench(ns, args.steps, workers=args.workers,
-                                     sensing_range=args.sensing_range)
+                                     sensing_range=args.sensing_range,
+                                     out=_to_stderr if args.json else print)
         if args.json:
             print(json.dumps(rows, indent=1))
         return 0
