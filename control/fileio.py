@@ -11,19 +11,33 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from .cliargs import UsageError
+
 __all__ = ["atomic_write_text", "atomic_write_json", "atomic_output", "OutputError"]
 
 
-class OutputError(ValueError):
+class OutputError(UsageError):
     """An output path that cannot be written (a missing directory, say); one line."""
 
 
 def atomic_output(path, writer: Callable[[str], None]) -> None:
-    """Call ``writer(tmp_path)`` then rename onto ``path``; remove the temp on failure."""
+    """Call ``writer(tmp_path)`` then rename onto ``path``; remove the temp on failure.
+
+    Only a regular file is ever replaced: a folder, a device (/dev/null) or a FIFO at
+    ``path`` is an :class:`OutputError`, as is a folder that is missing or not writable."""
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise OutputError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent or ".")
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, not a file")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{path}: exists and is not a regular file")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix,
+                                   dir=path.parent or ".")
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write in {path.parent}: "
+                          f"{exc.strerror or exc}") from None
     os.close(fd)
     try:
         writer(tmp)

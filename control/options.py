@@ -21,6 +21,8 @@ from pathlib import Path
 
 from pydantic import TypeAdapter, ValidationError
 
+from .cliargs import UsageError
+
 from viscover.geometry import Density
 from viscover.protocol.scenario import (DensitySchedule, DensitySpec, GaussianMixtureDensity,
                                         UniformDensity)
@@ -30,7 +32,7 @@ __all__ = ["Mode", "Comm", "MapMode", "OptionError", "Spawn", "Retire", "parse_s
            "check_spawns", "check_retires"]
 
 
-class OptionError(ValueError):
+class OptionError(UsageError):
     """A command-line option that cannot be used; ``str()`` is one line."""
 
 
@@ -125,12 +127,22 @@ def check_spawns(env, spawns: list[Spawn]) -> None:
                               f"{exc.reason}") from None
 
 
-def check_retires(retires: list[Retire], n_agents: int) -> None:
-    """Every retired id is an agent of the run (the scenario's or a spawned one)."""
+def check_retires(retires: list[Retire], n_agents: int, *,
+                  joins: dict[int, int] | None = None) -> None:
+    """Every retired id is an agent of the run (the scenario's or a spawned one), retired
+    once, and after it joined (``joins``: spawned id -> the tick it joins at)."""
+    seen = set()
     for r in retires:
         if r.agent >= n_agents:
             raise OptionError(f"--retire {r.tick}:{r.agent}: no agent {r.agent} in this run "
                               f"(ids 0..{n_agents - 1})")
+        if r.agent in seen:
+            raise OptionError(f"--retire {r.tick}:{r.agent}: agent {r.agent} is retired twice")
+        seen.add(r.agent)
+        joined = (joins or {}).get(r.agent)
+        if joined is not None and r.tick <= joined:
+            raise OptionError(f"--retire {r.tick}:{r.agent}: agent {r.agent} joins at tick "
+                              f"{joined} (its --spawn); retire it after that")
 
 
 def load_density_schedule(path) -> DensitySchedule:

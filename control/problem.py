@@ -6,7 +6,6 @@ the field and the reason; the CLI prints it and exits with status 2.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from pydantic import ValidationError
 
 from viscover.geometry import Density, Environment, build_environment
 
+from .cliargs import UsageError, read_json
 from .options import density_of
 from viscover.geometry.checks import InputError, check_agents, check_region
 from viscover.protocol.scenario import Scenario
@@ -21,7 +21,7 @@ from viscover.protocol.scenario import Scenario
 __all__ = ["ScenarioError", "Problem", "load_scenario", "parse_scenario", "prepare"]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UsageError):
     """A scenario that cannot be used; ``str()`` is a single line."""
 
 
@@ -87,14 +87,12 @@ def load_scenario(path) -> Problem:
     from viscover.scenarios import resolve
 
     path = resolve(str(path))
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        data = json.loads(text)
-    except ValueError as exc:
-        raise ScenarioError(f"{path}: not valid JSON: {exc}") from None
+    if path.is_dir():
+        raise ScenarioError(f"{path}: cannot read: is a folder")
+    try:  # not UTF-8, nested too deep, not JSON: one line each
+        data = read_json(path)
+    except UsageError as exc:
+        raise ScenarioError(str(exc)) from None
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: scenario must be a JSON object")
     return parse_scenario(data, source=str(path))

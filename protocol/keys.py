@@ -38,7 +38,7 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 
 def valid_run_id(run: str) -> bool:
-    return bool(_RUN_ID.match(run))
+    return isinstance(run, str) and bool(_RUN_ID.fullmatch(run))
 
 
 class RunKeys:

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from viscover.control.cliargs import UsageError
 from viscover.control.fileio import (OutputError, atomic_output, atomic_write_json,
                                      atomic_write_text)
 
 __all__ = ["atomic_write_text", "atomic_write_json", "atomic_output", "CliError", "OutputError"]
 
 
-class CliError(Exception):
+class CliError(UsageError):
     """A user error: printed as one line, exit status 2."""
