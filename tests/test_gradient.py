@@ -242,6 +242,9 @@ def test_grad_cli(tmp_path, capsys):
     assert "H_vis =" in out and "mean angle" in out and len(out.splitlines()) == 3 + 4
     pos = tmp_path / "pos.json"
     pos.write_text(json.dumps([[1, 1], [1.5, 8.5], [6, 4], [14, 1], [10, 9]]))
+    assert main(["grad", "scene_b", "--positions", str(pos)]) == 2  # scene_b has 4 agents
+    assert "5 positions for the scenario's 4 agents" in capsys.readouterr().err
+    pos.write_text(json.dumps([[1, 1], [1.5, 8.5], [6, 4], [10, 9]]))
     assert main(["grad", "scene_b", "--positions", str(pos), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     pb = problem("scene_b")
@@ -250,8 +253,8 @@ def test_grad_cli(tmp_path, capsys):
                                                    penalty=pb.penalty), rel=1e-12)
     assert np.allclose(rep["gradient"], exact_gradient(pb.env, P, density=pb.density,
                                                        penalty=pb.penalty), rtol=1e-10)
-    assert np.shape(rep["approx_gradient"]) == (5, 2) and len(rep["angle_deg"]) == 5
-    pos.write_text(json.dumps([[1, 1], [4, 4]]))
+    assert np.shape(rep["approx_gradient"]) == (4, 2) and len(rep["angle_deg"]) == 4
+    pos.write_text(json.dumps([[1, 1], [4, 4], [6, 4], [10, 9]]))
     assert main(["grad", "scene_b", "--positions", str(pos)]) == 2
     assert "positions[1]" in capsys.readouterr().err
 

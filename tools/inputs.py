@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 __all__ = ["load_problem", "load_positions"]
@@ -18,22 +15,26 @@ def load_problem(path):
 
 
 def load_positions(path, problem):
-    """A JSON list of [x, y], one per agent, all inside Q_delta and distinct."""
+    """A JSON list of [x, y], one per agent of the scenario, all inside Q_delta and
+    distinct."""
+    from viscover.control.cliargs import UsageError, read_json
     from viscover.geometry.checks import InputError, check_agents
     from viscover.tools.fileio import CliError
 
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise CliError(f"{path}: not valid JSON: {exc}") from None
+    try:  # cannot read, not UTF-8, nested too deep, not JSON
+        data = read_json(path)
+    except UsageError as exc:
+        raise CliError(str(exc)) from None
     try:
         pos = np.asarray(data, dtype=float)
     except (TypeError, ValueError):
         raise CliError(f"{path}: positions must be a JSON list of [x, y]") from None
     if pos.ndim != 2 or pos.shape[1] != 2 or len(pos) == 0:
         raise CliError(f"{path}: positions must be a non-empty JSON list of [x, y]")
+    n = len(problem.scenario.agents)
+    if len(pos) != n:
+        raise CliError(f"{path}: {len(pos)} positions for the scenario's {n} agents (one "
+                       "[x, y] per agent)")
     if not np.all(np.isfinite(pos)):
         i = int(np.flatnonzero(~np.all(np.isfinite(pos), axis=1))[0])
         raise CliError(f"{path}: positions[{i}]: must be finite numbers")
