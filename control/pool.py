@@ -44,9 +44,11 @@ def check_workers(value) -> int:
 
 def _init(key):
     # the parent owns Ctrl-C and SIGTERM (and the handlers it inherited would raise in
-    # a worker): a worker stops when the parent closes or terminates the pool
+    # a worker): a worker stops when the parent closes or terminates the pool. SIGINT
+    # came blocked from the fork (see WorkerPool), so no Ctrl-C lands before this line
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _STATE["context"] = _STATE[("pending", key)]
 
 
@@ -78,7 +80,13 @@ class WorkerPool:
             key = (os.getpid(), WorkerPool._count)
             _STATE[("pending", key)] = context
             ctx = multiprocessing.get_context("fork")
-            self._pool = ctx.Pool(self.workers, initializer=_init, initargs=(key,))
+            # a Ctrl-C while the workers fork waits until they are up: a worker that got
+            # it before _init would print a KeyboardInterrupt traceback of its own
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                self._pool = ctx.Pool(self.workers, initializer=_init, initargs=(key,))
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
             self._key = key
 
     def map(self, fn: Callable, items: Sequence) -> list:

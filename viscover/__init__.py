@@ -5,11 +5,19 @@ The import packages live under this namespace (``viscover.geometry``,
 by setuptools' ``package-dir`` (see pyproject.toml).
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("viscover")
-except PackageNotFoundError:  # pragma: no cover - running from a tree that is not installed
-    __version__ = "0+unknown"
-
 __all__ = ["__version__"]
+
+
+def __getattr__(name):
+    # read on first use, not at import: every process of a run imports this package, and
+    # a Ctrl-C during a slow import (importlib.metadata) would be a traceback
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("viscover")
+        except PackageNotFoundError:  # pragma: no cover - a tree that is not installed
+            v = "0+unknown"
+        globals()["__version__"] = v
+        return v
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
