@@ -32,7 +32,7 @@ def test_out_folder_and_router_port_come_from_the_environment():
     assert "./out:/out" in doc["services"]["agent0"]["volumes"]
 
 
-def test_own_router_override_runs_viscover_router_from_the_project_image():
+def test_own_router_override_runs_viscover_router_from_the_project_image(tmp_path):
     from viscover.cli import build_parser
 
     over = yaml.safe_load((ROOT / OWN_ROUTER_FILE).read_text())
@@ -47,8 +47,14 @@ def test_own_router_override_runs_viscover_router_from_the_project_image():
     assert doc["services"]["router"]["command"] == router["command"]
     sec = yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, secure=True,
                                       router_image="viscover:latest"))
-    args = build_parser().parse_args(sec["services"]["router"]["command"][1:])
-    assert args.router_config == "/secure/router.json5" and args.listen == ["tls/0.0.0.0:7447"]
+    cmd = sec["services"]["router"]["command"][1:]
+    assert "/secure/router.json5" in cmd  # the secret's path inside the container
+    # the parser reads the config (refusing one zenoh cannot parse), so it gets a real file
+    conf = tmp_path / "router.json5"
+    conf.write_text("{}\n")
+    args = build_parser().parse_args([str(conf) if a == "/secure/router.json5" else a
+                                      for a in cmd])
+    assert args.router_config == str(conf) and args.listen == ["tls/0.0.0.0:7447"]
 
 
 def test_compose_services_images_commands_env():

@@ -33,7 +33,11 @@ from viscover.bus import client_config, open_router
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 
-__all__ = ["RunOptions", "Launch", "run_distributed"]
+__all__ = ["RunOptions", "Launch", "LaunchError", "run_distributed"]
+
+
+class LaunchError(RuntimeError):
+    """The run could not be started (the embedded router did not open, say); one line."""
 
 log = logging.getLogger("viscover.run")
 
@@ -202,7 +206,12 @@ class Launch:
         else:
             self._router_cm = open_router(config_file=self.opts.router_config,
                                           scheme=self.opts.listen_scheme)
-            self.endpoint, self.router_session = self._router_cm.__enter__()
+            try:
+                self.endpoint, self.router_session = self._router_cm.__enter__()
+            except zenoh.ZError as exc:  # a config zenoh parsed but cannot run with
+                self._router_cm = None
+                raise LaunchError(f"the embedded zenoh router did not start: "
+                                  f"{' '.join(str(exc).split())[:300]}") from None
         self.world = subprocess.Popen(self.world_command(), stdin=subprocess.DEVNULL)
         for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
             self.start_agent(i)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -64,38 +65,18 @@ def _spawns(items, pb):
     return [(s.tick, *s.position) for s in spawns]
 
 
-def _retires(items, pb, n_spawned: int):
+def _retires(items, pb, spawns):
     from viscover.control.options import OptionError, check_retires, parse_retires
     from viscover.tools.fileio import CliError
 
+    n0 = len(pb.scenario.agents)
     try:
         retires = parse_retires(items)
-        check_retires(retires, len(pb.scenario.agents) + n_spawned)
+        check_retires(retires, n0 + len(spawns),
+                      joins={n0 + k: tick for k, (tick, _, _) in enumerate(spawns)})
     except OptionError as exc:
         raise CliError(str(exc)) from None
     return [(r.tick, r.agent) for r in retires]
-
-
-def _hostport(text):
-    import argparse
-
-    from viscover.worldsim.foxglove import parse_hostport
-
-    try:
-        return parse_hostport(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _workers(text):
-    import argparse
-
-    from viscover.control.pool import check_workers
-
-    try:
-        return check_workers(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _schedule(path):
@@ -118,19 +99,47 @@ def _refused(summary) -> int:
     return summary.get("unauthenticated_messages", 0) + agents + rec
 
 
+def _file_state(path):
+    """What identifies the file at ``path`` now (None: there is none)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _recording(path, before) -> str:
+    """What an interrupted run left at --record ``path``, as the end of a sentence;
+    ``before``: :func:`_file_state` when the run started. Only what is true."""
+    from viscover.tools.mcap_io import MAGIC
+
+    now = _file_state(path)
+    if now is None:
+        return ", no MCAP was written (stopped before the recording began)"
+    if now == before:
+        return f", no MCAP was written ({path} is as it was: stopped before the recording began)"
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MAGIC))
+            f.seek(-len(MAGIC), os.SEEK_END)
+            finished = head == MAGIC and f.read() == MAGIC and now[1] > 2 * len(MAGIC)
+    except OSError:
+        finished = False
+    if finished:
+        return f", MCAP finished at {path}"
+    return (f", the MCAP at {path} is incomplete (stopped while it was being started or "
+            "written; viscover replay reads what it holds)")
+
+
 def cmd_run(args) -> int:
     from viscover.tools.fileio import CliError, atomic_write_json
-    from viscover.tools.launcher import RunOptions, run_distributed
+    from viscover.tools.launcher import LaunchError, RunOptions, run_distributed
     from viscover.control.problem import load_scenario
 
     pb = load_scenario(args.scenario)  # validate before starting anything
-    if args.record and not Path(args.record).resolve().parent.exists():
-        raise CliError(f"{args.record}: directory does not exist")
     if args.map == "sensed" and (pb.scenario.density.kind != "uniform" or args.density_schedule):
         raise CliError("--map sensed: the density must be uniform (an agent without a map "
                        "cannot integrate phi over regions it has not seen)")
-    if args.beams < 3:
-        raise CliError(f"--beams must be >= 3, got {args.beams}")
     if args.transport == "memory" and args.mode != "lockstep":
         raise CliError("--transport memory runs lockstep only (realtime is wall-clock "
                        "behaviour: use --transport zenoh)")
@@ -151,22 +160,25 @@ def cmd_run(args) -> int:
                       time_scale=args.time_scale, zenoh_config=_path(args.zenoh_config),
                       router_config=_path(args.router_config), listen_scheme=args.listen,
                       log_level=args.agent_log_level, controller=args.controller,
-                      spawn=spawns, retire=_retires(args.retire, pb, len(spawns)),
+                      spawn=spawns, retire=_retires(args.retire, pb, spawns),
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
                       foxglove_view=args.foxglove, insecure=args.insecure,
                       key_scheme=args.keys)
     show = sys.stderr.isatty() and not args.quiet
+    before = _file_state(args.record) if args.record else None
     try:
         summary = run_distributed(opts, progress=show)
+    except LaunchError as exc:
+        raise CliError(str(exc)) from None
     except RuntimeError as exc:
         if args.foxglove is None:
             raise
         raise CliError(f"--foxglove {args.foxglove[0]}:{args.foxglove[1]}: {exc}") from None
     except KeyboardInterrupt:
         print("viscover: interrupted; all processes stopped"
-              + (f", MCAP finished at {args.record}" if args.record else ""), file=sys.stderr)
+              + (_recording(args.record, before) if args.record else ""), file=sys.stderr)
         return 130
     if not summary.get("final_positions"):
         raise CliError(f"run failed: worldsim exited with status {summary.get('worldsim_exit')}")
@@ -189,32 +201,36 @@ def cmd_run(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from viscover.tools.fileio import CliError
+    from viscover.control.cliargs import check_planned_outputs
+    from viscover.tools.fileio import CliError, atomic_write_json
     from viscover.tools.launcher import RunOptions, run_distributed
     from viscover.control.problem import load_scenario
-
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     from viscover.scenarios import resolve
 
+    out = Path(args.out_dir)
     scenario = resolve(args.scenario)
-    if not scenario.exists():
-        raise CliError(f"{scenario}: no such scenario")
-    pb = load_scenario(scenario)
-    mcap = out / "RUN.mcap"
-    png = out / "RUN.png"
-    gif = out / "RUN.gif"
-    print(f"viscover demo: {pb.scenario.name}, {len(pb.scenario.agents)} agents as processes, "
-          "zenoh router on loopback", file=sys.stderr)
-    summary = run_distributed(RunOptions(scenario=str(scenario.resolve()), record=str(mcap.resolve()),
-                                         steps=args.steps),
-                              progress=sys.stderr.isatty())
+    pb = load_scenario(scenario)  # everything is checked before anything starts
+    mcap, png, gif, summary_json = check_planned_outputs(
+        out, ["RUN.mcap", "RUN.png", "RUN.gif", "SUMMARY.json"],
+        inputs=[(f"--scenario {args.scenario}", scenario)])
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.quiet:
+        print(f"viscover demo: {pb.scenario.name}, {len(pb.scenario.agents)} agents as "
+              "processes, zenoh router on loopback", file=sys.stderr)
+    before = _file_state(mcap)
+    try:
+        summary = run_distributed(RunOptions(scenario=str(scenario.resolve()),
+                                             record=str(mcap.resolve()), steps=args.steps),
+                                  progress=sys.stderr.isatty() and not args.quiet)
+    except KeyboardInterrupt:
+        print("viscover: interrupted; all processes stopped" + _recording(mcap, before),
+              file=sys.stderr)
+        return 130
     if not summary.get("final_positions"):
         raise CliError(f"demo run failed (worldsim exit {summary.get('worldsim_exit')})")
-    (out / "SUMMARY.json").write_text(json.dumps(
-        {k: v for k, v in summary.items() if k != "trajectory"}, indent=1) + "\n")
+    atomic_write_json(summary_json, {k: v for k, v in summary.items() if k != "trajectory"})
     _plot(pb, summary, png)
-    made = [mcap, png, out / "SUMMARY.json"]
+    made = [mcap, png, summary_json]
     try:
         from viscover.tools.animate import animate_mcap
 
@@ -222,6 +238,12 @@ def cmd_demo(args) -> int:
         made.append(gif)
     except ImportError:
         pass
+    if args.json:
+        print(json.dumps({"scenario": pb.scenario.name, "converged": summary["converged"],
+                          "ticks": summary["ticks"], "wall_time_s": summary["wall_time_s"],
+                          "violations": summary["violations"],
+                          "files": [str(f) for f in made]}, indent=1))
+        return 0
     status = "converged" if summary["converged"] else "did not converge"
     print(f"{pb.scenario.name}: {status} after {summary['ticks']} ticks "
           f"({summary['wall_time_s']:.1f}s), Q_delta violations {summary['violations']}")
@@ -271,22 +293,25 @@ def cmd_router(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
     z = sub.add_parser("router", help="run a zenoh router (for --connect, several hosts, tests)",
                        description="Run a zenoh router in the foreground until Ctrl-C or SIGTERM: "
                                    "what zenohd does, from the Python package. Agents and "
                                    "worldsim on any host reach it with --connect ENDPOINT.")
-    z.add_argument("--listen", action="append", metavar="ENDPOINT",
+    z.add_argument("--listen", action="append", metavar="ENDPOINT", type=ca.Endpoint(listen=True),
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
-    z.add_argument("--router-config", metavar="FILE",
+    z.add_argument("--router-config", metavar="FILE", type=ca.Json5File(),
                    help="zenoh router config (JSON5): auth, TLS keys, ACL, lease")
     z.set_defaults(func=cmd_router)
 
     c = sub.add_parser("compose", help="print a docker-compose.yml for a scenario",
                        description="Print a docker-compose.yml: zenoh router, worldsim and one "
                                    "agent service per agent (image built from the Dockerfile).")
-    c.add_argument("scenario", help="scenario path relative to the repo root")
-    c.add_argument("--run", default="compose", help="run id")
-    c.add_argument("--steps", type=int)
+    c.add_argument("scenario", type=ca.ScenarioFile(),
+                   help="scenario path relative to the repo root")
+    c.add_argument("--run", default="compose", type=ca.RunId(), help="run id")
+    c.add_argument("--steps", type=ca.positive_int, help="tick limit, >= 1")
     c.add_argument("--secure", action="store_true",
                    help="router with ./secure/router.json5 (auth, TLS, ACL); clients with "
                         "./secure/client.json5 (template with ${ROLE}/${ID})")
@@ -297,13 +322,17 @@ def add_commands(sub) -> None:
         description="Start a zenoh router (or use --connect), worldsim and one agentd process "
                     "per agent; record all traffic to MCAP. Ctrl-C stops everything and leaves a "
                     "finished MCAP.")
-    r.add_argument("scenario")
-    r.add_argument("--steps", type=int, metavar="N", help="tick limit (default: max_steps)")
-    r.add_argument("--record", metavar="RUN.mcap", help="record every message on the bus")
-    r.add_argument("--json-out", metavar="SUMMARY.json",
+    r.add_argument("scenario", type=ca.ScenarioFile())
+    r.add_argument("--steps", type=ca.positive_int, metavar="N",
+                   help="tick limit, >= 1 (default: max_steps)")
+    r.add_argument("--record", metavar="RUN.mcap", type=ca.OutputFile(),
+                   help="record every message on the bus")
+    r.add_argument("--json-out", metavar="SUMMARY.json", type=ca.OutputFile(),
                    help="final_positions, ticks, converged, violations, per-agent counts")
-    r.add_argument("--plot", metavar="RUN.png", help="trajectories, final cells, H_vis")
-    r.add_argument("--foxglove", metavar="[HOST:]PORT", type=_hostport, default=None,
+    r.add_argument("--plot", metavar="RUN.png", type=ca.OutputFile(suffixes=ca.IMAGE_SUFFIXES),
+                   help="trajectories, final cells, H_vis")
+    r.add_argument("--foxglove", metavar="[HOST:]PORT", type=ca.HostPort(as_tuple=True),
+                   default=None,
                    help="serve a live Foxglove view for the whole run (foxglove-sdk's WebSocket "
                         "server; host 127.0.0.1 unless given: 0.0.0.0 exposes the run's scene "
                         "to the network). In Foxglove: Open connection -> ws://HOST:PORT")
@@ -311,26 +340,28 @@ def add_commands(sub) -> None:
                    help="zenoh: a router, worldsim and one process per agent (default); "
                         "memory: the same agent and world cores in this process over an "
                         "in-memory bus, deterministic, for scale studies (lockstep only)")
-    r.add_argument("--workers", type=_workers, default=None, metavar="W",
+    r.add_argument("--workers", type=ca.Number(integer=True, minimum=1, maximum=ca.MAX_WORKERS),
+                   default=None, metavar="W",
                    help="--transport memory: compute cells on W processes (default: the "
                         "machine's cores)")
     r.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: tick barrier, deterministic; realtime: free-running loops")
     r.add_argument("--comm", choices=["neighbors", "broadcast"], default="neighbors",
                    help="neighbors: positions only to who needs them; broadcast: baseline")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+    r.add_argument("--connect", action="append", metavar="ENDPOINT", type=ca.Endpoint(),
                    help="use an existing zenoh router (e.g. tcp/10.0.0.5:7447)")
-    r.add_argument("--zenoh-config", metavar="FILE",
+    r.add_argument("--zenoh-config", metavar="FILE", type=ca.Json5File(template=True),
                    help="zenoh client config (JSON5) for worldsim and agents; ${ROLE} (agent, "
                         "world, observer) and ${ID} are filled in per process, e.g. for usrpwd "
                         "credentials matching an ACL")
-    r.add_argument("--router-config", metavar="FILE",
+    r.add_argument("--router-config", metavar="FILE", type=ca.Json5File(),
                    help="config of the embedded router: auth dictionary, TLS keys, ACL")
     r.add_argument("--listen", choices=["tcp", "tls"], default="tcp",
                    help="the embedded router's transport (tls needs --router-config with keys)")
-    r.add_argument("--hz", type=float, default=20.0, help="realtime: agents' control rate")
-    r.add_argument("--time-scale", type=float, default=1.0,
-                   help="realtime: simulated seconds per wall-clock second")
+    r.add_argument("--hz", type=ca.positive_float, default=20.0,
+                   help="realtime: agents' control rate, > 0 (default 20)")
+    r.add_argument("--time-scale", type=ca.positive_float, default=1.0,
+                   help="realtime: simulated seconds per wall-clock second, > 0 (default 1)")
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
     r.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
                    default="vlvc",
@@ -339,13 +370,15 @@ def add_commands(sub) -> None:
                    help="known: agents load the map; sensed: agents see only their scans")
     r.add_argument("--sensor", choices=["exact", "lidar"], default="exact",
                    help="sensed mode: exact visibility polygon of Q, or a lidar approximation")
-    r.add_argument("--beams", type=int, default=360, help="lidar beams")
-    r.add_argument("--sensor-range", type=float, help="sensor range (default unlimited)")
-    r.add_argument("--spawn", action="append", metavar="TICK:X,Y",
+    r.add_argument("--beams", type=ca.Number(integer=True, minimum=3, maximum=ca.MAX_BEAMS),
+                   default=360, help=f"lidar beams, 3..{ca.MAX_BEAMS} (default 360)")
+    r.add_argument("--sensor-range", type=ca.positive_float,
+                   help="sensor range, > 0 (default unlimited)")
+    r.add_argument("--spawn", action="append", metavar="TICK:X,Y", type=ca.SpawnSpec(),
                    help="start a new agent process at TICK at (X, Y) (repeatable)")
-    r.add_argument("--retire", action="append", metavar="TICK:ID",
+    r.add_argument("--retire", action="append", metavar="TICK:ID", type=ca.RetireSpec(),
                    help="stop agent ID cleanly at TICK (repeatable)")
-    r.add_argument("--density-schedule", metavar="FILE",
+    r.add_argument("--density-schedule", metavar="FILE", type=ca.InputFile(text=True),
                    help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
     r.add_argument("--keys", choices=["agent", "run"], default="agent",
                    help="message authentication: agent = per-agent keys, each agent can speak "
@@ -353,15 +386,23 @@ def add_commands(sub) -> None:
                         "outsiders only (see README, Threat model)")
     r.add_argument("--insecure", action="store_true",
                    help="no message authentication (plain JSON; for comparison)")
-    r.add_argument("--agent-log-level", default="WARNING",
-                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--agent-log-level", default="WARNING", choices=ca.LOG_LEVELS,
+                   help="the log level of worldsim and the agents (default WARNING)")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the README demo: scene_b over zenoh -> MCAP, PNG, GIF",
-                       description="Run scene_b distributed over zenoh on loopback and write "
-                                   "RUN.mcap, RUN.png and RUN.gif to --out-dir.")
-    d.add_argument("--scenario", default="scene_b")
-    d.add_argument("--out-dir", default="out")
-    d.add_argument("--steps", type=int, default=None)
+                       description="Run a scenario (scene_b) distributed over zenoh on "
+                                   "loopback: a router, worldsim and one process per agent; "
+                                   "write RUN.mcap, RUN.png, RUN.gif and SUMMARY.json to "
+                                   "--out-dir (made if missing; those four files are "
+                                   "replaced).")
+    d.add_argument("--scenario", default="scene_b", type=ca.ScenarioFile(),
+                   help="scenario JSON or a shipped scenario's name (default: scene_b)")
+    d.add_argument("--out-dir", default="out", type=ca.OutputDir(), metavar="DIR",
+                   help="folder for the four files (default: out)")
+    d.add_argument("--steps", type=ca.positive_int, default=None, metavar="N",
+                   help="tick limit, >= 1 (default: the scenario's max_steps)")
+    d.add_argument("--json", action="store_true",
+                   help='print {"scenario", "converged", "ticks", "wall_time_s", '
+                        '"violations", "files"} instead of the summary lines')
     d.set_defaults(func=cmd_demo)

@@ -1,31 +1,55 @@
 """The ``viscover`` command line: validate, cells, simulate, bench, run, replay, commload.
 
-Every user error (bad scenario, bad positions file, unwritable output) is one line on
-stderr and exit status 2; no traceback, and no output file is left half-written.
+One error path (:func:`main`, through ``control.cliargs.guarded``): every value is
+checked before anything starts (the types of ``control.cliargs`` on every option, then
+each command's own checks); a user error (bad scenario, bad positions file, unwritable
+output, an output onto an input) is one line on stderr and exit status 2; Ctrl-C is one
+line and 130; anything unexpected is one line and 1 (``--debug`` for the traceback). No
+traceback otherwise, and no output file is left half-written.
+
+Nothing heavy is imported at module level: a Ctrl-C while ``viscover`` starts lands in
+:func:`main`'s error path, not in an import.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import logging
 import sys
-from pathlib import Path
-
-import numpy as np
-
-from viscover.tools.inputs import load_positions as _positions
-from viscover.tools.inputs import load_problem as _load
 
 __all__ = ["main", "build_parser"]
 
-log = logging.getLogger("viscover")
+
+def _load(path):
+    from viscover.tools.inputs import load_problem
+
+    return load_problem(path)
+
+
+def _positions(path, problem):
+    from viscover.tools.inputs import load_positions
+
+    return load_positions(path, problem)
+
+
+def validate_report(path, pb) -> dict:
+    """What ``viscover validate --json`` prints for a valid scenario."""
+    s, env = pb.scenario, pb.env
+    return {"scenario": str(path), "ok": True, "name": s.name,
+            "boundary_vertices": len(s.boundary), "obstacles": len(s.obstacles),
+            "area": env.region.area, "delta": s.delta, "q_delta_components": len(env.components),
+            "q_delta_edges": env.n_edges, "q_delta_area": env.free.area,
+            "arc_segments": s.arc_segments, "agents": len(s.agents),
+            "sensing_range": s.sensing_range, "density": s.density.kind, "gain": s.gain,
+            "dt": s.dt, "penalty_D": pb.penalty}
 
 
 def cmd_validate(args) -> int:
     pb = _load(args.scenario)
     s = pb.scenario
     env = pb.env
+    if args.json:
+        print(json.dumps(validate_report(args.scenario, pb), indent=1))
+        return 0
     print(f"{args.scenario}: ok")
     print(f"  name          {s.name}")
     print(f"  environment   {len(s.boundary)}-gon boundary, {len(s.obstacles)} obstacles, "
@@ -63,6 +87,8 @@ def cells_report(pb, pos) -> dict:
 
 
 def cmd_cells(args) -> int:
+    import numpy as np
+
     pb = _load(args.scenario)
     pos = _positions(args.positions, pb) if args.positions else np.asarray(pb.scenario.agents, float)
     rep = cells_report(pb, pos)
@@ -153,42 +179,42 @@ def cmd_bench(args) -> int:
     return bench_run.main(args)
 
 
-def _workers_arg(text):
-    from viscover.control.pool import check_workers
-
-    try:
-        return check_workers(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _version() -> str:
     from viscover import __version__
 
     return __version__
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+def build_parser():
+    """The whole CLI: every command's parser, each with the common options."""
+    from viscover.control import cliargs as ca
+
+    p = ca.ArgumentParser(
         prog="viscover",
         description="Distributed coverage control on visibility-limited Voronoi cells "
-                    "(Voronoi cell ∩ visibility polygon in the delta-contracted environment).")
+                    "(Voronoi cell ∩ visibility polygon in the delta-contracted environment).",
+        epilog="Errors are one line on stderr: exit status 2 for a bad value or input, 130 "
+               "for Ctrl-C, 1 for anything unexpected (--debug prints its traceback).")
     p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    p.add_argument("--log-level", default="WARNING",
-                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging verbosity")
+    ca.add_common_arguments(p)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    scenario = ca.ScenarioFile()
+    positions = ca.InputFile(text=True, what="positions")
+    workers = ca.Number(integer=True, minimum=1, maximum=ca.MAX_WORKERS)
 
     v = sub.add_parser("validate", help="check a scenario file and summarise it",
                        description="Check a scenario file; print a summary or one error line "
                                    "(exit 2).")
-    v.add_argument("scenario", help="scenario JSON file")
+    v.add_argument("scenario", type=scenario, help="scenario JSON file (or a shipped name)")
+    v.add_argument("--json", action="store_true",
+                   help='print the summary as JSON: {"scenario", "ok", "name", "agents", ...}')
     v.set_defaults(func=cmd_validate)
 
     c = sub.add_parser("cells", help="every agent's VLVC: area, mass, centroid, neighbours, rho",
                        description="Compute each agent's visibility-limited Voronoi cell at the "
                                    "scenario's start positions (or POS.json) and H_vis.")
-    c.add_argument("scenario")
-    c.add_argument("--positions", metavar="POS.json",
+    c.add_argument("scenario", type=scenario)
+    c.add_argument("--positions", metavar="POS.json", type=positions,
                    help="JSON list of [x, y], one per agent (default: the scenario's agents)")
     c.add_argument("--json", action="store_true", help="print JSON instead of a table")
     c.set_defaults(func=cmd_cells)
@@ -196,12 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="in-process run of the control law (no network)",
                        description="Integrate p' = k (c* - p) until max |c* - p| < tolerance "
                                    "or --steps steps; check Theorem 1 at every step.")
-    s.add_argument("scenario")
-    s.add_argument("--steps", type=int, metavar="N", help="step limit (default: max_steps)")
-    s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
-    s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
-    s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+    s.add_argument("scenario", type=scenario)
+    s.add_argument("--steps", type=ca.positive_int, metavar="N",
+                   help="step limit, >= 1 (default: max_steps)")
+    s.add_argument("--out", metavar="RUN.json", type=ca.OutputFile(),
+                   help="write positions, H_vis, convergence")
+    s.add_argument("--plot", metavar="RUN.png", type=ca.OutputFile(suffixes=ca.IMAGE_SUFFIXES),
+                   help="draw trajectories, final cells and H_vis")
+    s.add_argument("--workers", type=workers, default=None, metavar="W",
                    help="compute each step's cells on W processes (default: the machine's "
                         "cores); the result is the same bit for bit as with 1")
     s.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
@@ -218,17 +246,19 @@ def build_parser() -> argparse.ArgumentParser:
                                    "'bench swarm': the cores at N = 64..1,024 in memory: "
                                    "messages and queries per agent-tick, wall time, memory.")
     b.add_argument("what", choices=["cells", "run", "swarm"])
-    b.add_argument("scenario", nargs="?", default="scene_b")
-    b.add_argument("--repeat", type=int, default=20, metavar="N", help="bench cells: timing repetitions")
+    b.add_argument("scenario", nargs="?", default="scene_b", type=scenario)
+    b.add_argument("--repeat", type=ca.positive_int, default=20, metavar="N",
+                   help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
-    b.add_argument("--agents", default=None,
+    b.add_argument("--agents", default=None, type=ca.IntList(minimum=1),
                    help="agent counts (bench run: 4,8,16,32; bench swarm: 64,256,1024)")
-    b.add_argument("--steps", type=int, default=30, help="bench run, swarm: ticks per run")
-    b.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+    b.add_argument("--steps", type=ca.positive_int, default=30,
+                   help="bench run, swarm: ticks per run")
+    b.add_argument("--workers", type=workers, default=None, metavar="W",
                    help="bench swarm: cell jobs on W processes (default: the cores)")
-    b.add_argument("--range", type=float, default=None, dest="sensing_range",
+    b.add_argument("--range", type=ca.positive_float, default=None, dest="sensing_range",
                    help="bench swarm: sensing range r (default unlimited)")
-    b.add_argument("--runs", type=int, default=3, metavar="K",
+    b.add_argument("--runs", type=ca.positive_int, default=3, metavar="K",
                    help="bench run: runs per N; speeds are their medians (default 3)")
     b.add_argument("--auth", choices=["both", "agent", "run", "off"], default="both",
                    help="bench run: message authentication of the runs; both = per-agent keys "
@@ -243,39 +273,41 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_commands(sub)
     grad_cli.add_commands(sub)
     export.add_commands(sub)
+    for cmd in set(sub.choices.values()):  # every command, also those added above
+        ca.add_common_arguments(cmd, sub=True)
     return p
 
 
-def main(argv=None) -> int:
-    from viscover.control.problem import ScenarioError
-    from viscover.tools.fileio import CliError, OutputError
+def _run(argv) -> int:
+    import logging
+    import signal
+    import threading
+
+    from viscover.control import cliargs
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    import signal
+    cliargs.check_paths(parser, args)  # no output onto an input, before anything starts
 
-    def _terminate(signum, frame):  # SIGTERM takes the same clean path as Ctrl-C
+    def _terminate(signum, frame):  # SIGTERM and SIGHUP take the same clean path as Ctrl-C
         raise KeyboardInterrupt
 
-    if threading_is_main():
+    if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        signal.signal(signal.SIGHUP, _terminate)
+    logging.basicConfig(level=cliargs.log_level(args),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return int(args.func(args) or 0)
+
+
+def main(argv=None) -> int:
+    """``viscover ARGS``: the exit status (0 ok, 2 a user error, 130 Ctrl-C, 1 a bug)."""
     try:
-        return int(args.func(args) or 0)
-    except (ScenarioError, CliError, OutputError) as exc:
-        print(f"viscover: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
+        from viscover.control.cliargs import guarded
+    except KeyboardInterrupt:  # Ctrl-C in the first milliseconds
         print("viscover: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return 0
-
-
-def threading_is_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+    return guarded("viscover", lambda: _run(argv), argv=argv)
 
 
 if __name__ == "__main__":
