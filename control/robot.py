@@ -231,6 +231,8 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
     """The robot options on a parser. ``role``: ``world`` (physics and sensing),
     ``agent`` (what an agent needs: the dynamics, lookahead and margin it plans with, and
     the network), ``simulate`` (physics and sensing) or ``all`` (``viscover run``)."""
+    from .cliargs import nonnegative_int  # numpy's seeds are >= 0
+
     g = ap.add_argument_group("robots (default: point robots, no limits, no noise)")
     g.add_argument("--dynamics", choices=DYNAMICS, default="single",
                    help="single: dp/dt = u; unicycle: differential drive, the agent controls "
@@ -259,7 +261,8 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
         g.add_argument("--position-noise", type=_float("--position-noise", minimum=0),
                        default=0.0, metavar="SIGMA",
                        help="each robot localizes itself with N(0, SIGMA^2) per axis per tick")
-        g.add_argument("--noise-seed", type=int, default=0, help="seed of the position noise")
+        g.add_argument("--noise-seed", type=nonnegative_int, default=0,
+                       help="seed of the position noise, >= 0")
     if role in ("agent", "all"):
         n = ap.add_argument_group("a lossy, late network (position messages between agents)")
         n.add_argument("--loss", type=_float("--loss", minimum=0), default=0.0, metavar="P",
@@ -267,7 +270,8 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
         n.add_argument("--delay", default="0", metavar="MSms|TICKSt",
                        help="each position message is late by a uniform random time up to "
                             "this: 150ms, or 2t (ticks of the scenario's dt)")
-        n.add_argument("--fault-seed", type=int, default=0, help="seed of loss and delay")
+        n.add_argument("--fault-seed", type=nonnegative_int, default=0,
+                       help="seed of loss and delay, >= 0")
         n.add_argument("--tick-timeout", type=_float("--tick-timeout", minimum=0, strict=True),
                        metavar="S", help="lockstep: how long an agent waits for a contact's "
                                          "position (default 30 s; with --loss/--delay: the "

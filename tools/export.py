@@ -256,11 +256,13 @@ def cmd_export(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
     e = sub.add_parser("export", help="convert a recorded run for other tools (ROS 2 bag)",
                        description="Convert a run's MCAP: --rosbag2 DIR writes a rosbag2 bag "
                                    "(MCAP storage, CDR) with the agents' poses, their VLVCs as "
                                    "markers and the environment, for ros2 bag, RViz, Foxglove.")
-    e.add_argument("mcap", metavar="RUN.mcap")
-    e.add_argument("--rosbag2", metavar="DIR",
+    e.add_argument("mcap", metavar="RUN.mcap", type=ca.InputFile(what="MCAP"))
+    e.add_argument("--rosbag2", metavar="DIR", type=ca.OutputDir(empty=True),
                    help="the bag folder to create (must not exist, or be empty)")
     e.set_defaults(func=cmd_export)

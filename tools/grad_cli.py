@@ -77,13 +77,15 @@ def cmd_grad(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
     g = sub.add_parser(
         "grad", help="H_vis, and per agent the exact and the approximate gradient",
         description="H_vis (eq. 7/13) and per agent dH_vis/dp_i with the frontier terms "
                     "(9b), (9c), next to the approximate gradient 2 M_i (p_i - c_i) of eq. 10 "
                     "and the angle between them, at the scenario's agents (or POS.json).")
-    g.add_argument("scenario", help="scenario JSON file (or a shipped scenario's name)")
-    g.add_argument("--positions", metavar="POS.json",
+    g.add_argument("scenario", type=ca.ScenarioFile(), help="scenario JSON file (or a shipped scenario's name)")
+    g.add_argument("--positions", metavar="POS.json", type=ca.InputFile(text=True),
                    help="JSON list of [x, y], one per agent (default: the scenario's agents)")
     g.add_argument("--json", action="store_true",
                    help='print {"H_vis", "gradient", "approx_gradient", "angle_deg", ...}')

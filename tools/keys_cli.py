@@ -57,15 +57,19 @@ def cmd_keys(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
     k = sub.add_parser(
         "keys", help="make the key files of a run started by hand or by compose",
         description="Write one key file per process of a run (world.json, agent<I>.json, "
                     "observer.json; mode 0600) for agentd/worldsim --key-file. viscover run "
                     "makes its own.")
-    k.add_argument("scenario")
-    k.add_argument("--run", required=True, help="the run id the daemons get with --run")
-    k.add_argument("--out", required=True, metavar="DIR", help="folder for the key files")
-    k.add_argument("--spawn", action="append", metavar="TICK:X,Y",
+    k.add_argument("scenario", type=ca.ScenarioFile())
+    k.add_argument("--run", required=True, type=ca.RunId(),
+                   help="the run id the daemons get with --run")
+    k.add_argument("--out", required=True, metavar="DIR", type=ca.OutputDir(),
+                   help="folder for the key files")
+    k.add_argument("--spawn", action="append", metavar="TICK:X,Y", type=ca.SpawnSpec(),
                    help="an agent worldsim may spawn (as its --spawn; repeatable): keys for it")
     k.add_argument("--scheme", choices=["agent", "run"], default="agent",
                    help="agent: per-agent keys (default); run: one shared run key")

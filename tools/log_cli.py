@@ -280,34 +280,42 @@ def _plot_load(run, rep, path):
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
+    mcap = ca.InputFile(what="MCAP")
     r = sub.add_parser("replay", help="summarise, plot, animate, verify or re-publish a recorded run",
                        description="Read a run's MCAP (also one truncated by a crash) and print "
                                    "its summary; optionally plot, animate, verify the agents' "
                                    "cells, re-publish its traffic onto zenoh, or serve it to "
                                    "Foxglove over WebSocket.")
-    r.add_argument("mcap", metavar="RUN.mcap")
+    r.add_argument("mcap", metavar="RUN.mcap", type=mcap)
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.add_argument("--plot", metavar="RUN.png", help="environment, trajectories, final cells, H_vis")
-    r.add_argument("--animate", metavar="RUN.gif", help="cells and agents over the ticks (.gif/.mp4)")
+    r.add_argument("--plot", metavar="RUN.png", type=ca.OutputFile(suffixes=ca.IMAGE_SUFFIXES),
+                   help="environment, trajectories, final cells, H_vis")
+    r.add_argument("--animate", metavar="RUN.gif",
+                   type=ca.OutputFile(suffixes=ca.ANIMATION_SUFFIXES),
+                   help="cells and agents over the ticks (.gif/.mp4)")
     r.add_argument("--verify", action="store_true",
                    help="recompute each agent's cell from what it received; report the deviation")
     r.add_argument("--publish", action="store_true", help="re-publish the recorded traffic")
-    r.add_argument("--foxglove", metavar="[HOST:]PORT",
+    r.add_argument("--foxglove", metavar="[HOST:]PORT", type=ca.HostPort(),
                    help="serve the run to Foxglove over WebSocket (foxglove-sdk) on HOST:PORT "
                         "(default host 127.0.0.1; 0.0.0.0 exposes it to the network): waits "
                         "for a client, plays, then holds the last tick until Ctrl-C")
-    r.add_argument("--speed", type=float, default=1.0,
-                   help="--publish, --foxglove: time scale (2 = twice as fast)")
-    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+    r.add_argument("--speed", type=ca.positive_float, default=1.0,
+                   help="--publish, --foxglove: time scale, > 0 (2 = twice as fast)")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT", type=ca.Endpoint(),
                    help="--publish: router to publish to (default: an embedded one)")
-    r.add_argument("--wait", type=float, default=0.0,
-                   help="--publish with the embedded router: seconds to wait for viewers")
+    r.add_argument("--wait", type=ca.Number(minimum=0, maximum=86400), default=0.0,
+                   help="--publish with the embedded router: seconds to wait for viewers "
+                        "(0..86400)")
     r.set_defaults(func=cmd_replay)
     c = sub.add_parser("commload", help="per-agent communication load of a recorded run",
                        description="Messages, bytes, peers and discovery queries per agent per "
                                    "tick, from the raw traffic, against the broadcast baseline; "
                                    "cross-checked with the agents' own counters.")
-    c.add_argument("mcap", metavar="RUN.mcap")
+    c.add_argument("mcap", metavar="RUN.mcap", type=mcap)
     c.add_argument("--json", action="store_true")
-    c.add_argument("--plot", metavar="LOAD.png", help="bars per agent and load over time")
+    c.add_argument("--plot", metavar="LOAD.png", type=ca.OutputFile(suffixes=ca.IMAGE_SUFFIXES),
+                   help="bars per agent and load over time")
     c.set_defaults(func=cmd_commload)
