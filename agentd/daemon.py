@@ -30,71 +30,49 @@ __all__ = ["main", "build_parser"]
 EXIT_USAGE = 2
 
 
-def _positive(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not v > 0 or v != v or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
-        return v
-    return parse
-
-
-def _non_negative(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not v >= 0 or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
-        return v
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     from viscover import __version__
     from viscover.bus.config import add_zenoh_arguments
+    from viscover.control import cliargs as ca
     from viscover.protocol.auth import add_auth_arguments
 
-    ap = argparse.ArgumentParser(
+    ap = ca.ArgumentParser(
         prog="agentd",
         description="One viscover agent: receives its position from worldsim, exchanges "
                     "positions with the agents that need them, and commands its velocity "
                     "toward the centroid of its visibility-limited Voronoi cell.")
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    ap.add_argument("--id", type=int, required=True, help="agent id (index in the scenario)")
-    ap.add_argument("--scenario", required=True,
+    ap.add_argument("--id", type=ca.nonnegative_int, required=True,
+                    help="agent id (index in the scenario), >= 0")
+    ap.add_argument("--scenario", required=True, type=ca.ScenarioFile(),
                     help="scenario JSON or a shipped scenario's name (the known map)")
-    ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
-    add_zenoh_arguments(ap)
-    add_auth_arguments(ap)
-    ap.add_argument("--spawned", type=int, default=None, metavar="K",
+    ap.add_argument("--run", default="run", type=ca.RunId(),
+                    help="run id: keys are viscover/<run>/...")
+    add_zenoh_arguments(ap, endpoint=ca.Endpoint(), config=ca.Json5File(template=True))
+    add_auth_arguments(ap, key_file=ca.InputFile(text=True, what="key file"))
+    ap.add_argument("--spawned", type=ca.nonnegative_int, default=None, metavar="K",
                     help="agents worldsim may spawn (its --spawn list): ids up to the "
                          "scenario's + K are of this run, any other is ignored (default: the "
                          "key file's roster, else 0)")
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
     ap.add_argument("--comm", choices=[c.value for c in Comm], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
-    ap.add_argument("--hz", type=_positive("--hz"), default=20.0, help="realtime control rate")
+    ap.add_argument("--hz", type=ca.positive_float, default=20.0, help="realtime control rate")
     ap.add_argument("--controller", choices=list(RUNTIME_CONTROLLERS), default="vlvc",
                     help="vlvc: this paper; the others: baselines (see viscover.control.law)")
     ap.add_argument("--map", choices=[m.value for m in MapMode], default="known", dest="map_mode",
                     help="known: the scenario's map; sensed: only worldsim's scans (uniform phi)")
-    ap.add_argument("--delay-ms", type=_non_negative("--delay-ms"), default=0.0,
+    ap.add_argument("--delay-ms", type=ca.nonnegative_float, default=0.0,
                     help="fault injection: every cell takes this much longer to compute (the "
                          "agent keeps answering queries meanwhile)")
-    ap.add_argument("--router-timeout", type=_positive("--router-timeout"), default=300.0,
+    ap.add_argument("--router-timeout", type=ca.positive_float, default=300.0,
                     help="seconds to hold still without a router before exiting (status 3)")
-    ap.add_argument("--world-timeout", type=_positive("--world-timeout"), default=10.0,
+    ap.add_argument("--world-timeout", type=ca.positive_float, default=10.0,
                     help="seconds to wait for a vanished worldsim before exiting (status 3)")
-    ap.add_argument("--profile-out", metavar="FILE",
+    ap.add_argument("--profile-out", metavar="FILE", type=ca.OutputFile(),
                     help="benchmarking: at exit, write this agent's CPU time (cell jobs, zenoh's "
                          "threads, the rest) and its ticks as JSON")
-    ap.add_argument("--log-level", default="WARNING",
-                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ca.add_common_arguments(ap)  # -q, -v, --log-level, --debug
     from viscover.control.robot import add_robot_arguments
 
     add_robot_arguments(ap, role="agent")
@@ -102,8 +80,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level,
+    """``agentd ARGS``: 0 done or stopped, 2 a bad argument (one line, before zenoh), 3
+    worldsim or the router stayed away, 130 Ctrl-C before it started, 1 a bug (one line;
+    ``--debug`` for the traceback)."""
+    from viscover.control.cliargs import guarded
+
+    return guarded("agentd", lambda: _main(argv), argv=argv)
+
+
+def _main(argv) -> int:
+    from viscover.control.cliargs import check_paths, log_level
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_paths(parser, args)
+    logging.basicConfig(level=log_level(args),
                         format=f"%(asctime)s agentd[{args.id}] %(levelname)s %(message)s")
     try:
         pb = load_scenario(args.scenario)

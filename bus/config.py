@@ -120,12 +120,13 @@ def open_router(*, host: str = "127.0.0.1", port: int | None = None,
         yield f"{scheme}/{client_host}:{port}", session
 
 
-def add_zenoh_arguments(ap) -> None:
-    """--connect and --zenoh-config, shared by agentd and worldsim."""
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+def add_zenoh_arguments(ap, *, endpoint=None, config=None) -> None:
+    """--connect and --zenoh-config, shared by agentd and worldsim. ``endpoint`` and
+    ``config``: the argparse types that check them (the daemons give control.cliargs')."""
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                     help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
                          "default: $VISCOVER_CONNECT, comma-separated)")
-    ap.add_argument("--zenoh-config", metavar="FILE",
+    ap.add_argument("--zenoh-config", metavar="FILE", type=config,
                     help="zenoh client config (JSON5); ${ROLE} and ${ID} are filled in")
 
 

@@ -475,10 +475,11 @@ class AuthCodec(Codec):
 
 
 # -- the daemons' command line ---------------------------------------------------------
-def add_auth_arguments(ap) -> None:
+def add_auth_arguments(ap, *, key_file=None) -> None:
     """``--key-file`` and ``--insecure``, shared by agentd and worldsim. The key itself is
-    never an argument: /proc/PID/cmdline is readable by every user of the host."""
-    ap.add_argument("--key-file", metavar="FILE",
+    never an argument: /proc/PID/cmdline is readable by every user of the host.
+    ``key_file``: the argparse type that checks the file's path."""
+    ap.add_argument("--key-file", metavar="FILE", type=key_file,
                     help="this process's key file (made by the launcher or `viscover keys`; "
                          "in compose a secret): every message is tagged with it and only "
                          "messages with a valid tag are used")

@@ -14,6 +14,7 @@ launch's private temporary folder, removed at the end); a child gets the file's 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -218,12 +219,26 @@ class Launch:
                 cmd += ["--sensor-range", str(o.sensor_range)]
         return cmd
 
+    def _spawn(self, cmd) -> subprocess.Popen:
+        # its own session: a Ctrl-C on the terminal reaches the launcher only, which stops
+        # the children in order (worldsim first, so the MCAP is finished); a child that got
+        # it while still importing would print a KeyboardInterrupt traceback
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
+
     def start_agent(self, i: int) -> subprocess.Popen:
-        proc = subprocess.Popen(self.agent_command(i), stdin=subprocess.DEVNULL)
+        proc = self._spawn(self.agent_command(i))
         self.agents[i] = proc
         return proc
 
     def __enter__(self):
+        try:
+            return self._start()
+        except BaseException:  # Ctrl-C or a failure half way: stop what was started
+            with _no_sigint():
+                self.__exit__(None, None, None)
+            raise
+
+    def _start(self):
         if self.opts.connect:
             self.endpoint = self.opts.connect[0]
             self.router_session = None
@@ -236,7 +251,7 @@ class Launch:
                 self._router_cm = None
                 raise LaunchError(f"the embedded zenoh router did not start: "
                                   f"{' '.join(str(exc).split())[:300]}") from None
-        self.world = subprocess.Popen(self.world_command(), stdin=subprocess.DEVNULL)
+        self.world = self._spawn(self.world_command())
         for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
             self.start_agent(i)
         return self
@@ -272,13 +287,15 @@ class Launch:
                 p.wait(timeout=5)
 
     def __exit__(self, *exc):
-        try:
-            self.stop()
-        finally:
-            if hasattr(self, "_observer"):
-                self._observer.close()
-            if self._router_cm is not None:
-                self._router_cm.__exit__(None, None, None)
+        with _no_sigint():  # a second Ctrl-C must not leave the children running
+            try:
+                self.stop()
+            finally:
+                if hasattr(self, "_observer"):
+                    self._observer.close()
+                if self._router_cm is not None:
+                    cm, self._router_cm = self._router_cm, None
+                    cm.__exit__(None, None, None)
         return False
 
     def wait_world(self, timeout: float | None = None) -> int:
@@ -300,6 +317,20 @@ class Launch:
 
     def cleanup(self):
         self._tmp.cleanup()
+
+
+@contextlib.contextmanager
+def _no_sigint():
+    """Ctrl-C is held while the children are stopped (main thread only; elsewhere a
+    no-op): it is acted on once, after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int | None = None,

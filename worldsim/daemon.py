@@ -33,72 +33,62 @@ log = logging.getLogger("worldsim")
 EXIT_USAGE = 2
 
 
-def _number(name, *, minimum: float | None = None, strict: bool = True, integer: bool = False):
-    def parse(text):
-        try:
-            v = int(text) if integer else float(text)
-        except ValueError:
-            kind = "an integer" if integer else "a number"
-            raise argparse.ArgumentTypeError(f"{name} must be {kind}, got {text!r}") from None
-        if v != v or v in (float("inf"), float("-inf")):
-            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
-        if minimum is not None and (v <= minimum if strict else v < minimum):
-            rel = ">" if strict else ">="
-            raise argparse.ArgumentTypeError(f"{name} must be {rel} {minimum:g}, got {text!r}")
-        return v
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     from viscover import __version__
     from viscover.bus.config import add_zenoh_arguments
+    from viscover.control import cliargs as ca
     from viscover.protocol.auth import add_auth_arguments
 
-    ap = argparse.ArgumentParser(
+    ap = ca.ArgumentParser(
         prog="worldsim",
         description="The viscover simulator process: integrates the robots' motion from "
                     "the agents' commands, tells each agent its position, and records all "
                     "traffic of the run to MCAP.")
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    ap.add_argument("--scenario", required=True, help="scenario JSON or a shipped scenario's name")
-    ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
-    add_zenoh_arguments(ap)
-    add_auth_arguments(ap)
+    ap.add_argument("--scenario", required=True, type=ca.ScenarioFile(),
+                    help="scenario JSON or a shipped scenario's name")
+    ap.add_argument("--run", default="run", type=ca.RunId(),
+                    help="run id: keys are viscover/<run>/...")
+    add_zenoh_arguments(ap, endpoint=ca.Endpoint(), config=ca.Json5File(template=True))
+    add_auth_arguments(ap, key_file=ca.InputFile(text=True, what="key file"))
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
-    ap.add_argument("--steps", type=_number("--steps", minimum=0, strict=False, integer=True),
-                    help="tick limit (default: the scenario's max_steps)")
-    ap.add_argument("--record", metavar="RUN.mcap", help="record all traffic to this MCAP")
-    ap.add_argument("--summary", metavar="SUMMARY.json", help="write the run summary here")
-    ap.add_argument("--start-timeout", type=_number("--start-timeout", minimum=0), default=60.0,
+    ap.add_argument("--steps", type=ca.positive_int,
+                    help="tick limit, >= 1 (default: the scenario's max_steps)")
+    ap.add_argument("--record", metavar="RUN.mcap", type=ca.OutputFile(),
+                    help="record all traffic to this MCAP")
+    ap.add_argument("--summary", metavar="SUMMARY.json", type=ca.OutputFile(),
+                    help="write the run summary here")
+    ap.add_argument("--start-timeout", type=ca.positive_float, default=60.0,
                     help="seconds to wait for all agents to come up")
-    ap.add_argument("--hz", type=_number("--hz", minimum=0), default=50.0,
+    ap.add_argument("--hz", type=ca.positive_float, default=50.0,
                     help="realtime integration rate")
-    ap.add_argument("--time-scale", type=_number("--time-scale", minimum=0), default=1.0,
+    ap.add_argument("--time-scale", type=ca.positive_float, default=1.0,
                     help="realtime: simulated seconds per wall-clock second")
     ap.add_argument("--no-foxglove", action="store_true",
                     help="record no Foxglove scene (/viscover/scene, /viscover/agents, "
                          "/viscover/environment) in the MCAP")
     ap.add_argument("--spawn", action="append", default=[], metavar="TICK:X,Y",
+                    type=ca.SpawnSpec(),
                     help="an agent that may join at TICK at (X, Y); ids continue after the "
                          "scenario's, in the order given")
-    ap.add_argument("--density-schedule", metavar="FILE",
+    ap.add_argument("--density-schedule", metavar="FILE", type=ca.InputFile(text=True),
                     help='JSON {"changes": [{"tick": T, "density": {...}}, ...]}')
     ap.add_argument("--sensor", choices=["exact", "lidar"],
                     help="send each agent its scan (visibility polygon of Q) with its state")
-    ap.add_argument("--beams", type=_number("--beams", minimum=3, strict=False, integer=True),
+    ap.add_argument("--beams", type=ca.Number(integer=True, minimum=3, maximum=ca.MAX_BEAMS),
                     default=360, help="lidar: number of beams")
-    ap.add_argument("--sensor-range", type=_number("--sensor-range", minimum=0),
+    ap.add_argument("--sensor-range", type=ca.positive_float,
                     help="sensor range (default unlimited)")
     ap.add_argument("--no-safety", action="store_true",
                     help="apply commands that bring an agent closer than delta to a wall "
                          "(for baselines: their collisions are counted, not prevented)")
-    ap.add_argument("--join-grace", type=_number("--join-grace", minimum=0), default=30.0,
+    ap.add_argument("--join-grace", type=ca.positive_float, default=30.0,
                     help="lockstep: seconds the barrier waits for a joiner's first command; a "
                          "token nobody answers for (a forged one) holds the run no longer")
-    ap.add_argument("--router-timeout", type=_number("--router-timeout", minimum=0), default=300.0,
+    ap.add_argument("--router-timeout", type=ca.positive_float, default=300.0,
                     help="seconds to hold the run without a router before ending it "
                          "(exit status 3; the MCAP is finished)")
-    ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ca.add_common_arguments(ap)  # -q, -v, --log-level, --debug
     from viscover.control.robot import add_robot_arguments
 
     add_robot_arguments(ap, role="world")
@@ -106,8 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s worldsim %(levelname)s %(message)s")
+    """``worldsim ARGS``: 0 the run is done or stopped, 2 a bad argument (one line, before
+    zenoh), 3 the router stayed away, 130 Ctrl-C before it started, 1 a bug (one line;
+    ``--debug`` for the traceback)."""
+    from viscover.control.cliargs import guarded
+
+    return guarded("worldsim", lambda: _main(argv), argv=argv)
+
+
+def _main(argv) -> int:
+    from viscover.control.cliargs import check_paths, log_level
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_paths(parser, args)  # --record/--summary onto the scenario or each other
+    logging.basicConfig(level=log_level(args), format="%(asctime)s worldsim %(levelname)s %(message)s")
     try:
         pb = load_scenario(args.scenario)
         keys = RunKeys(args.run)
