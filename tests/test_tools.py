@@ -208,7 +208,7 @@ def test_mcap_warnings_say_what_was_found_and_where(recorded, tmp_path, capsys):
     (tmp_path / "flip.mcap").write_bytes(flipped)
     got = read_run(tmp_path / "flip.mcap")
     assert got.unreadable_chunks == 1 and not got.truncated
-    assert any("chunk at offset" in p for p in got.problems)
+    assert any("at offset" in p and "chunk unreadable" in p for p in got.problems)
     # the other chunks are read: most of the run survives one bad byte
     assert len(got.records) > 0.6 * len(log.records)
     assert got.missing_messages == len(log.records) + len(log.views) - \

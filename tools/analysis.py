@@ -56,7 +56,13 @@ class Run:
 def load_run(path) -> Run:
     """Read and decode a recorded run. Raises NotAnMcap (and ScenarioError)."""
     log = read_run(path)
-    scn = log.scenario_json
+    try:
+        scn = log.scenario_json
+    except ValueError:  # metadata has no checksum: one flipped byte there is bad JSON
+        from viscover.tools.mcap_io import NotAnMcap
+
+        raise NotAnMcap(f"{path}: the scenario metadata is damaged (not valid JSON); "
+                        "without it the run cannot be read") from None
     if scn is None:
         from viscover.tools.mcap_io import NotAnMcap
 
@@ -127,12 +133,21 @@ def recorder_counts(run: Run) -> dict[str, int] | None:
     return out
 
 
+def _file_report(run: Run) -> dict:
+    """What reading the file found: records that failed validation, and the damage."""
+    return {"invalid_records": run.invalid, "truncated": run.log.truncated,
+            "damaged": run.log.damaged, "file_problems": run.log.problems,
+            "unreadable_chunks": run.log.unreadable_chunks,
+            "missing_messages": run.log.missing_messages,
+            "trailing_bytes": run.log.trailing_bytes}
+
+
 def summary(run: Run) -> dict:
     pb = run.problem
     ticks = run.ticks
     if not ticks:
-        return {"scenario": pb.scenario.name, "agents": run.n, "ticks": 0, "truncated": run.log.truncated,
-                "recorder": recorder_counts(run)}
+        return {"scenario": pb.scenario.name, "run_id": run.log.run_id, "agents": run.n,
+                "ticks": 0, **_file_report(run), "recorder": recorder_counts(run)}
     last = ticks[-1]
     errs = [math.dist(c.centroid, c.position) for c in run.cmds.get(last, {}).values()]
     max_err = max(errs) if errs else None
@@ -152,9 +167,7 @@ def summary(run: Run) -> dict:
         "violations": violations,
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
         "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
-        "invalid_records": run.invalid, "truncated": run.log.truncated,
-        "file_problems": run.log.problems, "unreadable_chunks": run.log.unreadable_chunks,
-        "missing_messages": run.log.missing_messages, "trailing_bytes": run.log.trailing_bytes,
+        **_file_report(run),
         "recorder": recorder_counts(run),
         **clearance(run),
     }
@@ -223,7 +236,7 @@ def commload(run: Run) -> dict:
     for i, st in run.stats.items():
         for peer, pc in st.per_peer.items():
             raw = raw_pairs.get((i, int(peer)), 0)
-            if pc.sent_msgs != raw and not run.log.truncated:
+            if pc.sent_msgs != raw and not (run.log.truncated or run.log.damaged):
                 disagreements.append({"agent": i, "peer": int(peer), "counter": pc.sent_msgs,
                                       "recorded": raw})
     # the paper's floor: an agent needs only its VLVC neighbours' positions

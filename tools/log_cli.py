@@ -97,12 +97,12 @@ def cmd_replay(args) -> int:
 def _print_summary(rep):
     print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents")
     print(f"  ticks        {rep['ticks']} in {rep.get('wall_time_s', 0):.1f} s"
-          + ("  (TRUNCATED log)" if rep.get("truncated") else ""))
-    if rep.get("invalid_records") or rep.get("file_problems"):
-        print(f"  invalid      {rep.get('invalid_records', 0)} records failed validation; "
-              f"{rep.get('unreadable_chunks', 0)} chunks unreadable, "
-              f"{rep.get('missing_messages', 0)} messages lost, "
-              f"{rep.get('trailing_bytes', 0)} bytes of trailing data")
+          + ("  (TRUNCATED log)" if rep.get("truncated") else "")
+          + ("  (DAMAGED file)" if rep.get("damaged") else ""))
+    print(f"  invalid      {rep.get('invalid_records', 0)} records failed validation; "
+          f"{rep.get('unreadable_chunks', 0)} chunks unreadable, "
+          f"{rep.get('missing_messages', 0)} messages unreadable, "
+          f"{rep.get('trailing_bytes', 0)} bytes of trailing data")
     if "converged" in rep:
         err = rep["final_max_error"]
         print(f"  converged    {'yes' if rep['converged'] else 'no'} "
