@@ -357,8 +357,9 @@ def _utf8(path: Path, shown: str) -> str:
 
 
 class ScenarioFile:
-    """A scenario: a file, or a shipped scenario's name (``scene_b``). Returns the text as
-    given; the command loads and validates the content (``control.problem``)."""
+    """A scenario: a file, or a shipped scenario's name (``scene_b``), readable JSON (see
+    :func:`read_json`). Returns the text as given; the command validates the scenario
+    itself (``control.problem``: the geometry, the agents)."""
 
     kind = "scenario"
 
@@ -374,6 +375,7 @@ class ScenarioFile:
                 raise UsageError(f"{s}: cannot read: no such file, nor a shipped scenario "
                                  f"({', '.join(names())})")
             _check_input(p, s)
+            read_json(p)  # not UTF-8, nested too deep, not JSON: named with the option
         except UsageError as exc:
             _fail(str(exc))
         return s

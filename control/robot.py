@@ -211,6 +211,18 @@ def agent_problem(problem, margin: float):
 
 
 # -- command-line options (one format, parsed here, as control.options does) -------------
+def _delay(text):
+    """``--delay`` as argparse reads it: its form and sign now (the ticks are converted
+    with the scenario's dt later); returns the text."""
+    import argparse
+
+    try:
+        parse_delay(text, dt=1.0)
+    except OptionError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--delay: ")) from None
+    return text
+
+
 def _float(name: str, *, minimum: float | None = None, strict: bool = False):
     import argparse
 
@@ -267,7 +279,7 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
         n = ap.add_argument_group("a lossy, late network (position messages between agents)")
         n.add_argument("--loss", type=_float("--loss", minimum=0), default=0.0, metavar="P",
                        help="each position message is lost with probability P")
-        n.add_argument("--delay", default="0", metavar="MSms|TICKSt",
+        n.add_argument("--delay", default="0", metavar="MSms|TICKSt", type=_delay,
                        help="each position message is late by a uniform random time up to "
                             "this: 150ms, or 2t (ticks of the scenario's dt)")
         n.add_argument("--fault-seed", type=nonnegative_int, default=0,
