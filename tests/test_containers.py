@@ -2,6 +2,7 @@
 for real: .ci/containers_test.py.)"""
 
 import re
+from pathlib import Path
 import shlex
 from importlib.metadata import version
 
@@ -89,7 +90,32 @@ def test_compose_services_images_commands_env():
     assert ids == set(range(n))
 
 
-def test_commands_parse_with_the_real_parsers():
+def _parse_on_host(parser, cmd, tmp_path):
+    """Parse a service's command line with the real parser, which checks that its files
+    exist: the container's paths (/app, /run/secrets, /out, /secure) are mapped onto this
+    host first (the mounts). Returns the arguments with the container's paths put back."""
+    back = {}
+
+    def host(arg):
+        for root, where in (("/app/", ROOT), ("/run/secrets/", tmp_path / "secrets"),
+                            ("/out/", tmp_path / "out"), ("/secure/", tmp_path / "secure")):
+            if arg.startswith(root):
+                f = Path(where) / arg.removeprefix(root)
+                f.parent.mkdir(parents=True, exist_ok=True)
+                if root in ("/run/secrets/", "/secure/") and not f.exists():
+                    f.write_text("{}\n")
+                back[str(f)] = arg
+                return str(f)
+        return arg
+
+    args = parser.parse_args([host(a) for a in cmd])
+    for k, v in vars(args).items():
+        if isinstance(v, str) and v in back:
+            setattr(args, k, back[v])
+    return args
+
+
+def test_commands_parse_with_the_real_parsers(tmp_path):
     from viscover.agentd.daemon import build_parser as agent_parser
     from viscover.worldsim.daemon import build_parser as world_parser
 
@@ -98,7 +124,7 @@ def test_commands_parse_with_the_real_parsers():
         if name == "router":
             continue
         parser = world_parser() if name == "worldsim" else agent_parser()
-        args = parser.parse_args(svc["command"][1:])
+        args = _parse_on_host(parser, svc["command"][1:], tmp_path)
         assert args.run == "compose"
 
 
@@ -120,7 +146,7 @@ def test_dockerfile_installs_the_project_with_console_scripts():
     assert {"agentd", "worldsim", "viscover"} <= set(scripts)
 
 
-def test_secure_compose_mounts_configs_and_uses_tls():
+def test_secure_compose_mounts_configs_and_uses_tls(tmp_path):
     doc = yaml.safe_load(compose_yaml("scenarios/scene_b.json", 4, secure=True))
     router = doc["services"]["router"]
     assert router["command"][:2] == ["-c", "/secure/router.json5"]
@@ -134,7 +160,8 @@ def test_secure_compose_mounts_configs_and_uses_tls():
         cmd = svc["command"]
         assert cmd[cmd.index("--zenoh-config") + 1] == "/secure/client.json5"
         if name != "worldsim":
-            assert agent_parser().parse_args(cmd[1:]).zenoh_config == "/secure/client.json5"
+            args = _parse_on_host(agent_parser(), cmd[1:], tmp_path)
+            assert args.zenoh_config == "/secure/client.json5"
 
 
 def test_daemons_fill_the_config_template_with_their_identity(tmp_path):
@@ -167,7 +194,7 @@ def test_each_service_reads_its_own_key_file_from_a_secret(tmp_path):
         who = "world" if name == "worldsim" else name
         assert svc["secrets"] == [f"viscover_{who}"]
         parser = world_parser() if name == "worldsim" else agent_parser()
-        args = parser.parse_args(split_command(svc["command"])[1:])
+        args = _parse_on_host(parser, split_command(svc["command"])[1:], tmp_path)
         assert args.key_file == f"/run/secrets/viscover_{who}" and not args.insecure
         file = doc["secrets"][f"viscover_{who}"]["file"]
         assert file == str(tmp_path / "keys" / f"{who}.json")
