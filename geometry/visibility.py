@@ -44,8 +44,16 @@ _ANGLE_MERGE = 1e-12
 _SLIVER = 1e-9
 #: A wedge side measured from p is used when it narrows the wedge by less than this.
 _SIDE_AGREES = 0.1
+#: Ring vertices closer than this fraction of tol to their predecessor are one vertex
+#: (the same point computed two ways). Not tol itself: a corner next to an event less
+#: than tol / r away was dropped, cutting O(tol x wall) off the cell (1e-9 of it).
+_DEDUPE = 1e-6
 #: Sweeps with at most this many (interval, edge) pairs test every pair at once.
 _DENSE_PAIRS = 4096
+#: d @ _NORMAL is (d_y, -d_x).
+_NORMAL = np.array([[0.0, -1.0], [1.0, 0.0]])
+#: Event angles every sweep has, so that no interval is wider than pi / 3.
+_FIXED = (-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3)
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -54,12 +62,21 @@ class OutsideFreeSpaceError(ValueError):
 
 def point_segment_distance(p, a, b) -> np.ndarray:
     """Euclidean distance from point ``p`` to each segment ``[a_k, b_k]`` (vectorised)."""
-    d = b - a
-    w = p - a
+    a = np.asarray(a, dtype=float)
+    d = np.asarray(b, dtype=float) - a
     dd = np.einsum("ij,ij->i", d, d)
-    t = np.clip(np.einsum("ij,ij->i", w, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    c = a + t[:, None] * d
-    return np.hypot(c[:, 0] - p[0], c[:, 1] - p[1])
+    return _segment_distance(a - p, d, np.where(dd > 0, dd, 1.0))
+
+
+def _segment_distance(rel_a, d, dd) -> np.ndarray:
+    """Distance from the origin to each segment rel_a + t d, t in [0, 1] (``dd`` = |d|^2,
+    1 for a zero-length one). The brute-force view and the local cells both call this
+    on the same numbers (rows of ``Environment.edge_table``), so they call the same
+    edges incident to p and clamp hits to the same distances."""
+    rx, ry = rel_a[:, 0], rel_a[:, 1]
+    dx, dy = d[:, 0], d[:, 1]
+    t = np.minimum(np.maximum((rx * dx + ry * dy) / -dd, 0.0), 1.0)
+    return np.hypot(rx + t * dx, ry + t * dy)
 
 
 def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, float]]:
@@ -76,6 +93,7 @@ def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, f
     def following(k: int) -> int:
         return int(np.flatnonzero(prev == k)[0])
 
+    reflex = env.edge_reflex
     wedges: list[tuple[float, float]] = []
     seen_vertices: set[int] = set()
     for k in sorted(inc):
@@ -86,18 +104,21 @@ def _wedges_at(env: Environment, p, incident, tol: float) -> list[tuple[float, f
         else:
             # p inside edge k: the half-plane from the direction of b[k] to that of a[k]
             along = math.atan2(b[k][1] - a[k][1], b[k][0] - a[k][0])
-            wedges.append(_wedge(p, along, along + math.pi, b[k], a[k]))
+            wedges.append(_wedge(p, along, along + math.pi, b[k], a[k],
+                                 not reflex[following(k)], not reflex[k]))
             continue
         if vertex_edge in seen_vertices:
             continue
         seen_vertices.add(vertex_edge)
         v, out_end, in_end = a[vertex_edge], b[vertex_edge], a[prev[vertex_edge]]
         wedges.append(_wedge(p, math.atan2(out_end[1] - v[1], out_end[0] - v[0]),
-                             math.atan2(in_end[1] - v[1], in_end[0] - v[0]), out_end, in_end))
+                             math.atan2(in_end[1] - v[1], in_end[0] - v[0]), out_end, in_end,
+                             not reflex[following(vertex_edge)], not reflex[prev[vertex_edge]]))
     return wedges
 
 
-def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]:
+def _wedge(p, out_v: float, in_v: float, out_end, in_end, out_convex: bool = False,
+           in_convex: bool = False) -> tuple[float, float]:
     """The wedge of directions entering Q_delta at a boundary point, from ``out_v``
     counter-clockwise to ``in_v`` (the directions of its sides, from the vertex or along
     the edge), as (start, sweep).
@@ -108,18 +129,30 @@ def _wedge(p, out_v: float, in_v: float, out_end, in_end) -> tuple[float, float]
     (1e-9 rad for p 1e-7 along an edge, 3.6e-6 rad next to an edge 1e-5 long), and a ray
     in the sliver between them, covered by no edge, slipped past the corner into the
     outside. The narrower side either coincides with the event angle or puts the sliver
-    outside the wedge (seen as nothing)."""
+    outside the wedge (seen as nothing).
+
+    A far endpoint that is a convex vertex (``out_convex``/``in_convex``) always narrows
+    the side, by however much: past it the next edge turns into the free side, so the
+    directions between pass outside it. (p 4.4e-9 outside an edge and 9.7e-9 from its
+    convex end, just farther than tol: the side measured from p was 0.47 rad narrower,
+    and with a range the rays between, meeting no wall, saw 2 r of the outside.) Past a
+    reflex one the free space goes on, so only a narrowing below ``_SIDE_AGREES`` is
+    taken there."""
     out_p = math.atan2(out_end[1] - p[1], out_end[0] - p[0])
     in_p = math.atan2(in_end[1] - p[1], in_end[0] - p[0])
     d_out = _signed_gap(out_p, out_v)
     d_in = _signed_gap(in_p, in_v)
-    start = out_p if 0.0 < d_out < _SIDE_AGREES else out_v
-    end = in_p if -_SIDE_AGREES < d_in < 0.0 else in_v
+    full = (in_v - out_v) % _TWO_PI
+    start = out_p if 0.0 < d_out < (full if out_convex else _SIDE_AGREES) else out_v
+    end = in_p if -(full if in_convex else _SIDE_AGREES) < d_in < 0.0 else in_v
     if abs(d_out) < 1e-15:
         start = out_p  # the same direction: take the event angle's own value
     if abs(d_in) < 1e-15:
         end = in_p
-    return start, (end - start) % _TWO_PI
+    sweep = (end - start) % _TWO_PI
+    if _signed_gap(start, out_v) + _signed_gap(in_v, end) >= full:
+        sweep = 0.0  # both sides narrowed past each other: no direction enters
+    return start, sweep
 
 
 def _signed_gap(x: float, y: float) -> float:
@@ -153,6 +186,7 @@ def _ranges(starts: np.ndarray, stops: np.ndarray, n_owners: int | None = None):
 def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | None = None):
     """One angular sweep over the front-facing edges [a, b]; returns (vertices, hit).
 
+    ``p`` None means the origin (a local cell's frame: no subtraction, no addition).
     ``seg_dist`` holds each edge's distance from ``p`` (the nearest a hit can be).
     ``hit[i]`` is the edge seen in interval ``i`` (between vertices ``2i`` and ``2i+1``),
     -1 where nothing is seen.
@@ -174,126 +208,160 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     """
     n_all = len(a)
     n_walls = n_all if n_walls is None else n_walls
-    rel_a = a - p
-    rel_b = b - p
-    th_a = np.arctan2(rel_a[:, 1], rel_a[:, 0])
-    th_b = np.arctan2(rel_b[:, 1], rel_b[:, 0])
-    fixed = [-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3]
+    origin = p is None
+    ab = np.concatenate((a, b))
+    rel = ab if origin else ab - p
+    th = np.arctan2(rel[:, 1], rel[:, 0])
+    th_a, th_b = th[:n_all], th[n_all:]
+    fixed = list(_FIXED)
     for start, sweep in wedges:
-        fixed += [start, start + sweep]
-    # Voronoi edges chain head to tail: their start angles are all their events
-    wall_ang = _merge_angles(np.concatenate([th_a[:n_walls], th_b[:n_walls], fixed]))
-    ang = wall_ang if n_walls == n_all else _merge_angles(np.concatenate([wall_ang,
-                                                                          th_a[n_walls:]]))
-    lo = ang
-    hi = np.append(ang[1:], ang[0] + _TWO_PI)
-    mid = 0.5 * (lo + hi)
-    n_int = len(lo)
-    cos_lo, sin_lo = np.cos(lo), np.sin(lo)
-    cos_hi, sin_hi = np.cos(hi), np.sin(hi)
-    t_lo = np.full(n_int, far)
-    t_hi = np.full(n_int, far)
-    hit = np.full(n_int, -1)
-    wall_seen = np.zeros(n_int, dtype=bool)
+        fixed += [_wrap(start), _wrap(start + sweep)]
+    if n_walls == n_all:
+        ang = wall_ang = _merge_angles(np.concatenate((th, fixed)))
+    else:
+        wall_ang = _merge_angles(np.concatenate((th_a[:n_walls], th_b[:n_walls], fixed)))
+        ang = _merge_angles(np.concatenate((wall_ang, th_a[n_walls:])))
+    n_int = len(ang)
+    hi = np.concatenate((ang[1:], (ang[0] + _TWO_PI,)))
+    mid = 0.5 * (ang + hi)
+    lm = np.concatenate((ang, mid))
+    trig = np.empty((2 * n_int, 2))  # rows (cos, sin): starts, then midpoints
+    np.cos(lm, out=trig[:, 0])
+    np.sin(lm, out=trig[:, 1])
+    cs, sn = trig[:, 0], trig[:, 1]
+    cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
+    # an interval's end ray is the next one's start ray (the same direction, not
+    # cos(a + 2 pi)): [start rays | end rays]
+    cos2 = np.concatenate((cos_lo, cos_lo[1:], cos_lo[:1]))
+    sin2 = np.concatenate((sin_lo, sin_lo[1:], sin_lo[:1]))
+    wall_seen = None
     if n_all:
+        rel_a, rel_b = rel[:n_all], rel[n_all:]
         e = rel_b - rel_a
         cae = rel_a[:, 0] * e[:, 1] - rel_a[:, 1] * e[:, 0]
-        # a hit on edge k lies between these distances from p; clamping to them keeps a
-        # ray nearly parallel to an edge's line (whose intersection is ill-conditioned)
-        # on the edge instead of hundreds of units away
         t_min = seg_dist
-        t_max = np.maximum(np.hypot(rel_a[:, 0], rel_a[:, 1]), np.hypot(rel_b[:, 0], rel_b[:, 1]))
+        r_ab = np.hypot(rel[:, 0], rel[:, 1])
+        r_a, r_b = r_ab[:n_all], r_ab[n_all:]
+        t_max = np.maximum(r_a, r_b)
         # a front-facing edge subtends less than pi; a tiny negative difference (a
         # micro-edge or a nearly radial one) must give span 0, not 2 pi
-        span = np.clip(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0, math.pi)
-        s0 = lo[0] + np.mod(th_a - lo[0], _TWO_PI)
-        s1 = s0 + span
+        s0 = np.mod(th_a - ang[0], _TWO_PI) + ang[0]
+        s1 = s0 + np.maximum(np.mod(th_b - th_a + math.pi, _TWO_PI) - math.pi, 0.0)
         i0 = np.searchsorted(mid, s0, side="right")
-        i1 = np.searchsorted(mid, s1, side="left")
-        j1 = np.searchsorted(mid, s1 - _TWO_PI, side="left")
-        cos_mid, sin_mid = np.cos(mid), np.sin(mid)
+        i01 = np.searchsorted(mid, np.concatenate((s1, s1 - _TWO_PI)), side="left")
+        i1, j1 = i01[:n_all], i01[n_all:]
         if n_int * n_all <= _DENSE_PAIRS:
             # few rays and edges: every pair at once (fewer numpy calls than the ranges)
             k = np.arange(n_int)[:, None]
             covered = ((k >= i0) & (k < i1)) | (k < j1)
-            den = cos_mid[:, None] * e[:, 1] - sin_mid[:, None] * e[:, 0]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = cae / den
-            t = np.where(covered & (den != 0) & (t > 0), np.clip(t, t_min, t_max), np.inf)
-            if n_walls < n_all:
-                wall_seen = np.isfinite(t[:, :n_walls]).any(axis=1)
+            # cos e_y - sin e_x for every (ray, edge): one product with the edges' normals
+            den = trig[n_int:] @ (e @ _NORMAL).T
+            # a ray parallel to an edge (den 0) gives t = 0, which is no hit
+            t = cae / np.where(den != 0, den, np.inf)
+            t = np.where(covered & (t > 0), np.minimum(np.maximum(t, t_min), t_max), np.inf)
             best = t.argmin(axis=1)
-            best_t = t[np.arange(n_int), best]
-            hit_ray = np.flatnonzero(np.isfinite(best_t))
-            hit_edge, hit_t = best[hit_ray], best_t[hit_ray]
+            best_t = t[k[:, 0], best]
         else:
             ray, edge = _ranges(np.concatenate([i0, np.zeros_like(j1)]),
                                 np.concatenate([i1, j1]), n_all)
             den = cos_mid[ray] * e[edge, 1] - sin_mid[ray] * e[edge, 0]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = cae[edge] / den
-            t = np.where((den != 0) & (t > 0), np.clip(t, t_min[edge], t_max[edge]), np.inf)
-            ok = np.isfinite(t)
-            wall_seen[ray[ok & (edge < n_walls)]] = True
+            t = cae[edge] / np.where(den != 0, den, np.inf)  # parallel: t = 0, no hit
+            t = np.where(t > 0, np.minimum(np.maximum(t, t_min[edge]), t_max[edge]), np.inf)
+            ok = t < np.inf
             order = np.lexsort((t, ray))
             ray_s = ray[order]
-            first = np.ones(len(ray_s), dtype=bool)
-            first[1:] = ray_s[1:] != ray_s[:-1]
+            first = np.concatenate(((True,), ray_s[1:] != ray_s[:-1]))
             sel = order[first]
             sel = sel[ok[sel]]
-            hit_ray, hit_edge, hit_t = ray[sel], edge[sel], t[sel]
-        if len(hit_ray):
-            hit[hit_ray] = hit_edge
-            # the interval's bounding rays meet the edge's line at exact intersections
-            he2 = np.tile(hit_edge, 2)
-            cos_b = np.concatenate([cos_lo[hit_ray], cos_hi[hit_ray]])
-            sin_b = np.concatenate([sin_lo[hit_ray], sin_hi[hit_ray]])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = cae[he2] / (cos_b * e[he2, 1] - sin_b * e[he2, 0])
-            tt = np.clip(tt, t_min[he2], t_max[he2])
-            tt = np.where(np.isfinite(tt), tt, np.tile(hit_t, 2))
-            m = len(hit_ray)
-            t_lo[hit_ray] = tt[:m]
-            t_hi[hit_ray] = tt[m:]
-    if n_walls == n_all:
-        wall_seen = hit >= 0
+            best = np.zeros(n_int, dtype=np.intp)
+            best[ray[sel]] = edge[sel]
+            best_t = np.empty(n_int)
+            best_t.fill(np.inf)
+            best_t[ray[sel]] = t[sel]
+        seen = best_t < np.inf
+        hit = np.where(seen, best, -1)
+        # the interval's bounding rays meet its edge's line at exact intersections
+        # (computed for every interval, kept where it sees an edge)
+        he2 = np.concatenate((best, best))
+        den2 = cos2 * e[he2, 1] - sin2 * e[he2, 0]
+        tt = cae[he2] / np.where(den2 != 0, den2, np.nan)  # parallel: the mid-ray's t
+        tt = np.minimum(np.maximum(tt, t_min[he2]), t_max[he2])
+        tt = np.where(np.isfinite(tt), tt, np.concatenate((best_t, best_t)))
+        # a bounding ray at the edge's own end meets it there: seen from p 2e-8 off its
+        # line, the intersection of a ray along the edge was 4e-8 past its end, past a
+        # convex corner and 1.6e-8 outside Q_delta
+        at_end = np.abs(np.mod(np.concatenate((ang, hi)) - np.concatenate((th_a[best], th_b[best]))
+                               + math.pi, _TWO_PI) - math.pi) <= _ANGLE_MERGE
+        if at_end.any():
+            tt = np.where(at_end, np.concatenate((r_a[best], r_b[best])), tt)
+        tt = np.where(np.concatenate((seen, seen)), tt, far)
+    else:
+        hit = np.full(n_int, -1)
+        tt = np.full(2 * n_int, float(far))
+        seen = hit >= 0
     # a sliver no wall covers exists only by fp noise (the same point's angle computed
     # two ways): nothing is seen through it, whatever the range or the region
     if n_walls == n_all:
-        narrow = (hi - lo) < _SLIVER
+        narrow = (hi - ang) < _SLIVER
     else:
-        k = np.searchsorted(wall_ang, mid, side="right")
-        w_hi = np.append(wall_ang, wall_ang[0] + _TWO_PI)[k]
-        w_lo = np.concatenate([[wall_ang[-1] - _TWO_PI], wall_ang])[k]
-        narrow = (w_hi - w_lo) < _SLIVER
-    blind = (narrow & ~wall_seen) | ~_in_wedges(mid, wedges)
-    t_lo[blind] = 0.0
-    t_hi[blind] = 0.0
-    hit[blind] = -1
-    pts = np.empty((2 * n_int, 2))
-    pts[0::2, 0] = p[0] + t_lo * cos_lo
-    pts[0::2, 1] = p[1] + t_lo * sin_lo
-    pts[1::2, 0] = p[0] + t_hi * cos_hi
-    pts[1::2, 1] = p[1] + t_hi * sin_hi
+        gaps = np.concatenate((wall_ang[1:], (wall_ang[0] + _TWO_PI,))) - wall_ang
+        if (gaps < _SLIVER).any():
+            k = np.searchsorted(wall_ang, mid, side="right")
+            w_all = np.concatenate(((wall_ang[-1] - _TWO_PI,), wall_ang,
+                                    (wall_ang[0] + _TWO_PI,)))
+            narrow = (w_all[k + 1] - w_all[k]) < _SLIVER
+        else:
+            narrow = None
+    blind = None
+    if narrow is not None and narrow.any():
+        if n_walls == n_all:
+            wall_seen = seen
+        elif n_int * n_all <= _DENSE_PAIRS:
+            wall_seen = (t[:, :n_walls] < np.inf).any(axis=1)
+        else:
+            wall_seen = np.zeros(n_int, dtype=bool)
+            wall_seen[ray[ok & (edge < n_walls)]] = True
+        blind = narrow & ~wall_seen
+    if wedges:
+        out = ~_in_wedges(mid, wedges)
+        blind = out if blind is None else blind | out
+    if blind is not None and blind.any():
+        tt[np.concatenate((blind, blind))] = 0.0
+        hit[blind] = -1
+    pts = np.empty((n_int, 2, 2))
+    pts[:, :, 0] = (tt * cos2).reshape(2, n_int).T
+    pts[:, :, 1] = (tt * sin2).reshape(2, n_int).T
+    pts = pts.reshape(-1, 2)
+    if not origin:
+        pts += p
     return pts, hit
 
 
 def _merge_angles(ang: np.ndarray) -> np.ndarray:
-    """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped."""
-    ang = np.sort(np.mod(ang + math.pi, _TWO_PI) - math.pi)
-    keep = np.ones(len(ang), dtype=bool)
-    keep[1:] = np.diff(ang) > _ANGLE_MERGE
-    ang = ang[keep]
+    """Sorted angles in [-pi, pi), those closer than _ANGLE_MERGE to the previous dropped.
+
+    The input must lie in [-pi, pi] (arctan2's range; other angles go through
+    :func:`_wrap` first): an angle is kept as it is, not as (a + pi) mod 2 pi - pi, which
+    is an ulp of pi away from it, so an event is the very angle of its endpoint."""
+    ang = np.sort(ang)
+    if ang[-1] >= math.pi:  # pi itself is -pi
+        ang = np.concatenate((ang[ang >= math.pi] - _TWO_PI, ang[ang < math.pi]))
+    ang = ang[np.concatenate(((True,), ang[1:] - ang[:-1] > _ANGLE_MERGE))]
     if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
         ang = ang[:-1]
     return ang
 
 
+def _wrap(angle: float) -> float:
+    """An angle in [-pi, pi) (as numpy's mod would give it)."""
+    return (angle + math.pi) % _TWO_PI - math.pi
+
+
 def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
     """Which ring vertices to keep: those more than tol from their predecessor (one, at
     least)."""
-    step = np.hypot(*(pts - np.roll(pts, 1, axis=0)).T)
-    keep = step > tol
+    step = pts - np.concatenate((pts[-1:], pts[:-1]))
+    keep = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] > tol * tol
     if not keep.any():
         keep[0] = True
     return keep
@@ -317,8 +385,9 @@ class _View:
 
     def __init__(self, env: Environment, p, idx: np.ndarray):
         tol = env.tol
-        a, b = env.edge_a[idx], env.edge_b[idx]
-        dist = point_segment_distance(p, a, b)
+        rows = env.edge_table[idx]
+        a, b = rows[:, 0:2], rows[:, 2:4]
+        dist = _segment_distance(a - p, rows[:, 4:6], rows[:, 8])
         incident = dist <= tol
         if incident.any():
             self.wedges = _wedges_at(env, p, idx[incident], tol)
@@ -337,16 +406,15 @@ class _View:
         # block the thin span they cover, and the sweep clamps every hit to the edge's
         # own distances from p, so fp noise cannot put a hit at t ~ 0 (that collapsed
         # whole intervals onto p) nor hundreds of units away.
-        e = b - a
-        cross = e[:, 0] * (p[1] - a[:, 1]) - e[:, 1] * (p[0] - a[:, 0])
-        elen = np.hypot(e[:, 0], e[:, 1])
-        self.front = cross > -tol * np.maximum(elen, 1e-300)
+        rel = a - p
+        cross = rel[:, 0] * rows[:, 6] + rel[:, 1] * rows[:, 7]
+        self.front = cross > -rows[:, 10]
         self.idx, self.a, self.b, self.dist, self.incident = idx, a, b, dist, incident
 
 
 def _checked_point(env: Environment, p) -> np.ndarray:
     p = np.asarray(p, dtype=float).reshape(2)
-    if not np.all(np.isfinite(p)):
+    if not (math.isfinite(p[0]) and math.isfinite(p[1])):
         raise ValueError(f"query point must be finite, got {p.tolist()}")
     if env.n_edges == 0:
         raise OutsideFreeSpaceError("Q_delta is empty")
@@ -392,4 +460,4 @@ def visibility_polygon(env: Environment, p, *, max_range: float | None = None) -
         candidates &= view.dist <= max_range
     pts, _ = _sweep(p, view.a[candidates], view.b[candidates], view.wedges, far,
                     view.dist[candidates])
-    return _dedupe_ring(pts, env.tol)
+    return _dedupe_ring(pts, _DEDUPE * env.tol)

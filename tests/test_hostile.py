@@ -5,6 +5,7 @@ counted; with and without the zenoh ACL, and against a rogue holding one agent's
 
 import json
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -71,7 +72,7 @@ def _check_held(ref, att, rogue, mcap):
     assert att["recorder"]["junk"] >= 20 and att["recorder"]["oversized"] >= 5  # zenoh may drop a few big puts
     assert att["recorder"]["unauthenticated"] > 0
     assert att["recorder"]["duplicates"] > 0                 # the replays, recorded once
-    assert att["recorder"]["recorded"] == ref["recorder"]["recorded"]
+    assert _without_stats(att, mcap) == ref["recorded_without_stats"]  # the run, none of the rogue's
     # the recording holds the run, not the noise
     log = read_run(mcap)
     assert {r.kind for r in log.records} <= {"state", "cmd", "pos", "stats", "disc", "world",
@@ -85,9 +86,16 @@ def _check_held(ref, att, rogue, mcap):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The undisturbed run (open router, default keys)."""
-    s, _, _ = _run(tmp_path_factory.mktemp("ref"), "ref")
+    s, _, mcap = _run(tmp_path_factory.mktemp("ref"), "ref")
     assert s["authentication"] == "agent" and s["ticks"] == STEPS
+    s["recorded_without_stats"] = _without_stats(s, mcap)
     return s
+
+
+def _without_stats(summary, mcap) -> int:
+    """Messages recorded, less the agents' stats: an agent whose counters moved after its
+    last stats (it counted a rogue's messages) sends one more on exit."""
+    return summary["recorder"]["recorded"] - sum(1 for _ in read_run(mcap).by_kind("stats"))
 
 
 def test_an_outsider_on_an_open_router_changes_nothing(tmp_path, reference):
@@ -153,6 +161,17 @@ def test_with_the_zenoh_acl_too(tmp_path):
     assert att["recorder"]["junk"] == 0 and att["recorder"]["unauthenticated"] == 0
 
 
+def _cmdline_after_exec(pid: int, timeout: float = 20.0) -> bytes:
+    """The daemon's command line, once it has one: just after the fork, /proc still shows
+    the parent's (pytest's) until the child has exec'd."""
+    deadline = time.monotonic() + timeout
+    while True:
+        line = open(f"/proc/{pid}/cmdline", "rb").read()
+        if b"agentd" in line or b"worldsim" in line or time.monotonic() > deadline:
+            return line
+        time.sleep(0.02)
+
+
 def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path, capfd):
     d = scenario_dict("scene_a_convex")
     path = tmp_path / "s.json"
@@ -163,7 +182,7 @@ def test_key_material_stays_out_of_command_lines_logs_and_the_recording(tmp_path
     secrets_hex = set()
     try:
         with launch:
-            cmdlines = [open(f"/proc/{p.pid}/cmdline", "rb").read()
+            cmdlines = [_cmdline_after_exec(p.pid)
                         for p in [launch.world, *launch.agents.values()]]
             for f in sorted(launch.summary_path.parent.glob("key-*.json")):
                 doc = json.loads(f.read_text())
