@@ -226,16 +226,16 @@ class Launch:
         return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
 
     def start_agent(self, i: int) -> subprocess.Popen:
-        proc = self._spawn(self.agent_command(i))
-        self.agents[i] = proc
+        cmd = self.agent_command(i)
+        with _held_sigint(reraise=True):  # not between the fork and knowing the child
+            proc = self.agents[i] = self._spawn(cmd)
         return proc
 
     def __enter__(self):
         try:
             return self._start()
         except BaseException:  # Ctrl-C or a failure half way: stop what was started
-            with _no_sigint():
-                self.__exit__(None, None, None)
+            self.__exit__(None, None, None)
             raise
 
     def _start(self):
@@ -251,7 +251,9 @@ class Launch:
                 self._router_cm = None
                 raise LaunchError(f"the embedded zenoh router did not start: "
                                   f"{' '.join(str(exc).split())[:300]}") from None
-        self.world = self._spawn(self.world_command())
+        cmd = self.world_command()
+        with _held_sigint(reraise=True):
+            self.world = self._spawn(cmd)
         for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
             self.start_agent(i)
         return self
@@ -287,7 +289,7 @@ class Launch:
                 p.wait(timeout=5)
 
     def __exit__(self, *exc):
-        with _no_sigint():  # a second Ctrl-C must not leave the children running
+        with _held_sigint(reraise=False):  # a Ctrl-C now must not leave children running
             try:
                 self.stop()
             finally:
@@ -320,17 +322,23 @@ class Launch:
 
 
 @contextlib.contextmanager
-def _no_sigint():
-    """Ctrl-C is held while the children are stopped (main thread only; elsewhere a
-    no-op): it is acted on once, after."""
+def _held_sigint(*, reraise: bool):
+    """Ctrl-C is held for the block (main thread only; elsewhere a no-op) and acted on
+    after it: raised then when ``reraise``, else dropped (the block was the stop it asks
+    for). A Python-level handler, not a signal mask: zenoh's threads would take a
+    process-wide SIGINT that the main thread blocks, and a mask would be inherited by the
+    children forked inside the block."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    got = []
+    old = signal.signal(signal.SIGINT, lambda *_: got.append(True))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.signal(signal.SIGINT, old)
+    if got and reraise:
+        raise KeyboardInterrupt
 
 
 def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int | None = None,
