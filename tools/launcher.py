@@ -14,6 +14,7 @@ launch's private temporary folder, removed at the end); a child gets the file's 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -34,7 +35,11 @@ from viscover.control.robot import NetFaults, RobotModel, lossy_tick_timeout, ro
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 
-__all__ = ["RunOptions", "Launch", "run_distributed"]
+__all__ = ["RunOptions", "Launch", "LaunchError", "run_distributed"]
+
+
+class LaunchError(RuntimeError):
+    """The run could not be started (the embedded router did not open, say); one line."""
 
 log = logging.getLogger("viscover.run")
 
@@ -214,20 +219,41 @@ class Launch:
                 cmd += ["--sensor-range", str(o.sensor_range)]
         return cmd
 
+    def _spawn(self, cmd) -> subprocess.Popen:
+        # its own session: a Ctrl-C on the terminal reaches the launcher only, which stops
+        # the children in order (worldsim first, so the MCAP is finished); a child that got
+        # it while still importing would print a KeyboardInterrupt traceback
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
+
     def start_agent(self, i: int) -> subprocess.Popen:
-        proc = subprocess.Popen(self.agent_command(i), stdin=subprocess.DEVNULL)
-        self.agents[i] = proc
+        cmd = self.agent_command(i)
+        with _held_sigint(reraise=True):  # not between the fork and knowing the child
+            proc = self.agents[i] = self._spawn(cmd)
         return proc
 
     def __enter__(self):
+        try:
+            return self._start()
+        except BaseException:  # Ctrl-C or a failure half way: stop what was started
+            self.__exit__(None, None, None)
+            raise
+
+    def _start(self):
         if self.opts.connect:
             self.endpoint = self.opts.connect[0]
             self.router_session = None
         else:
             self._router_cm = open_router(config_file=self.opts.router_config,
                                           scheme=self.opts.listen_scheme)
-            self.endpoint, self.router_session = self._router_cm.__enter__()
-        self.world = subprocess.Popen(self.world_command(), stdin=subprocess.DEVNULL)
+            try:
+                self.endpoint, self.router_session = self._router_cm.__enter__()
+            except zenoh.ZError as exc:  # a config zenoh parsed but cannot run with
+                self._router_cm = None
+                raise LaunchError(f"the embedded zenoh router did not start: "
+                                  f"{' '.join(str(exc).split())[:300]}") from None
+        cmd = self.world_command()
+        with _held_sigint(reraise=True):
+            self.world = self._spawn(cmd)
         for i in (self.opts.agent_ids if self.opts.agent_ids is not None else range(self.n)):
             self.start_agent(i)
         return self
@@ -263,13 +289,15 @@ class Launch:
                 p.wait(timeout=5)
 
     def __exit__(self, *exc):
-        try:
-            self.stop()
-        finally:
-            if hasattr(self, "_observer"):
-                self._observer.close()
-            if self._router_cm is not None:
-                self._router_cm.__exit__(None, None, None)
+        with _held_sigint(reraise=False):  # a Ctrl-C now must not leave children running
+            try:
+                self.stop()
+            finally:
+                if hasattr(self, "_observer"):
+                    self._observer.close()
+                if self._router_cm is not None:
+                    cm, self._router_cm = self._router_cm, None
+                    cm.__exit__(None, None, None)
         return False
 
     def wait_world(self, timeout: float | None = None) -> int:
@@ -291,6 +319,26 @@ class Launch:
 
     def cleanup(self):
         self._tmp.cleanup()
+
+
+@contextlib.contextmanager
+def _held_sigint(*, reraise: bool):
+    """Ctrl-C is held for the block (main thread only; elsewhere a no-op) and acted on
+    after it: raised then when ``reraise``, else dropped (the block was the stop it asks
+    for). A Python-level handler, not a signal mask: zenoh's threads would take a
+    process-wide SIGINT that the main thread blocks, and a mask would be inherited by the
+    children forked inside the block."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = signal.signal(signal.SIGINT, lambda *_: got.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if got and reraise:
+        raise KeyboardInterrupt
 
 
 def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int | None = None,
