@@ -567,36 +567,38 @@ class HostPort:
         return (host, int(port)) if self.as_tuple else str(text)
 
 
-class SpawnSpec:
+class _OptionText:
+    """An option's text checked by a parser of ``options`` (named by ``_parser``), then
+    returned as given: what the text refers to is for the command to check."""
+
+    kind = ""
+    _parser = ""
+
+    def __call__(self, text):
+        from . import options
+
+        try:
+            getattr(options, self._parser)(str(text))
+        except options.OptionError as exc:
+            flag = f"--{self.kind}"
+            _fail(str(exc).removeprefix(f"{flag}: ").removeprefix(f"{flag} "))
+        return str(text)
+
+
+class SpawnSpec(_OptionText):
     """``TICK:X,Y`` (an agent joining at TICK at (X, Y)); returns the text. Where it may
     stand (inside Q_delta) is for the command to check, with the scenario."""
 
     kind = "spawn"
-
-    def __call__(self, text):
-        from .options import OptionError, parse_spawn
-
-        try:
-            parse_spawn(str(text))
-        except OptionError as exc:
-            _fail(str(exc).removeprefix("--spawn: ").removeprefix("--spawn "))
-        return str(text)
+    _parser = "parse_spawn"
 
 
-class RetireSpec:
+class RetireSpec(_OptionText):
     """``TICK:ID`` (agent ID leaving at TICK); returns the text. Whether ID is an agent of
     the run is for the command to check, with the scenario and the spawns."""
 
     kind = "retire"
-
-    def __call__(self, text):
-        from .options import OptionError, parse_retire
-
-        try:
-            parse_retire(str(text))
-        except OptionError as exc:
-            _fail(str(exc).removeprefix("--retire: ").removeprefix("--retire "))
-        return str(text)
+    _parser = "parse_retire"
 
 
 # -- after parsing -----------------------------------------------------------------------
