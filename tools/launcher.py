@@ -246,7 +246,8 @@ class Launch:
             self._router_cm = open_router(config_file=self.opts.router_config,
                                           scheme=self.opts.listen_scheme)
             try:
-                self.endpoint, self.router_session = self._router_cm.__enter__()
+                with _held_sigint(reraise=True):
+                    self.endpoint, self.router_session = self._router_cm.__enter__()
             except zenoh.ZError as exc:  # a config zenoh parsed but cannot run with
                 self._router_cm = None
                 raise LaunchError(f"the embedded zenoh router did not start: "
@@ -327,7 +328,10 @@ def _held_sigint(*, reraise: bool):
     after it: raised then when ``reraise``, else dropped (the block was the stop it asks
     for). A Python-level handler, not a signal mask: zenoh's threads would take a
     process-wide SIGINT that the main thread blocks, and a mask would be inherited by the
-    children forked inside the block."""
+    children forked inside the block. Also around zenoh calls made on the main thread: a
+    check of pending signals inside zenoh-python may consume a KeyboardInterrupt (seen
+    once under load: a Ctrl-C just after the agents started, and the run went on to the
+    end with status 0); a handler that only records it cannot be lost that way."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -420,7 +424,8 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
 
     try:
         with launch:
-            sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick_and_act)
+            with _held_sigint(reraise=True):  # see _held_sigint: not inside zenoh's call
+                sub = launch.observer().declare_subscriber(launch.keys.tick(), _tick_and_act)
             view = None
             if bridge is not None:
                 view_codec = launch.codec()
