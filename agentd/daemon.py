@@ -131,14 +131,14 @@ def _main(argv) -> int:
     import zenoh
 
     from viscover.bus import client_config
-    from viscover.bus.config import connect_endpoints
+    from viscover.bus.config import connect_endpoints, open_client
     from viscover.bus.driver import ZenohDriver
     from viscover.bus.faults import FaultInjector
     from viscover.bus.link import router_zid
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="agent",
                          ident=args.id)
-    with zenoh.open(conf) as session:
+    with open_client(conf, connect_endpoints(args)) as session:
         core = AgentCore(pb, args.id, keys, config=config, now=time.monotonic(),
                          router_zid=router_zid(session), wall_ns=time.time_ns(), codec=codec,
                          roster=roster)

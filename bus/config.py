@@ -42,6 +42,26 @@ def _base(config_file: str | None, *, role: str | None = None,
         os.unlink(path)
 
 
+class RouterUnreachable(ConnectionError):
+    """No zenoh router answered at the endpoints; ``str()`` is one line naming them.
+    ``usage_error``: the CLI's one error path prints it as a user error (exit 2) without
+    importing this module (and zenoh) to know the class."""
+
+    usage_error = True
+
+
+def open_client(conf: zenoh.Config, endpoints) -> zenoh.Session:
+    """``zenoh.open(conf)`` for a client of ``endpoints``: a router that does not answer is
+    :class:`RouterUnreachable` (one line, for the CLI), not zenoh's error with its source
+    location."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        what = " ".join(str(exc).split(" at /")[0].split())[:200]
+        raise RouterUnreachable(f"--connect {','.join(endpoints) or '(default)'}: no zenoh "
+                                f"router answers there ({what})") from None
+
+
 def client_config(connect: list[str], *, config_file: str | None = None,
                   role: str | None = None, ident: int | None = None) -> zenoh.Config:
     """A zenoh *client* of the given router(s); multicast scouting off.

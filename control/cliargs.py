@@ -662,7 +662,7 @@ def check_overlap(outputs, inputs) -> None:
 
 _COMMON = [
     (("-q", "--quiet"), dict(action="store_true", dest="quiet",
-                             help="no progress bars or informational lines; errors only")),
+                             help="no progress bars, log or informational lines (results and errors still print)")),
     (("-v", "--verbose"), dict(action="count", dest="verbose",
                                help="more log lines (-v: INFO, -vv: DEBUG)")),
     (("--log-level",), dict(choices=LOG_LEVELS, dest="log_level",
@@ -722,7 +722,8 @@ def guarded(prog: str, body, *, argv=None, user_errors: tuple = ()) -> int:
 
     * its return value is the exit status; argparse's exits (an error, ``--help``) pass
       through as theirs;
-    * a user error (:class:`UsageError` and ``user_errors``) is one line,
+    * a user error (:class:`UsageError`, ``user_errors``, or an exception whose class says
+      ``usage_error = True``, such as an unreachable ``--connect``) is one line,
       ``PROG: error: MESSAGE``, status 2;
     * Ctrl-C (``KeyboardInterrupt``) is ``PROG: interrupted``, status 130;
     * a closed stdout (``viscover cells | head``) is status 0, silently;
@@ -758,7 +759,7 @@ def guarded(prog: str, body, *, argv=None, user_errors: tuple = ()) -> int:
             import traceback
 
             traceback.print_exc()
-        if isinstance(exc, (UsageError, *user_errors)):
+        if isinstance(exc, (UsageError, *user_errors)) or getattr(exc, "usage_error", False):
             print(f"{prog}: error: {one_line(exc)}", file=sys.stderr, flush=True)
             return 2
         print(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc)} "

@@ -31,6 +31,7 @@ from pathlib import Path
 import zenoh
 
 from viscover.bus import client_config, open_router
+from viscover.bus.config import open_client
 from viscover.control.robot import NetFaults, RobotModel, lossy_tick_timeout, robot_cli_args
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
@@ -266,7 +267,8 @@ class Launch:
         if not hasattr(self, "_observer"):
             args = self._zenoh_args("observer")
             cfg = args[args.index("--zenoh-config") + 1] if "--zenoh-config" in args else None
-            self._observer = zenoh.open(client_config([self.endpoint], config_file=cfg))
+            self._observer = open_client(client_config([self.endpoint], config_file=cfg),
+                                         [self.endpoint])
         return self._observer
 
     def stop(self, grace: float = 10.0) -> None:
@@ -332,8 +334,9 @@ def _held_sigint(*, reraise: bool):
     check of pending signals inside zenoh-python may consume a KeyboardInterrupt (seen
     once under load: a Ctrl-C just after the agents started, and the run went on to the
     end with status 0); a handler that only records it cannot be lost that way."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield  # (a run started in the background ignores Ctrl-C throughout, as it began)
         return
     got = []
     old = signal.signal(signal.SIGINT, lambda *_: got.append(True))

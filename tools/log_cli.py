@@ -133,6 +133,7 @@ def _publish(run, args) -> int:
     import zenoh
 
     from viscover.bus import client_config, open_router
+    from viscover.bus.config import open_client
 
     records = sorted(run.log.records, key=lambda r: r.log_time)
     if not records:
@@ -172,7 +173,7 @@ def _publish(run, args) -> int:
               f"({(records[-1].log_time - t0) / 1e9 / speed:.1f} s at speed {speed})")
 
     if args.connect:
-        with zenoh.open(client_config(args.connect)) as s:
+        with open_client(client_config(args.connect), args.connect) as s:
             go(s)
     else:
         with open_router() as (endpoint, s):

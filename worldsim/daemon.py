@@ -140,7 +140,7 @@ def _main(argv) -> int:
     import zenoh
 
     from viscover.bus import client_config
-    from viscover.bus.config import connect_endpoints
+    from viscover.bus.config import connect_endpoints, open_client
     from viscover.bus.driver import ZenohDriver
     from viscover.bus.link import router_zid
 
@@ -148,7 +148,7 @@ def _main(argv) -> int:
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="world",
                          ident=None)
-    with zenoh.open(conf) as session:
+    with open_client(conf, connect_endpoints(args)) as session:
         core = WorldCore(pb, keys, config=config, spawns=spawns, schedule=schedule,
                          now=time.monotonic(), router_zid=router_zid(session),
                          wall_ns=time.time_ns(), codec=codec)
