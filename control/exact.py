@@ -20,6 +20,22 @@ Where it departs from [21]:
   p + dt u ends outside the polygonal Q_delta, the next position is the closest point of
   Q_delta instead. The command says so (``projected``); simulate counts them. The
   straight chord between two ticks is not checked (simulate counts collisions with Q).
+* Optionally (``max_step``, off by default) a speed limit: the step dt u is shortened to
+  at most ``max_step``, direction kept, before the projection. With the default D the
+  frontier terms are 10-100x the cell term and 1 / 2M_i explodes for an agent that sees
+  little, so at dt = 0.1 a single step can be several units long (measured: 6.8 on the
+  office scene at dt = 0.02), crossing walls between two ticks. With ``max_step`` = delta
+  a step cannot cross a wall: every point of a chord of length <= delta between two
+  points of Q_delta is >= delta / 2 from dQ. The sweep (``viscover sweep``) uses it.
+
+``adapt_step_limit`` is an agent-local rule for ``max_step`` from one tick to the next
+(halve it when the agent's step reverses, grow it back otherwise): H_vis has kinks where
+the visibility changes combinatorially (the frontier terms jump there), and a fixed step
+chatters across them forever; with the rule the chatter dies out geometrically. The price:
+it also stops an agent in a valley of H_vis across which the gradient zig-zags (measured
+on the office scene: an agent stopped with |dH/dp| / 2M = 67 while H_vis still fell
+along the valley), so "converged" under it means that the steps vanished, not the
+gradient; the sweep reports what is left (``final_gradient_speed``).
 
 The agent's inputs are its cell and the :class:`~viscover.geometry.gradient.BisectorPieces`
 that its neighbours send it (two phases per tick: compute the cell and send the pieces,
@@ -40,7 +56,7 @@ from viscover.geometry.gradient import (BisectorPieces, GradientTerms, bisector_
 
 from .law import Command, _nearest_free
 
-__all__ = ["ExactCommand", "exact_command", "exact_commands"]
+__all__ = ["ExactCommand", "exact_command", "exact_commands", "adapt_step_limit"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,7 +65,8 @@ class ExactCommand(Command):
 
     ``centroid`` is the point the step aims at, p + velocity / k (p - dH/dp / 2M when not
     projected), so that ``error`` = |velocity| / k is the analogue of |c* - p|.
-    ``clipped`` and ``projected`` are both True when the projection acted.
+    ``clipped`` is True when the projection or the step limit acted, ``projected`` when
+    the projection did.
     """
 
     gradient: GradientTerms
@@ -58,7 +75,7 @@ class ExactCommand(Command):
 
 def exact_command(env: Environment, cell: Cell, neighbors,
                   received: Sequence[BisectorPieces], *, density: Density, penalty: float,
-                  gain: float, dt: float) -> ExactCommand:
+                  gain: float, dt: float, max_step: float | None = None) -> ExactCommand:
     """Velocity command of one agent from its cell and its neighbours' bisector pieces.
 
     Parameters
@@ -69,28 +86,41 @@ def exact_command(env: Environment, cell: Cell, neighbors,
     received : what the neighbours sent (:func:`geometry.gradient.bisector_pieces` of their
         cells, the entry for this agent); missing senders count as empty.
     density, penalty, gain, dt : keyword-only; phi, D, k and the time step (seconds).
+    max_step : keyword-only; if given (> 0), the step dt u is shortened to this length
+        (direction kept) before the projection: a speed limit max_step / dt. None (the
+        default): no limit.
     """
+    if max_step is not None and not max_step > 0:
+        raise ValueError(f"max_step must be > 0 or None, got {max_step!r}")
     terms = local_gradient(env, cell, neighbors, received, density=density, penalty=penalty)
     p = cell.position
     mass = cell.mass
     u = -gain * terms.total / (2.0 * mass) if mass > 0 else np.zeros(2)
+    limited = False
+    if max_step is not None:
+        length = float(np.hypot(*(dt * u)))
+        if length > max_step:
+            u = u * (max_step / length)
+            limited = True
     nxt = p + dt * u
     projected = bool(env.distance_to_free(nxt)[0] > 0)
     if projected:
         nxt = _nearest_free(env, nxt)
     velocity = (nxt - p) / dt
     return ExactCommand(cell=cell, centroid=p + velocity / gain, velocity=velocity,
-                        clipped=projected, gradient=terms, projected=projected)
+                        clipped=projected or limited, gradient=terms, projected=projected)
 
 
 def exact_commands(env: Environment, positions, *, density: Density, penalty: float,
                    gain: float, dt: float, sensing_range: float | None = None,
-                   hold_outside: bool = False) -> list[ExactCommand | None]:
+                   hold_outside: bool = False,
+                   max_step: float | None = None) -> list[ExactCommand | None]:
     """Every agent's :func:`exact_command`, both phases done centrally.
 
     With ``hold_outside`` an agent outside Q_delta gets ``None`` (it holds still, sends
     nothing, and stays in the others' neighbour lists); otherwise that raises
-    :class:`~viscover.geometry.OutsideFreeSpaceError`.
+    :class:`~viscover.geometry.OutsideFreeSpaceError`. ``max_step``: see
+    :func:`exact_command`.
     """
     pos = np.asarray(positions, dtype=float).reshape(-1, 2)
     cells: list[Cell | None] = []
@@ -110,5 +140,31 @@ def exact_commands(env: Environment, positions, *, density: Density, penalty: fl
             inbox[k if k < j else k + 1].append(msg)
     return [None if cell is None else
             exact_command(env, cell, np.delete(pos, i, axis=0), inbox[i], density=density,
-                          penalty=penalty, gain=gain, dt=dt)
+                          penalty=penalty, gain=gain, dt=dt, max_step=max_step)
             for i, cell in enumerate(cells)]
+
+
+def adapt_step_limit(limit: float, previous, current, *, ceiling: float,
+                     shrink: float = 0.5, grow: float = 1.2) -> float:
+    """The next tick's ``max_step`` of one agent, from the last two steps it took.
+
+    Rprop-like and local (the agent's own history only): ``limit * shrink`` when the
+    step reversed (``previous . current < 0``: the agent crossed a kink or a minimum),
+    else ``min(ceiling, limit * grow)``. A zero step counts as not reversed.
+
+    >>> adapt_step_limit(0.1, [1.0, 0.0], [-1.0, 0.1], ceiling=0.15)
+    0.05
+    >>> round(adapt_step_limit(0.1, [1.0, 0.0], [1.0, 0.0], ceiling=0.15), 12)
+    0.12
+    >>> adapt_step_limit(0.14, [1.0, 0.0], [1.0, 0.0], ceiling=0.15)
+    0.15
+    """
+    if not (ceiling > 0 and 0 < shrink < 1 <= grow):
+        raise ValueError(f"need ceiling > 0 and 0 < shrink < 1 <= grow, got "
+                         f"{ceiling!r}, {shrink!r}, {grow!r}")
+    a = np.asarray(previous, dtype=float).reshape(2)
+    b = np.asarray(current, dtype=float).reshape(2)
+    if float(a @ b) < 0.0:
+        return float(limit) * shrink
+    return min(float(ceiling), float(limit) * grow)
+
