@@ -233,13 +233,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench run: runs per N; speeds are their medians (default 3)")
     b.set_defaults(func=cmd_bench)
 
-    from viscover.tools import export, grad_cli, log_cli, paper, run_cli
+    from viscover.tools import export, grad_cli, log_cli, paper, run_cli, sweep
 
     run_cli.add_commands(sub)
     log_cli.add_commands(sub)
     paper.add_commands(sub)
     grad_cli.add_commands(sub)
     export.add_commands(sub)
+    sweep.add_commands(sub)
     return p
 
 
