@@ -36,6 +36,7 @@ run and rejoins as a newcomer with its id.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
@@ -50,6 +51,7 @@ from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Livelin
                                  QueryDone, QueryReply, Reply, SetQueryables, Stop, Timer)
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode, OptionError, density_from_spec
+from viscover.control.robot import DEFAULT_LOOKAHEAD
 from viscover.protocol import messages as m
 from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
@@ -65,8 +67,10 @@ log = logging.getLogger("agentd")
 
 EXIT_OK = 0
 EXIT_GONE = 3  # worldsim or the router gone for longer than allowed
-#: The controllers an agent can run from its neighbours' positions alone.
-RUNTIME_CONTROLLERS = ("vlvc", "lloyd", "projected")
+#: The controllers an agent can run over the bus (exact and lu with a second exchange).
+RUNTIME_CONTROLLERS = ("vlvc", "lloyd", "projected", "exact", "lu")
+#: Controllers that need a second exchange per tick (agentd.compute: two phases).
+TWO_PHASE = ("exact", "lu")
 
 
 class Phase(enum.Enum):
@@ -74,6 +78,7 @@ class Phase(enum.Enum):
     EXCHANGE = "exchange"
     COMPUTE = "compute"
     DISCOVER = "discover"
+    FRONTIER = "frontier"   # exact, lu: the second exchange (bisector pieces, views)
     STOPPED = "stopped"
 
 
@@ -91,6 +96,13 @@ class AgentConfig:
     query_timeout: float = 5.0
     router_timeout: float = 300.0
     stats_every: int = 10
+    #: a unicycle's lookahead l: with a heading in the state, the agent controls the
+    #: point l ahead of the axle (``control.robot``); its cell lives in Q_{delta+l}
+    lookahead: float = DEFAULT_LOOKAHEAD
+    #: after a tick timeout, a cell the agent cannot certify: "query" (discover who is
+    #: there, as on any tick) or "justified" (no query: move only as far as what it
+    #: knows justifies, ``_justified``; a lossy radio spares a round trip)
+    on_loss: str = "query"
 
 
 @dataclass
@@ -115,6 +127,15 @@ class _Tick:
     radius: float = 0.0
     searched: bool = False
     query: "_Query | None" = None
+    # exact, lu: the second exchange
+    phase1: object | None = None        # agentd.compute.Phase1
+    frontier_wait: frozenset = frozenset()
+    phase2: bool = False
+    announce: tuple | None = None       # the certified region's support (exact, lu)
+    heard_all: bool = True               # every contact's position came (broadcast's certificate)
+    timed_out: bool = False
+    stand_ins: tuple = ()                # ghosts computed at their last positions (on_loss)
+    job_ids: frozenset = frozenset()     # the known agents the cell job was given
 
 
 @dataclass
@@ -149,24 +170,44 @@ class AgentCore:
     wall_ns : int, keyword-only. Wall-clock ns since the epoch at ``now`` (message
         stamps are ``wall_ns + (t - now) * 1e9``).
     codec : protocol.codec.Codec, keyword-only: how messages become bytes and back.
+    roster : int or None, keyword-only. The agents that may exist in the run, ids
+        0..roster-1: the scenario's and those worldsim may spawn (``--spawn``). Messages,
+        queries and liveliness of any other id are ignored. Default: the codec's key
+        file's roster, else the scenario's agents (and this agent).
     """
 
     def __init__(self, problem, agent_id: int, keys: RunKeys, *, config: AgentConfig = AgentConfig(),
                  now: float = 0.0, routerless: bool = False, router_zid: str | None = None,
-                 wall_ns: int = 0, codec: Codec = PLAIN):
+                 wall_ns: int = 0, codec: Codec = PLAIN, roster: int | None = None):
         if config.map_mode is MapMode.SENSED and not problem.density.is_uniform:
             raise ValueError("--map sensed needs a uniform density: an agent without a map "
                              "cannot integrate phi over regions it has not seen")
+        if config.controller.value in TWO_PHASE:
+            name = config.controller.value
+            if config.mode is Mode.REALTIME:
+                raise ValueError(f"--controller {name} runs lockstep only: its second "
+                                 "exchange pairs the cells of one tick")
+            if config.map_mode is MapMode.SENSED:
+                raise ValueError(f"--controller {name} needs the map (--map known): its "
+                                 "terms are integrals over Q_delta's walls")
         self.pb = problem
+        self._region_box = tuple(problem.env.region.bounds)  # a GEOS call per message otherwise
         self.id = int(agent_id)
         self.keys = keys
         self.cfg = config
         self.codec = codec
+        if roster is None:
+            ring = getattr(codec, "ring", None)
+            roster = ring.ids if ring is not None else len(problem.scenario.agents)
+        self.roster = max(int(roster), self.id + 1)
+        self._density_tick = -1
+        self.rt_ticks: dict[int, int] = {}   # realtime: the newest tick heard per sender
         self._wall0 = int(wall_ns) - int(now * 1e9)
         self.r = problem.scenario.sensing_range
         self.know = Knowledge(sensing_range=self.r)
         self.tiles = TileGrid(problem.env.region.bounds, tile_size_for(problem))
         self.counters = Counters()
+        self._last_stats: dict | None = None  # what _send_stats last sent, without its stamp
         self.density = problem.density
         self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
         self.departures = outage.Departures(self.link)
@@ -208,6 +249,11 @@ class AgentCore:
         self.rt_known: dict[int, np.ndarray] = {}
         self.rt_queried = False
         self.rt_query: _Query | None = None
+        # exact, lu: what arrived per tick, what was sent (for resends and late replies)
+        self.extra_inbox: dict[int, dict[int, object]] = {}
+        self.extra_sent: dict[int, dict[int, bytes]] = {}
+        self.views: dict[int, tuple[object, frozenset]] = {}   # lu: tick -> (view, sent to)
+        self.view_asked: dict[int, set[int]] = {}                # lu: asked before we had one
         self._now = now
         self._out: list = []
 
@@ -257,7 +303,7 @@ class AgentCore:
         if self.link.offline_since is not None:
             times.append(self.link.offline_since + self.cfg.router_timeout)
         tk = self.open
-        if tk is not None and self.phase is Phase.EXCHANGE:
+        if tk is not None and self.phase in (Phase.EXCHANGE, Phase.FRONTIER):
             times.append(tk.deadline)
         if tk is not None and tk.query is not None and tk.query.began is None:
             times.append(self._steady_at())
@@ -304,12 +350,16 @@ class AgentCore:
         """A position anybody could hold: inside Q for this paper's controller (which
         keeps everyone in Q_delta), inside Q's bounding box for the baselines."""
         x, y = position
-        minx, miny, maxx, maxy = self.pb.env.region.bounds
+        minx, miny, maxx, maxy = self._region_box
         if not (minx <= x <= maxx and miny <= y <= maxy):
             return False
         if self.cfg.controller is Controller.VLVC and self.cfg.map_mode is MapMode.KNOWN:
             return bool(shapely.intersects_xy(self.pb.env.region, x, y))
         return True
+
+    def _member(self, k) -> bool:
+        """An id that may exist in this run (the scenario's or a spawned one)."""
+        return k is not None and 0 <= k < self.roster
 
     def _offline(self) -> bool:
         """No router, or back on the same one after being cut off (about to rejoin)."""
@@ -327,7 +377,15 @@ class AgentCore:
         self._out.append(Exit(code, reason))
 
     def _send_stats(self, tick: int, now: float) -> None:
-        snap = self.counters.snapshot(self.id, tick, self._stamp(now))
+        """Send the cumulative counters, unless they are what was last sent: on exit right
+        after a tenth tick, a second copy would say nothing new (and on a virtual clock it
+        would be byte-identical, which the recorder drops as a replay)."""
+        snap = self.counters.snapshot(self.id, tick, self._stamp(now),
+                                      unauthenticated=self.codec.rejected)
+        same = snap.model_dump(exclude={"stamp_ns"})
+        if same == self._last_stats:
+            return
+        self._last_stats = same
         key = self.keys.stats(self.id)
         self._put(key, self.codec.encode(snap, key=key), count=False)
 
@@ -340,10 +398,15 @@ class AgentCore:
             self._on_position(key, payload)
         elif kind == "world":
             self._on_world(key, payload, now)
+        elif kind in ("frontier", "view"):
+            self._on_extra(kind, key, payload)
         elif kind == "density":
             try:
                 msg = self.codec.decode(payload, m.DensityUpdate, key=key)
+                if msg.tick < self._density_tick:
+                    raise m.DecodeError("an older density than the one in use")
                 self.density = density_from_spec(msg.density)
+                self._density_tick = msg.tick
             except (m.DecodeError, OptionError):
                 self.counters.drop()
         else:
@@ -359,7 +422,7 @@ class AgentCore:
             self._finish(EXIT_OK, "run done", now)
         elif msg.status == "running":
             # worldsim's view of who is up: makes broadcast mode agree from tick 0
-            self.alive |= set(msg.live) - {self.id}
+            self.alive |= {k for k in msg.live if self._member(k)} - {self.id}
 
     def _on_position(self, key: str, payload: bytes) -> None:
         sender = self.keys.last_int(key)
@@ -368,8 +431,9 @@ class AgentCore:
         except m.DecodeError:
             self.counters.drop()
             return
-        if sender is None or msg.sender != sender or sender == self.id:
-            self.counters.drop()  # spoofed or misaddressed
+        if sender is None or msg.sender != sender or sender == self.id or \
+                not self._member(sender):
+            self.counters.drop()  # spoofed, misaddressed, or nobody of this run
             return
         lockstep = self.cfg.mode is Mode.LOCKSTEP
         if lockstep and self.latest_tick >= 0 and \
@@ -382,12 +446,18 @@ class AgentCore:
         if lockstep and sender in self.inbox.get(msg.tick, {}):
             self.counters.drop()  # a second position for the same tick: keep the first
             return
+        if not lockstep and msg.tick < self.rt_ticks.get(sender, -1):
+            self.counters.drop()  # older than the newest we have from it: a replay
+            return
         self.counters.received(sender, len(payload))
         if lockstep:
             self.inbox.setdefault(msg.tick, {})[sender] = msg
+            if self.open is not None and msg.tick == self.open.t:
+                self._talk_back(sender, msg.tick)
             if self.phase is Phase.EXCHANGE and msg.tick == self.open.t:
                 self._exchange_progress()
         else:
+            self.rt_ticks[sender] = msg.tick
             self.rt_seen[sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                     self._now)
 
@@ -401,6 +471,9 @@ class AgentCore:
             self.counters.drop()
             return
         if self.cfg.mode is Mode.REALTIME:
+            if self.rt_state is not None and st.tick < self.rt_state.tick:
+                self.counters.drop()  # older than the state in use: a replay
+                return
             self._rt_on_state(st, now)
             return
         if not self.world_alive and self.world_gone_since is not None:
@@ -409,9 +482,19 @@ class AgentCore:
             if not (st.tick == self.closed_tick and self._resend(st.tick)):
                 self.counters.drop()  # a replayed or spoofed old tick
             return
+        # worldsim opens one tick at a time: a state beyond the next tick is plausible only
+        # when worldsim's own key vouches for it (it went on without us); else it is
+        # dropped, and one for the next tick while ours is open waits for ours to close
+        vouched = self.codec.proves_sender
         if self.phase is not Phase.IDLE:
             if st.tick == self.open.t:
                 self._resend(st.tick)  # worldsim resends a tick after the router came back
+                return
+            if not vouched:
+                if st.tick == self.open.t + 1 and self.stashed is None:
+                    self.stashed = st
+                else:
+                    self.counters.drop()
                 return
             # the run went on without us (we were cut off and dropped): rejoin it
             log.warning("tick %d abandoned: worldsim is at tick %d", self.open.t, st.tick)
@@ -420,6 +503,9 @@ class AgentCore:
             self._run_stashed(now)
             return
         if self.closed_tick >= 0 and st.tick > self.closed_tick + 1:
+            if not vouched:
+                self.counters.drop()
+                return
             log.warning("worldsim skipped from tick %d to %d: rejoining", self.closed_tick, st.tick)
             self.stashed = st
             self._rejoin(now)
@@ -430,7 +516,8 @@ class AgentCore:
     def _run_stashed(self, now: float) -> None:
         if self.stashed is not None and self.phase is Phase.IDLE:
             st, self.stashed = self.stashed, None
-            self._open_tick(st, now)
+            if self.closed_tick < 0 or st.tick == self.closed_tick + 1:
+                self._open_tick(st, now)
 
     def _resend(self, tick: int) -> bool:
         """Send this tick's position messages (and command) again: after a router
@@ -443,15 +530,28 @@ class AgentCore:
                 key = self.keys.pos(k, self.id)
                 self._put(key, self.codec.seal(body, key=key), peer=k)
             done = True
+        if tick in self.extra_sent:
+            kind = "frontier" if self.cfg.controller is Controller.EXACT else "view"
+            for j, data in self.extra_sent[tick].items():
+                self._put(getattr(self.keys, kind)(j, self.id), data, count=False)
+            done = True
         if self.last_cmd is not None and self.last_cmd[0] == tick:
             self._put(self.keys.cmd(self.id), self.last_cmd[1])
             done = True
         return done
 
     # -- lockstep ------------------------------------------------------------------------
+    def _point(self, st: m.State) -> np.ndarray:
+        """Where this agent is, as its controller sees it: the position, or for a unicycle
+        (a heading in the state) the point ``lookahead`` ahead of its axle centre."""
+        p = np.asarray(st.position, dtype=float)
+        if st.heading is None:
+            return p
+        return p + self.cfg.lookahead * np.array([math.cos(st.heading), math.sin(st.heading)])
+
     def _open_tick(self, st: m.State, now: float) -> None:
         t = st.tick
-        p = np.asarray(st.position, dtype=float)
+        p = self._point(st)
         if self.cfg.comm is Comm.BROADCAST:
             self.know.begin_tick(t, p, st.max_step)
             # everyone of the scenario (worldsim waited for all of them) plus joiners,
@@ -508,7 +608,22 @@ class AgentCore:
         if self.cfg.map_mode is MapMode.SENSED and st.scan is None:
             log.error("sensed mode but worldsim sent no scan (start worldsim with --sensor)")
         self.phase = Phase.EXCHANGE
+        for k in sorted(self.inbox.get(t, {})):
+            self._talk_back(k, t)
         self._exchange_progress()
+
+    def _talk_back(self, sender: int, t: int) -> None:
+        """With ``on_loss="justified"``: a position from an agent that is no contact of
+        ours means it counts us as one (it heard us last tick, we lost its message): send
+        it ours, or it waits for us until its timeout, and next tick the roles swap. With
+        "query" the discovery query re-pairs the two instead."""
+        if self.cfg.on_loss != "justified" or self.last_sent is None or \
+                self.last_sent[0] != t or sender in self.last_sent[2]:
+            return
+        _, body, contacts = self.last_sent
+        key = self.keys.pos(sender, self.id)
+        self._put(key, self.codec.seal(body, key=key), peer=sender)
+        contacts.append(sender)
 
     def _missing(self) -> list[int]:
         tk = self.open
@@ -521,6 +636,7 @@ class AgentCore:
 
     def _exchange_done(self) -> None:
         tk = self.open
+        tk.heard_all = not self._missing()
         box = self.inbox.pop(tk.t, {})
         for old in [k for k in self.inbox if k < tk.t]:
             del self.inbox[old]
@@ -529,7 +645,8 @@ class AgentCore:
             tk.known[k] = np.asarray(pm.position, float)
             self.know.record(k, pm.position, pm.listen)
         self.know.settle()  # contacts not heard from (timed out) are unknown now
-        if not tk.known and self.know.vouched() <= 0.0 and self.cfg.comm is Comm.NEIGHBORS:
+        if not tk.known and self.know.vouched() <= 0.0 and self.cfg.comm is Comm.NEIGHBORS and \
+                not (tk.timed_out and self.cfg.on_loss == "justified"):
             # knowing nobody, no cell can be certified (it needs 2 rho <= 0): its cell
             # would be the whole view, the costliest one there is (on a 4,600-edge strip
             # the sweep's depth complexity ran to millions of pairs), and is never used.
@@ -548,7 +665,20 @@ class AgentCore:
 
     def _compute(self, tk: _Tick) -> None:
         self.phase = Phase.COMPUTE
-        job = self._job(tk.p, tk.known, tk.scan)
+        known = tk.known
+        if tk.timed_out and self.cfg.on_loss == "justified":
+            # aim with the unheard contacts where they were last (stand-ins); the step is
+            # then shortened to what their motion since allows (_justified)
+            # (last tick's partners too: a ghost beyond the isotropic radius is pruned from
+            # the certificate's view, but it still shapes the cell)
+            extra = {k: np.asarray(g[0], float) for k, g in self.know.ghosts.items()
+                     if k not in known}
+            extra.update({k: np.asarray(prt.position, float)
+                          for k, prt in self.know.previous.items() if k not in known})
+            tk.stand_ins = tuple(sorted(extra))
+            known = {**extra, **known}
+        tk.job_ids = frozenset(tk.known)
+        job = self._job(tk.p, known, tk.scan)
         if job.scan is _NO_SCAN:
             self._on_computed_tick(tk, CellResult(ok=False, error="no scan"), self._now)
             return
@@ -565,24 +695,36 @@ class AgentCore:
         tk = self.open
         if tk is None or self.phase is not Phase.COMPUTE:
             return
+        if tk.phase2:  # exact, lu: the command from what the second exchange brought
+            tk.result = result
+            self._close_tick(now)
+            return
         if not result.ok:
             log.error("own position outside Q_delta (%s); holding still", result.error)
         self._on_computed_tick(tk, result, now)
 
     def _on_computed_tick(self, tk: _Tick, result: CellResult, now: float) -> None:
+        if result.ok and set(tk.known) - tk.job_ids:
+            self._compute(tk)  # someone became known while the job was out: again, with it
+            return
         tk.result = result
         if not result.ok:
             tk.certified = False
             self._close_tick(now)
             return
         if self.cfg.comm is Comm.BROADCAST:
-            tk.certified = True
-            self._close_tick(now)
+            tk.certified = tk.heard_all  # everyone's position, or a cell that may be wrong
+            if not tk.certified:
+                self.counters.uncertified_cells += 1
+            self._cell_done(tk, now)
             return
         support = np.asarray(result.support)
-        tk.certified = self.know.certified(support, result.rho)
-        if tk.certified or (tk.searched and tk.radius >= tk.full):
-            self._close_tick(now)
+        tk.certified = self.know.certified(support, result.rho) and not tk.stand_ins
+        if not tk.certified:
+            self.counters.uncertified_cells += 1
+        if tk.certified or (tk.searched and tk.radius >= tk.full) or \
+                (tk.timed_out and self.cfg.on_loss == "justified"):
+            self._cell_done(tk, now)
             return
         if not tk.searched:
             self._start_search(tk, result.rho)
@@ -591,6 +733,138 @@ class AgentCore:
         tk.inner, tk.radius = tk.radius, min(tk.full, max(
             2.0 * tk.radius, self.know.query_radius(result.rho, tk.max_step)))
         self._discover(tk, now)
+
+    def _cell_done(self, tk: _Tick, now: float) -> None:
+        """The cell is as certified as it gets: command, or the second exchange first."""
+        if tk.result.phase1 is None:
+            self._close_tick(now)
+        else:
+            self._start_frontier(tk, now)
+
+    # -- exact, lu: the second exchange ---------------------------------------------------
+    def _start_frontier(self, tk: _Tick, now: float) -> None:
+        """Send what the others need of this cell and wait for what we need of theirs.
+
+        ``exact``: each Voronoi neighbour gets this cell's boundary on their bisector
+        (possibly none), and is waited for: every piece the agent can need lies on a
+        Voronoi edge, and Voronoi neighbours are mutual. ``lu``: every agent it knows
+        gets its view and is waited for; one that did not know it answers with its own
+        (``View.reply``), so each side gets the views it needs (agentd.compute)."""
+        ph = tk.result.phase1
+        tk.phase1 = ph
+        tk.announce = tk.result.support  # partners must cover what was certified
+        t = tk.t
+        sent: dict[int, bytes] = {}
+        if self.cfg.controller is Controller.EXACT:
+            send = sorted(set(ph.voronoi_neighbors) | set(ph.pieces))
+            for j in send:
+                piece = ph.pieces.get(j)
+                segs = [] if piece is None else [
+                    (tuple(a), tuple(b)) for a, b in piece.segments.tolist()]
+                msg = m.Frontier(sender=self.id, tick=t, owner=(float(tk.p[0]), float(tk.p[1])),
+                                 segments=segs, stamp_ns=self._stamp(now))
+                key = self.keys.frontier(j, self.id)
+                sent[j] = self.codec.encode(msg, key=key)
+            tk.frontier_wait = frozenset(ph.voronoi_neighbors)
+        else:
+            view = self._view_msg(t, ph.view, reply=False, now=now)
+            for j in ph.neighbor_ids:
+                key = self.keys.view(j, self.id)
+                sent[j] = self.codec.seal(view, key=key)
+            tk.frontier_wait = frozenset(ph.neighbor_ids)
+            self.views[t] = (ph.view, frozenset(ph.neighbor_ids))
+            for old in [k for k in self.views if k < t - 2]:
+                del self.views[old]
+            for j in sorted(self.view_asked.pop(t, set()) - set(ph.neighbor_ids)):
+                self._reply_view(t, j, now)
+        kind = "frontier" if self.cfg.controller is Controller.EXACT else "view"
+        for j, data in sent.items():
+            self._put(getattr(self.keys, kind)(j, self.id), data, count=False)
+            self.counters.extra(len(data))
+        self.extra_sent = {t: sent}
+        self.phase = Phase.FRONTIER
+        tk.deadline = now + self.cfg.tick_timeout if self.link.up else None
+        self._frontier_progress()
+
+    def _view_msg(self, t: int, view, *, reply: bool, now: float) -> bytes:
+        poly = [(float(x), float(y)) for x, y in np.asarray(view.polygon, float).reshape(-1, 2)]
+        return self.codec.body(m.View(sender=self.id, tick=t, owner=tuple(map(float, view.owner)),
+                                      polygon=poly, reply=reply, stamp_ns=self._stamp(now)))
+
+    def _reply_view(self, t: int, j: int, now: float) -> None:
+        view = self.views.get(t)
+        if view is None:
+            return
+        key = self.keys.view(j, self.id)
+        data = self.codec.seal(self._view_msg(t, view[0], reply=True, now=now), key=key)
+        self._put(key, data, count=False)
+        self.counters.extra(len(data))
+
+    def _frontier_missing(self) -> list[int]:
+        tk = self.open
+        box = self.extra_inbox.get(tk.t, {})
+        return sorted(j for j in tk.frontier_wait if j not in box and j not in self.dead)
+
+    def _frontier_progress(self) -> None:
+        tk = self.open
+        if self.phase is not Phase.FRONTIER or self._frontier_missing():
+            return
+        self._frontier_done(tk)
+
+    def _frontier_done(self, tk: _Tick) -> None:
+        from .compute import FrontierJob
+
+        box = self.extra_inbox.pop(tk.t, {})
+        for old in [k for k in self.extra_inbox if k < tk.t]:
+            del self.extra_inbox[old]
+        received = tuple(box[j] for j in sorted(box))
+        tk.phase2 = True
+        self.phase = Phase.COMPUTE
+        self._computing = self._request()
+        self._out.append(Compute(self._computing, FrontierJob(
+            self.cfg.controller.value, tk.phase1, received, self.density)))
+
+    def _on_extra(self, kind: str, key: str, payload: bytes) -> None:
+        """A bisector piece (exact) or a view (lu) from another agent."""
+        if self.cfg.controller.value not in TWO_PHASE or \
+                (kind == "frontier") != (self.cfg.controller is Controller.EXACT):
+            self.counters.drop()
+            return
+        sender = self.keys.last_int(key)
+        model = m.Frontier if kind == "frontier" else m.View
+        try:
+            msg = self.codec.decode(payload, model, key=key)
+        except m.DecodeError:
+            self.counters.drop()
+            return
+        if sender is None or msg.sender != sender or sender == self.id or \
+                (self.latest_tick >= 0 and not (self.latest_tick - 2 <= msg.tick <= self.latest_tick + 2)) \
+                or not self._plausible(msg.owner):
+            self.counters.drop()
+            return
+        box = self.extra_inbox.setdefault(msg.tick, {})
+        if sender in box:
+            self.counters.drop()  # a second copy: keep the first
+            return
+        if kind == "frontier":
+            from viscover.geometry.gradient import BisectorPieces
+
+            box[sender] = BisectorPieces(owner=np.asarray(msg.owner, float),
+                                         segments=np.asarray(msg.segments, float).reshape(-1, 2, 2))
+        else:
+            from viscover.control.lu import AgentView
+
+            box[sender] = AgentView(owner=np.asarray(msg.owner, float),
+                                    polygon=np.asarray(msg.polygon, float).reshape(-1, 2))
+            if not msg.reply:  # it knows us: answer unless it gets our view anyway
+                mine = self.views.get(msg.tick)
+                if mine is None:
+                    self.view_asked.setdefault(msg.tick, set()).add(sender)
+                elif sender not in mine[1]:
+                    self._reply_view(msg.tick, sender, self._now)
+        tk = self.open
+        if tk is not None and self.phase is Phase.FRONTIER and msg.tick == tk.t:
+            self._frontier_progress()
 
     def _start_search(self, tk: _Tick, rho: float | None) -> None:
         """The expanding search: start at the radius we can already vouch for (or two
@@ -663,7 +937,8 @@ class AgentCore:
             return
         key_sender = self.keys.last_int(key)
         d = math.hypot(f.position[0] - q.p[0], f.position[1] - q.p[1])
-        if f.sender == self.id or key_sender != f.sender or f.tick != q.tick or \
+        if f.sender == self.id or key_sender != f.sender or not self._member(f.sender) or \
+                f.tick != q.tick or \
                 d > q.radius or d <= q.inner:
             self.counters.drop()
             return
@@ -719,10 +994,13 @@ class AgentCore:
             self._sync_queryables()
         if not tk.certified and self.cfg.comm is Comm.NEIGHBORS:
             self.uncertified += 1
+        if not tk.certified and res is not None and res.ok:
+            res = self._justified(tk, res)
         data = self._command(tk.t, tk.p, res, tk.known, tk.certified, now)
         self.last_cmd = (tk.t, data)
         self._put(self.keys.cmd(self.id), data)
-        support = np.asarray(res.support) if res is not None and res.ok else np.zeros(DIRECTIONS)
+        support = np.asarray(tk.announce if tk.announce is not None else res.support) \
+            if res is not None and res.ok else np.zeros(DIRECTIONS)
         self.know.end_tick(support)
         self.closed_tick = tk.t
         if tk.t % self.cfg.stats_every == 0:  # cumulative; the last ones go out on exit
@@ -732,6 +1010,51 @@ class AgentCore:
         if self.rejoin_wanted:
             self._rejoin(now)
         self._run_stashed(now)
+
+    def _justified(self, tk: _Tick, res: CellResult) -> CellResult:
+        """The move an uncertified cell allows: what certified knowledge justifies.
+
+        Certified knowledge at this tick: the positions heard (exact), each ghost g
+        (known before, unheard now) somewhere in the disc (g0, u), and everybody else
+        farther than C = ``know.isotropic``. The cell was computed from the heard positions
+        (and, with ``on_loss="justified"``, the ghosts' last positions), so it lies in
+        Q_delta, is star-shaped w.r.t. p, and the step already ends inside it. A point
+        p + t d of the step is in the agent's *true* cell if, in addition, it is closer
+        to p than to any possible position of the others:
+
+        * unknown agents: t <= C / 2;
+        * ghost (g0, u), w = g0 - p: t + u <= |t d - w|, i.e. t <= (|w|^2 - u^2) /
+          (2 (u + d . w)) when u + d . w > 0 (else no bound); a disc reaching p: t = 0.
+
+        The step keeps its direction and is shortened to the least of these (0: hold).
+        """
+        u = np.asarray(res.velocity, dtype=float)
+        speed = float(np.hypot(*u))
+        step = self.pb.scenario.dt * speed
+        if step == 0.0:
+            return res
+        d = u / speed
+        reach = max(0.0, self.know.isotropic / 2.0)
+        for k, (g, unc) in self.know.ghosts.items():
+            if k in tk.known:
+                continue
+            w = np.asarray(g, dtype=float) - tk.p
+            ww = float(w @ w)
+            if unc * unc >= ww:
+                reach = 0.0
+                break
+            den = 2.0 * (unc + float(d @ w))
+            if den > 0.0:
+                reach = min(reach, (ww - unc * unc) / den)
+        if step <= reach:
+            return res
+        if reach <= 0.0:
+            self.counters.held += 1
+            reach = 0.0
+        else:
+            self.counters.shrunk += 1
+        scale = reach / step
+        return dataclasses.replace(res, velocity=(float(u[0] * scale), float(u[1] * scale)))
 
     def _command(self, t: int, p, res: CellResult | None, known, certified: bool,
                  now: float) -> bytes:
@@ -756,7 +1079,10 @@ class AgentCore:
             self.counters.drop()
             self._out.append(Finalize(handle))
             return
-        if msg.sender == self.id:
+        if msg.sender == self.id or not self._member(msg.sender) or \
+                not self._plausible(msg.position):
+            if msg.sender != self.id:
+                self.counters.drop()  # nobody of this run: never waited for, never told
             self._out.append(Finalize(handle))
             return
         if self.cfg.mode is Mode.REALTIME:
@@ -791,10 +1117,16 @@ class AgentCore:
         if msg.inner < d <= msg.radius or (msg.inner == 0 and d == 0):
             found = m.Found(sender=self.id, tick=msg.tick, position=(float(p[0]), float(p[1])),
                             listen=[float(a) for a in ann], stamp_ns=0)
-            data = self.codec.encode(found, key=self.keys.discovery())
+            data = self.codec.encode(found, key=self.keys.discovery(), to=msg.sender)
             # the querier is our partner at that tick from now on
             if msg.tick in (self.closed_tick, self.know.tick):
                 self.know.record(msg.sender, msg.position, as_samples(msg.listen), ann, tick=msg.tick)
+                tk = self.open
+                if tk is not None and tk.t == msg.tick and msg.tick != self.closed_tick:
+                    # the querier is known now (no ghost any more): its position must
+                    # shape this tick's cell, or the certificate vouches for a cell
+                    # computed without it (found with a lost position message)
+                    tk.known.setdefault(msg.sender, np.asarray(msg.position, float))
             if self.cfg.mode is Mode.REALTIME:
                 self.rt_seen[msg.sender] = (np.asarray(msg.position, float), as_samples(msg.listen),
                                             self._now)
@@ -815,9 +1147,10 @@ class AgentCore:
                 self.departures.deleted("world", now)
             return
         k = self.keys.last_int(key)
-        if k is None or k == self.id:
+        if k is None or k == self.id or not self._member(k):
             return
         if up:
+            self.rt_ticks.pop(k, None)  # a restarted agent counts its ticks from 0 again
             self.departures.returned(k)
             self.alive.add(k)
             self.dead.discard(k)
@@ -838,6 +1171,8 @@ class AgentCore:
         self.dead.add(k)
         self.know.forget(k)
         self._exchange_progress()
+        if self.open is not None and self.phase is Phase.FRONTIER:
+            self._frontier_progress()
 
     def _on_link(self, zid: str | None, now: float) -> None:
         change = self.link.poll(zid, now)
@@ -878,9 +1213,16 @@ class AgentCore:
         tk = self.open
         if tk is not None and self.phase is Phase.EXCHANGE and tk.deadline is not None \
                 and now >= tk.deadline:
-            log.warning("tick %d: no position from %s after %.0fs; going on without",
+            log.warning("tick %d: no position from %s after %.3gs; going on without",
                         tk.t, self._missing(), self.cfg.tick_timeout)
+            self.counters.tick_timeouts += 1
+            tk.timed_out = True
             self._exchange_done()
+        if tk is not None and self.phase is Phase.FRONTIER and tk.deadline is not None \
+                and now >= tk.deadline:
+            log.warning("tick %d: nothing from %s for the second exchange after %.0fs; going "
+                        "on without", tk.t, self._frontier_missing(), self.cfg.tick_timeout)
+            self._frontier_done(tk)
         if tk is not None and tk.query is not None and tk.query.began is None and \
                 self.link.up_for(now) >= outage.STEADY_LINK:
             self._ask(tk.query, now)
@@ -942,7 +1284,7 @@ class AgentCore:
                 self.density = density_from_spec(st.density)
             except OptionError:
                 self.counters.drop()
-        p = np.asarray(st.position, float)
+        p = self._point(st)
         self.latest_tick = st.tick
         self.snap[st.tick] = (p, self.know.announce.copy())
         for old in [k for k in self.snap if k < st.tick - 2]:
@@ -956,6 +1298,7 @@ class AgentCore:
         self._sync_queryables()
         if first:
             self.rt_next = now
+        self.rt_point = p
 
     def _rt_timer(self, now: float) -> None:
         period = 1.0 / self.cfg.hz
@@ -967,7 +1310,7 @@ class AgentCore:
             return
         self._now = now
         st = self.rt_state
-        p = np.asarray(st.position, float)
+        p = self.rt_point
         stale = max(1.0, 5 * period)
         fresh = {k: v for k, v in self.rt_seen.items() if now - v[2] < stale and k in self.alive}
         ann = self.know.announce

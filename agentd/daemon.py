@@ -19,7 +19,7 @@ import sys
 import time
 
 from viscover.agentd.compute import run_job
-from viscover.agentd.core import RUNTIME_CONTROLLERS, AgentConfig, AgentCore
+from viscover.agentd.core import RUNTIME_CONTROLLERS, TWO_PHASE, AgentConfig, AgentCore
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode
 from viscover.control.problem import ScenarioError, load_scenario
@@ -57,6 +57,7 @@ def _non_negative(name):
 def build_parser() -> argparse.ArgumentParser:
     from viscover import __version__
     from viscover.bus.config import add_zenoh_arguments
+    from viscover.protocol.auth import add_auth_arguments
 
     ap = argparse.ArgumentParser(
         prog="agentd",
@@ -69,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scenario JSON or a shipped scenario's name (the known map)")
     ap.add_argument("--run", default="run", help="run id: keys are viscover/<run>/...")
     add_zenoh_arguments(ap)
+    add_auth_arguments(ap)
+    ap.add_argument("--spawned", type=int, default=None, metavar="K",
+                    help="agents worldsim may spawn (its --spawn list): ids up to the "
+                         "scenario's + K are of this run, any other is ignored (default: the "
+                         "key file's roster, else 0)")
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
     ap.add_argument("--comm", choices=[c.value for c in Comm], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
@@ -89,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "threads, the rest) and its ticks as JSON")
     ap.add_argument("--log-level", default="WARNING",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(ap, role="agent")
     return ap
 
 
@@ -101,11 +110,30 @@ def main(argv=None) -> int:
         keys = RunKeys(args.run)
         if args.id < 0:
             raise ValueError("--id must be >= 0")
+        from viscover.control.robot import agent_problem, faults_from_args, robot_model_from_args
+
+        robot = robot_model_from_args(args)
+        faults = faults_from_args(args, dt=pb.scenario.dt)
+        pb = agent_problem(pb, robot.agent_margin)  # it plans in Q_(delta + margin)
+        extra = {} if args.tick_timeout is None else {"tick_timeout": args.tick_timeout}
         config = AgentConfig(mode=Mode(args.mode), comm=Comm(args.comm),
                              map_mode=MapMode(args.map_mode),
                              controller=Controller(args.controller), hz=args.hz,
-                             world_timeout=args.world_timeout, router_timeout=args.router_timeout)
-        AgentCore(pb, args.id, keys, config=config)  # refuses what cannot run, before zenoh
+                             world_timeout=args.world_timeout, router_timeout=args.router_timeout,
+                             lookahead=robot.lookahead, on_loss=args.on_loss, **extra)
+        from viscover.protocol.auth import codec_from_args
+
+        if args.spawned is not None and args.spawned < 0:
+            raise ValueError(f"--spawned must be >= 0, got {args.spawned}")
+        roster = None if args.spawned is None else len(pb.scenario.agents) + args.spawned
+        codec = codec_from_args(args, run=args.run, me=args.id, roster=roster)
+        if roster is None:
+            roster = codec.ring.ids if codec.authenticated else len(pb.scenario.agents)
+        if args.id >= roster:
+            raise ValueError(f"--id {args.id} is not of this run: it has agents 0..{roster - 1} "
+                             "(the scenario's and --spawned)")
+        AgentCore(pb, args.id, keys, config=config, codec=codec, roster=roster)  # refuses
+        # what cannot run, before zenoh
     except (ScenarioError, ValueError) as exc:
         print(f"agentd: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -114,20 +142,23 @@ def main(argv=None) -> int:
     from viscover.bus import client_config
     from viscover.bus.config import connect_endpoints
     from viscover.bus.driver import ZenohDriver
+    from viscover.bus.faults import FaultInjector
     from viscover.bus.link import router_zid
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="agent",
                          ident=args.id)
     with zenoh.open(conf) as session:
         core = AgentCore(pb, args.id, keys, config=config, now=time.monotonic(),
-                         router_zid=router_zid(session), wall_ns=time.time_ns())
+                         router_zid=router_zid(session), wall_ns=time.time_ns(), codec=codec,
+                         roster=roster)
         driver = ZenohDriver(
             session, core, token=keys.alive_agent(args.id),
             subscriptions=[keys.state(args.id), keys.pos_inbox(args.id), keys.world(),
-                           keys.density()],
+                           keys.density()] + ([keys.frontier_inbox(args.id), keys.view_inbox(args.id)]
+                                              if args.controller in TWO_PHASE else []),
             liveliness=[keys.alive_agents(), keys.alive_world()],
             compute=lambda job: run_job(pb, job), publisher_wait=("/pos/", "/cmd/"),
-            compute_delay=args.delay_ms / 1000.0)
+            compute_delay=args.delay_ms / 1000.0, faults=FaultInjector.of(faults))
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())
         code = driver.run()
@@ -141,7 +172,7 @@ def _write_profile(path, driver, core) -> None:
     callbacks that enqueue) and the rest of the main thread (the core: decode, decide,
     encode), with the ticks they were spent on."""
 
-    from viscover.tools.fileio import atomic_write_json
+    from viscover.control.fileio import atomic_write_json
 
     atomic_write_json(path, {
         "agent": core.id, "ticks": core.closed_tick + 1 if core.closed_tick >= 0 else 0,

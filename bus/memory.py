@@ -8,10 +8,16 @@ deliveries. Nothing here knows what an agent is; ``tools.inmemory`` attaches the
 Matching is indexed for the shapes a run uses (an exact key, ``prefix/*``, ``prefix/**``)
 so that a put costs a few dictionary lookups with a thousand agents subscribed; any
 other expression falls back to a general matcher.
+
+Faults (``faults``, a :class:`bus.faults.FaultInjector`): a lost put reaches nobody (the
+recorder neither); a late one is held until the runner's virtual clock (``clock``)
+reaches its due time (``next_due`` / ``release``), then delivered like a put made then.
+Held puts are released in due order, ties in the order they were made.
 """
 
 from __future__ import annotations
 
+import heapq
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -135,8 +141,13 @@ class MemoryBus:
     _tokens: dict[str, int] = field(default_factory=dict)
     _live_subs: dict[str, list[Callable[[str, bool], None]]] = field(default_factory=dict)
     _queries: dict[int, _Pending] = field(default_factory=dict)
+    _matching: dict[str, tuple] = field(default_factory=dict)   # expr -> its tokens
     _next_query: int = 0
     puts: int = 0
+    faults: object | None = None             # bus.faults.FaultInjector
+    clock: Callable[[], float] | None = None  # the runner's virtual time, for late puts
+    _late: list = field(default_factory=list)
+    _late_seq: int = 0
 
     # -- pub/sub ---------------------------------------------------------------------------
     def subscribe(self, expr: str, callback: Callable[[str, bytes], None]) -> _Sub:
@@ -149,8 +160,33 @@ class MemoryBus:
 
     def put(self, key: str, payload: bytes) -> None:
         self.puts += 1
+        if self.faults is not None:
+            delay = self.faults.decide(key)
+            if delay is None:
+                return                       # lost on the way
+            if delay > 0.0:
+                self._late_seq += 1
+                now = self.clock() if self.clock is not None else 0.0
+                heapq.heappush(self._late, (now + delay, self._late_seq, key, payload))
+                return
+        self._deliver(key, payload)
+
+    def _deliver(self, key: str, payload: bytes) -> None:
         for sub in self._subs.lookup(key):
             self.queue.append((sub.callback, key, payload))
+
+    def next_due(self) -> float | None:
+        """When the next late put is due (None: none held)."""
+        return self._late[0][0] if self._late else None
+
+    def release(self, now: float) -> int:
+        """Deliver the late puts due by ``now``; returns how many."""
+        n = 0
+        while self._late and self._late[0][0] <= now:
+            _, _, key, payload = heapq.heappop(self._late)
+            self._deliver(key, payload)
+            n += 1
+        return n
 
     # -- queries ----------------------------------------------------------------------------
     def declare_queryable(self, expr: str, callback: Callable[[object, str, bytes], None]) -> _Queryable:
@@ -220,12 +256,14 @@ class MemoryBus:
     def declare_token(self, key: str) -> None:
         self._tokens[key] = self._tokens.get(key, 0) + 1
         if self._tokens[key] == 1:
+            self._matching.clear()
             self._live_event(key, True)
 
     def undeclare_token(self, key: str) -> None:
         n = self._tokens.get(key, 0)
         if n <= 1:
             self._tokens.pop(key, None)
+            self._matching.clear()
             if n == 1:
                 self._live_event(key, False)
         else:
@@ -251,7 +289,10 @@ class MemoryBus:
     def subscribe_liveliness(self, expr: str, callback: Callable[[str, bool], None]) -> None:
         """With history: the tokens that exist now are delivered first."""
         self._live_subs.setdefault(expr, []).append(callback)
-        keys = tuple(k for k in sorted(self._tokens) if keyexpr_matches(expr, k))
+        keys = self._matching.get(expr)
+        if keys is None:  # subscribers of one expression in a row share the scan
+            keys = self._matching[expr] = tuple(k for k in sorted(self._tokens)
+                                                if keyexpr_matches(expr, k))
         if keys:
             self.queue.append((self._history, callback, keys))
 

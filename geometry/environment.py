@@ -26,7 +26,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
-__all__ = ["Environment", "build_environment", "contract", "DEFAULT_ARC_SEGMENTS"]
+__all__ = ["Environment", "build_environment", "contract", "polygons", "DEFAULT_ARC_SEGMENTS"]
 
 #: Segments per quarter circle on the arcs of Q_delta (GEOS ``quad_segs``).
 DEFAULT_ARC_SEGMENTS = 8
@@ -34,6 +34,11 @@ DEFAULT_ARC_SEGMENTS = 8
 INDEX_MIN_EDGES = 128
 #: A convex Q_delta of at most this many edges is clipped against directly (convex_walls).
 CONVEX_MAX_EDGES = 64
+
+
+def polygons(geom) -> list[Polygon]:
+    """The polygons of a (multi)polygon or collection, empty parts left out."""
+    return _polygons(geom)
 
 
 def _polygons(geom) -> list[Polygon]:
@@ -141,6 +146,15 @@ class Environment:
                          for (ax, ay), (dx, dy) in zip(self.edge_a.tolist(), d.tolist())]
             self._cache["convex"] = walls
         return self._cache["convex"]
+
+    def warm(self) -> "Environment":
+        """Build the lazy caches now (the reflex flags, the convex walls, the edge index):
+        a process about to fork workers does it once instead of once per worker."""
+        _ = self.edge_reflex, self.convex_walls
+        if self.n_edges:
+            a, b = self.edge_a[0], self.edge_a[0]
+            self.edges_in_box(float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+        return self
 
     def edges_in_box(self, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
         """Indices (ascending) of the edges whose bounding box meets [x0, x1] x [y0, y1].

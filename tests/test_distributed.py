@@ -102,7 +102,8 @@ def test_mcap_is_readable_without_the_project(lockstep_runs):
     assert set(counts.values()) == {1}
     with open(log.path, "rb") as f:
         summ = make_reader(f).get_summary()
-    assert summ is not None and summ.statistics.message_count == len(log.records)
+    # the bus traffic and the views derived from it (the Foxglove scene)
+    assert summ is not None and summ.statistics.message_count == len(log.records) + len(log.views)
     # chunks are zstd-compressed
     assert {c.compression for c in summ.chunk_indexes} == {"zstd"}
 
@@ -152,7 +153,7 @@ def test_killed_agent_does_not_stall_and_others_recover(tmp_path):
         from viscover.protocol import messages as m
 
         def cb(sample):
-            msg = m.decode(sample.payload.to_bytes(), m.TickSummary)
+            msg = launch.tick_summary(sample.payload.to_bytes())
             if msg.tick == 20 and not killed:
                 os.kill(launch.agents[1].pid, signal.SIGKILL)
                 killed.append(msg.tick)

@@ -33,6 +33,7 @@ class Run:
     pos: list[tuple[int, int, int, int, m.Position]] = field(default_factory=list)  # tick, from, to, bytes
     disc: list[m.DiscoveryRecord] = field(default_factory=list)
     stats: dict[int, m.Stats] = field(default_factory=dict)
+    tick_summaries: dict[int, m.TickSummary] = field(default_factory=dict)
     invalid: int = 0
 
     @property
@@ -84,6 +85,8 @@ def load_run(path) -> Run:
             run.pos.append((msg.tick, frm, to, len(r.data), msg))
         elif r.kind == "disc":
             run.disc.append(msg)
+        elif r.kind == "tick":
+            run.tick_summaries[msg.tick] = msg
         elif r.kind == "stats":
             old = run.stats.get(msg.sender)
             if old is None or msg.sent_msgs >= old.sent_msgs:
@@ -108,11 +111,28 @@ def H_series(run: Run, ticks) -> list[float]:
     return out
 
 
+def recorder_counts(run: Run) -> dict[str, int] | None:
+    """What the recorder recorded and dropped (junk channels, oversized, unauthenticated),
+    from the MCAP's ``recorder`` metadata; None for a file without it (a crash, or a
+    recording older than the counts)."""
+    md = run.log.metadata.get("recorder")
+    if not md:
+        return None
+    out = {}
+    for k, v in md.items():
+        try:
+            out[str(k)] = int(v)
+        except ValueError:
+            continue
+    return out
+
+
 def summary(run: Run) -> dict:
     pb = run.problem
     ticks = run.ticks
     if not ticks:
-        return {"scenario": pb.scenario.name, "agents": run.n, "ticks": 0, "truncated": run.log.truncated}
+        return {"scenario": pb.scenario.name, "agents": run.n, "ticks": 0, "truncated": run.log.truncated,
+                "recorder": recorder_counts(run)}
     last = ticks[-1]
     errs = [math.dist(c.centroid, c.position) for c in run.cmds.get(last, {}).values()]
     max_err = max(errs) if errs else None
@@ -133,7 +153,27 @@ def summary(run: Run) -> dict:
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
         "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
         "invalid_records": run.invalid, "truncated": run.log.truncated,
+        "file_problems": run.log.problems, "unreadable_chunks": run.log.unreadable_chunks,
+        "missing_messages": run.log.missing_messages, "trailing_bytes": run.log.trailing_bytes,
+        "recorder": recorder_counts(run),
+        **clearance(run),
     }
+
+
+def clearance(run: Run) -> dict:
+    """Robot-robot clearance as worldsim measured it (true positions, every tick): the
+    least distance between two robots, the pair-ticks closer than 2R, the barrier's
+    corrections, and worldsim's own count of Q_delta violations (of the true positions;
+    the states carry the robots' estimates when there is position noise)."""
+    ts = run.tick_summaries
+    if not ts:
+        return {}
+    seps = [t.min_separation for t in ts.values() if t.min_separation is not None]
+    last = ts[max(ts)]
+    return {"min_separation": min(seps) if seps else None,
+            "contacts": sum(t.contacts for t in ts.values()),
+            "barrier_acts": sum(t.barrier for t in ts.values()),
+            "true_violations": last.violations}
 
 
 def commload(run: Run) -> dict:

@@ -14,9 +14,18 @@ Scheduling, which is what makes it deterministic and fast:
 3. when nothing at all is pending, advance the virtual clock to the earliest deadline
    and wake the cores that asked for it (timeouts never race real time).
 
+Authentication as over zenoh: unless ``opts.insecure``, each core gets its own keyring
+of the run's secrets (``protocol.auth``) and seals and opens through the same codec, so
+the bus carries the same tagged bytes; the recorder checks them and records bodies.
+
 Lockstep only: realtime mode is wall-clock behaviour, which this transport does not
 imitate (use zenoh). Agents spawned with ``--spawn`` start when the tick summary of their
 tick goes out; ``--retire`` stops an agent the same way, as the launcher does.
+
+Robots and faults (``opts.robot``, ``opts.faults``; ``control.robot``): worldsim gets the
+robot model; the agents and the worker pool plan in Q contracted by delta + the model's
+agent margin; position messages between agents go through the bus's fault injector,
+late ones held on the virtual clock (step 3 releases them like a deadline).
 """
 
 from __future__ import annotations
@@ -28,15 +37,17 @@ import uuid
 from dataclasses import dataclass, field
 
 from viscover.agentd.compute import run_job
-from viscover.agentd.core import AgentConfig, AgentCore
+from viscover.agentd.core import TWO_PHASE, AgentConfig, AgentCore
 from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Liveliness,
                                  LivelinessGet, Message, Put, QueryArrived, QueryDone,
                                  QueryReply, Reply, SetQueryables, Stop, Timer)
 from viscover.bus.memory import MemoryBus
 from viscover.control.law import Controller
 from viscover.control.options import Comm, MapMode, Mode, load_density_schedule
+from viscover.bus.faults import FaultInjector
 from viscover.control.pool import WorkerPool
 from viscover.control.problem import load_scenario
+from viscover.control.robot import NetFaults, RobotModel, agent_problem, lossy_tick_timeout
 from viscover.protocol import messages as m
 from viscover.protocol.keys import RunKeys
 from viscover.worldsim.core import WorldConfig, WorldCore
@@ -77,18 +88,36 @@ class MemoryRun:
         self.now = 0.0
         self.wall0 = time.time_ns()
         self.bus = MemoryBus()
+        from viscover.tools.launcher import make_secrets, observer_codec
+
+        self.secrets = make_secrets(opts, self.run_id, self.n0)
+        self.roster = self.n0 + len(opts.spawn)
+        self._observer = observer_codec(self.secrets)
+        robot = getattr(opts, "robot", None) or RobotModel()
+        faults = getattr(opts, "faults", None) or NetFaults()
+        self.bus.faults = FaultInjector.of(faults)
+        self.bus.clock = lambda: self.now
+        # the agents plan in Q_{delta + margin}; worldsim keeps the true problem
+        self.agent_pb = agent_problem(self.pb, robot.agent_margin)
         # the pool forks before any thread exists (the recorder starts one)
-        self.pool = WorkerPool(self.pb, workers)
+        self.pool = WorkerPool(self.agent_pb, workers)
         self.progress = progress
         self.on_tick = on_tick
+        timeout = getattr(opts, "tick_timeout", None)
+        if timeout is None:
+            timeout = lossy_tick_timeout(faults, scn.dt)
         self.agent_cfg = AgentConfig(mode=Mode.LOCKSTEP, comm=Comm(opts.comm),
                                      map_mode=MapMode(opts.map_mode),
-                                     controller=Controller(opts.controller))
+                                     controller=Controller(opts.controller),
+                                     lookahead=robot.lookahead,
+                                     on_loss=getattr(opts, "on_loss", "query"),
+                                     **({} if timeout is None else {"tick_timeout": timeout}))
         sensed = MapMode(opts.map_mode) is MapMode.SENSED
         self.world_cfg = WorldConfig(
             mode=Mode.LOCKSTEP, steps=opts.steps, safety=Controller(opts.controller) is Controller.VLVC,
             sensor=opts.sensor if sensed else None, beams=opts.beams,
-            sensor_range=opts.sensor_range)
+            sensor_range=opts.sensor_range, robot=robot,
+            **({} if getattr(opts, "join_grace", None) is None else {"join_grace": opts.join_grace}))
         spawns = {self.n0 + k: (x, y) for k, (_, x, y) in enumerate(opts.spawn)}
         schedule = load_density_schedule(opts.density_schedule) if opts.density_schedule else None
         self.schedule = sorted([(t, "spawn", self.n0 + k) for k, (t, _, _) in enumerate(opts.spawn)] +
@@ -98,19 +127,38 @@ class MemoryRun:
             meta = run_metadata(scn, self.keys, mode="lockstep", steps=self.steps,
                                 extra={"scenario_file": opts.scenario})
             self.recorder = Recorder(opts.record, self.keys, metadata=meta,
-                                     problem=self.pb if opts.foxglove else None)
+                                     problem=self.pb if opts.foxglove else None,
+                                     codec=self._codec("w"), roster=self.roster)
             self.bus.subscribe(self.keys.everything(),
                                lambda key, data: self.recorder.put(key, data, time.time_ns()))
         self.bus.subscribe(self.keys.tick(), self._on_tick)
         if tap is not None:  # e.g. the live Foxglove view: every message of the run
-            self.bus.subscribe(self.keys.everything(),
-                               lambda key, data: tap(key, data, time.time_ns()))
+            self.bus.subscribe(self.keys.everything(), self._tap(tap))
         self.world = WorldCore(self.pb, self.keys, config=self.world_cfg, spawns=spawns,
                                schedule=schedule, now=self.now, routerless=True,
-                               wall_ns=self.wall0)
+                               wall_ns=self.wall0, codec=self._codec("w"))
         self.nodes: dict[object, _Node] = {}
         self.computes: list[tuple[_Node, Compute]] = []
         self.started = time.monotonic()
+
+    def _codec(self, who):
+        """``who``'s own codec (the plain one without authentication)."""
+        if self.secrets is None:
+            from viscover.protocol.codec import PLAIN
+
+            return PLAIN
+        from viscover.protocol.auth import AuthCodec
+
+        return AuthCodec(self.secrets.keyring(who))
+
+    def _tap(self, tap):
+        def cb(key, data):
+            try:  # the checked body, as a viewer on the zenoh bus gets it
+                body, _ = self._observer.open(data, key=key)
+            except m.DecodeError:
+                return
+            tap(key, body, time.time_ns())
+        return cb
 
     # -- nodes -----------------------------------------------------------------------------
     def _add_world(self) -> None:
@@ -124,12 +172,15 @@ class MemoryRun:
         self._execute(node, self.world.start(self.now))
 
     def _add_agent(self, i: int) -> None:
-        core = AgentCore(self.pb, i, self.keys, config=self.agent_cfg, now=self.now,
-                         routerless=True, wall_ns=self.wall0)
+        core = AgentCore(self.agent_pb, i, self.keys, config=self.agent_cfg, now=self.now,
+                         routerless=True, wall_ns=self.wall0, codec=self._codec(i),
+                         roster=self.roster)
         node = _Node(core, i, self.keys.alive_agent(i))
         self.nodes[i] = node
         k = self.keys
-        for expr in (k.state(i), k.pos_inbox(i), k.world(), k.density()):
+        extra = (k.frontier_inbox(i), k.view_inbox(i)) if self.agent_cfg.controller.value \
+            in TWO_PHASE else ()
+        for expr in (k.state(i), k.pos_inbox(i), k.world(), k.density(), *extra):
             node.subs.append(self.bus.subscribe(expr, self._deliver_message(node)))
         self.bus.subscribe_liveliness(k.alive_agents(), self._deliver_live(node))
         self.bus.subscribe_liveliness(k.alive_world(), self._deliver_live(node))
@@ -192,7 +243,7 @@ class MemoryRun:
 
     def _on_tick(self, key, payload) -> None:
         try:
-            msg = m.decode(payload, m.TickSummary)
+            msg = self._observer.decode(payload, m.TickSummary, key=key)
         except m.DecodeError:
             return
         if self.progress is not None:
@@ -218,8 +269,15 @@ class MemoryRun:
         live = [n for n in self.nodes.values() if n.exited is None]
         deadlines = [(n.core.deadline(), n) for n in live]
         due = [d for d, _ in deadlines if d is not None]
-        if not due:
+        late = self.bus.next_due()
+        if not due and late is None:
             return False
+        if late is not None and (not due or late <= min(due)):
+            # a late message is due first (or with a timer): deliver it, and let the
+            # cores see it before any timer of the same instant fires
+            self.now = max(self.now, late)
+            self.bus.release(self.now)
+            return True
         self.now = max(self.now, min(due))
         for d, n in deadlines:
             if d is not None and d <= self.now and n.exited is None:
@@ -254,11 +312,16 @@ class MemoryRun:
                 self.recorder.close()
             self.pool.close(now=sys.exc_info()[0] is not None)
         summary = self.world.summary()
+        if self.recorder is not None:
+            summary["recorder"] = self.recorder.counts()
         summary["wall_time_s"] = time.monotonic() - self.started
         summary["worldsim_exit"] = self.nodes["world"].exited
         summary["agent_exits"] = {str(i): n.exited for i, n in self.nodes.items() if i != "world"}
         summary["run_id"] = self.run_id
         summary["transport"] = "memory"
+        summary["virtual_time_s"] = self.now
+        if self.bus.faults is not None:
+            summary["faults"] = self.bus.faults.counts()
         return summary
 
 

@@ -20,10 +20,11 @@ def _load(path):
         run = load_run(path)
     except NotAnMcap as exc:
         raise CliError(str(exc)) from None
-    if run.log.truncated:
-        n = len(run.log.records)
-        print(f"viscover: warning: {path} is truncated (no summary; worldsim was probably "
-              f"killed); read {n} messages up to the last readable record", file=sys.stderr)
+    for problem in run.log.problems:  # what was found, and where
+        print(f"viscover: warning: {path}: {problem}", file=sys.stderr)
+    if run.log.problems:
+        print(f"viscover: warning: {path}: read {len(run.log.records)} messages of the run"
+              + (f", {run.invalid} of them invalid" if run.invalid else ""), file=sys.stderr)
     return run
 
 
@@ -97,15 +98,30 @@ def _print_summary(rep):
     print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents")
     print(f"  ticks        {rep['ticks']} in {rep.get('wall_time_s', 0):.1f} s"
           + ("  (TRUNCATED log)" if rep.get("truncated") else ""))
+    if rep.get("invalid_records") or rep.get("file_problems"):
+        print(f"  invalid      {rep.get('invalid_records', 0)} records failed validation; "
+              f"{rep.get('unreadable_chunks', 0)} chunks unreadable, "
+              f"{rep.get('missing_messages', 0)} messages lost, "
+              f"{rep.get('trailing_bytes', 0)} bytes of trailing data")
     if "converged" in rep:
         err = rep["final_max_error"]
         print(f"  converged    {'yes' if rep['converged'] else 'no'} "
               f"(max |c - p| at the end = {err:.3g})" if err is not None else "  converged    ?")
         print(f"  H_vis        {rep['H_vis_first']:.6g} -> {rep['H_vis_last']:.6g}")
         print(f"  violations   {rep['violations']} positions closer than delta to a wall")
+        if rep.get("min_separation") is not None:
+            print(f"  clearance    least distance between two robots {rep['min_separation']:.4g}; "
+                  f"{rep['contacts']} pair-ticks closer than 2R; barrier corrections "
+                  f"{rep['barrier_acts']}")
         print("  position messages per agent (sent / received):")
         for i, v in rep["position_messages"].items():
             print(f"    agent {i:>3}: {v['sent']:>7} / {v['received']:>7}")
+    rc = rep.get("recorder")
+    if rc:
+        print(f"  recorder     {rc.get('recorded', 0)} recorded; dropped {rc.get('junk', 0)} on "
+              f"unknown channels, {rc.get('oversized', 0)} oversized, "
+              f"{rc.get('unauthenticated', 0)} without a valid tag, "
+              f"{rc.get('duplicates', 0)} copies")
     if "verify" in rep:
         v = rep["verify"]
         print(f"  verify       {v['checked']} cells recomputed from what each agent received: "
@@ -175,7 +191,8 @@ def _foxglove(run, args) -> int:
         from viscover.worldsim.foxglove import parse_hostport, serve_recording
         import foxglove  # noqa: F401
     except ImportError:
-        raise CliError("--foxglove needs foxglove-sdk: pip install 'viscover[foxglove]'") from None
+        raise CliError("--foxglove needs foxglove-sdk (a dependency of viscover): "
+                       "pip install 'foxglove-sdk>=0.30,<0.31'") from None
     try:
         host, port = parse_hostport(args.foxglove)
     except ValueError as exc:

@@ -111,6 +111,13 @@ def _schedule(path):
     return str(Path(path).resolve())
 
 
+def _refused(summary) -> int:
+    """Messages refused for their tag: by worldsim, the agents and the recorder."""
+    agents = sum(a.get("unauthenticated", 0) for a in summary.get("agents", {}).values() if a)
+    rec = (summary.get("recorder") or {}).get("unauthenticated", 0)
+    return summary.get("unauthenticated_messages", 0) + agents + rec
+
+
 def cmd_run(args) -> int:
     from viscover.tools.fileio import CliError, atomic_write_json
     from viscover.tools.launcher import RunOptions, run_distributed
@@ -127,10 +134,31 @@ def cmd_run(args) -> int:
     if args.transport == "memory" and args.mode != "lockstep":
         raise CliError("--transport memory runs lockstep only (realtime is wall-clock "
                        "behaviour: use --transport zenoh)")
+    if args.controller in ("exact", "lu") and args.mode != "lockstep":
+        raise CliError(f"--controller {args.controller} runs lockstep only (its second "
+                       "exchange pairs the cells of one tick)")
+    if args.controller in ("exact", "lu") and args.map == "sensed":
+        raise CliError(f"--controller {args.controller} needs --map known (its terms are "
+                       "integrals over Q_delta's walls)")
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
     spawns = _spawns(args.spawn, pb)
+    from viscover.control.options import OptionError
+    from viscover.control.robot import faults_from_args, robot_model_from_args
     from viscover.scenarios import resolve
+
+    try:
+        robot = robot_model_from_args(args)
+        faults = faults_from_args(args, dt=pb.scenario.dt)
+        if robot.unicycle or robot.agent_margin:
+            from viscover.control.robot import agent_problem
+            from viscover.worldsim.dynamics import initial_headings
+
+            plan = agent_problem(pb, robot.agent_margin)
+            if robot.unicycle:
+                initial_headings(plan.env, np.asarray(pb.scenario.agents, float), robot.lookahead)
+    except (OptionError, ValueError) as exc:
+        raise CliError(str(exc)) from None
 
     opts = RunOptions(scenario=str(resolve(args.scenario).resolve()), steps=args.steps,
                       record=str(Path(args.record).resolve()) if args.record else None,
@@ -142,7 +170,9 @@ def cmd_run(args) -> int:
                       density_schedule=_schedule(args.density_schedule), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
-                      foxglove_view=args.foxglove)
+                      foxglove_view=args.foxglove, insecure=args.insecure,
+                      key_scheme=args.keys, robot=robot, faults=faults,
+                      tick_timeout=args.tick_timeout, on_loss=args.on_loss)
     show = sys.stderr.isatty() and not args.quiet
     try:
         summary = run_distributed(opts, progress=show)
@@ -167,10 +197,19 @@ def cmd_run(args) -> int:
     print(f"{pb.scenario.name} over {args.transport} ({args.mode}, {args.comm}): {status} after "
           f"{summary['ticks']} ticks in {summary['wall_time_s']:.1f}s; violations "
           f"{summary['violations']}; messages sent per agent "
-          f"{(np.mean(msgs) if msgs else 0):.0f} (mean)")
+          f"{(np.mean(msgs) if msgs else 0):.0f} (mean); authentication "
+          f"{summary.get('authentication', 'off')}, {_refused(summary)} refused; least robot "
+          f"distance {_fmt_sep(summary.get('min_separation'))}, contacts {summary.get('contacts', 0)}"
+          + (f"; barrier acted {summary.get('barrier_acts', 0)}x" if robot.safety == "barrier" else "")
+          + (f"; uncertified commands {summary.get('uncertified_commands', 0)}"
+             if faults.active else ""))
     if args.record:
         print(f"recorded {args.record}")
     return 0
+
+
+def _fmt_sep(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
 
 def cmd_demo(args) -> int:
@@ -317,7 +356,8 @@ def add_commands(sub) -> None:
     r.add_argument("--time-scale", type=float, default=1.0,
                    help="realtime: simulated seconds per wall-clock second")
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
-    r.add_argument("--controller", choices=["vlvc", "lloyd", "projected"], default="vlvc",
+    r.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
+                   default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines")
     r.add_argument("--map", choices=["known", "sensed"], default="known",
                    help="known: agents load the map; sensed: agents see only their scans")
@@ -331,9 +371,18 @@ def add_commands(sub) -> None:
                    help="stop agent ID cleanly at TICK (repeatable)")
     r.add_argument("--density-schedule", metavar="FILE",
                    help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
+    r.add_argument("--keys", choices=["agent", "run"], default="agent",
+                   help="message authentication: agent = per-agent keys, each agent can speak "
+                        "only for itself (default); run = one shared run key, which stops "
+                        "outsiders only (see README, Threat model)")
+    r.add_argument("--insecure", action="store_true",
+                   help="no message authentication (plain JSON; for comparison)")
     r.add_argument("--agent-log-level", default="WARNING",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(r, role="all")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the README demo: scene_b over zenoh -> MCAP, PNG, GIF",

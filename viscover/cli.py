@@ -14,45 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from viscover.tools.inputs import load_positions as _positions
+from viscover.tools.inputs import load_problem as _load
+
 __all__ = ["main", "build_parser"]
 
 log = logging.getLogger("viscover")
-
-
-def _load(path):
-    from viscover.control.problem import load_scenario
-
-    return load_scenario(path)
-
-
-def _positions(path, problem):
-    from viscover.geometry.checks import InputError, check_agents
-    from viscover.tools.fileio import CliError
-
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise CliError(f"{path}: not valid JSON: {exc}") from None
-    try:
-        pos = np.asarray(data, dtype=float)
-    except (TypeError, ValueError):
-        raise CliError(f"{path}: positions must be a JSON list of [x, y]") from None
-    if pos.ndim != 2 or pos.shape[1] != 2 or len(pos) == 0:
-        raise CliError(f"{path}: positions must be a non-empty JSON list of [x, y]")
-    if not np.all(np.isfinite(pos)):
-        i = int(np.flatnonzero(~np.all(np.isfinite(pos), axis=1))[0])
-        raise CliError(f"{path}: positions[{i}]: must be finite numbers")
-    uniq, inv, counts = np.unique(pos, axis=0, return_inverse=True, return_counts=True)
-    if (counts > 1).any():
-        dup = np.flatnonzero(counts[inv.ravel()] > 1)[:2]
-        raise CliError(f"{path}: positions[{dup[1]}]: same point as positions[{dup[0]}]")
-    try:
-        check_agents(problem.env, pos)
-    except InputError as exc:
-        raise CliError(f"{path}: {str(exc).replace('agents[', 'positions[')}") from None
-    return pos
 
 
 def cmd_validate(args) -> int:
@@ -130,12 +97,23 @@ def cmd_simulate(args) -> int:
     from viscover.tools.fileio import atomic_output, atomic_write_json
     from viscover.worldsim.simulate import simulate
 
+    from viscover.control.options import OptionError
+    from viscover.control.robot import robot_model_from_args
+    from viscover.tools.fileio import CliError
+
     pb = _load(args.scenario)
+    try:
+        robot = robot_model_from_args(args)
+    except OptionError as exc:
+        raise CliError(str(exc)) from None
     steps = args.steps if args.steps is not None else pb.scenario.max_steps
     show = sys.stderr.isatty() and not args.quiet
     update, close = _progress(steps, pb.scenario.name, show)
     try:
-        res = simulate(pb, steps=steps, progress=update, controller=args.controller)
+        res = simulate(pb, steps=steps, progress=update, controller=args.controller,
+                       workers=args.workers, robot=robot)
+    except (OptionError, ValueError) as exc:
+        raise CliError(str(exc)) from None
     finally:
         close()
     out = res.to_json()
@@ -154,7 +132,10 @@ def cmd_simulate(args) -> int:
     print(f"{pb.scenario.name}: {status} after {res.steps} steps; max|c-p|={res.errors[-1]:.3g}; "
           f"H_vis {res.H_vis[0]:.6g} -> {res.H_vis[-1]:.6g}; violations {res.violations}; "
           f"collisions {res.collisions}"
-          + (f"; projections {res.projections}" if args.controller == "exact" else ""))
+          + (f"; projections {res.projections}" if args.controller == "exact" else "")
+          + (f"; least robot distance {min(res.min_separation):.4g}, contacts {res.contacts}"
+             if res.min_separation else "")
+          + (f"; barrier acted {res.barrier_acts}x" if robot.safety == "barrier" else ""))
     return 0
 
 
@@ -169,9 +150,29 @@ def cmd_bench(args) -> int:
         else:
             print(bench_cells.format_report(rep))
         return 0
+    if args.what == "swarm":
+        from viscover.benchmarks import bench_swarm
+
+        ns = [int(x) for x in (args.agents or "64,256,1024").split(",")]
+        rows = bench_swarm.run_bench(ns, args.steps, workers=args.workers,
+                                     sensing_range=args.sensing_range)
+        if args.json:
+            print(json.dumps(rows, indent=1))
+        return 0
     from viscover.benchmarks import bench_run
 
+    if args.agents is None:
+        args.agents = "4,8,16,32"
     return bench_run.main(args)
+
+
+def _workers_arg(text):
+    from viscover.control.pool import check_workers
+
+    try:
+        return check_workers(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _version() -> str:
@@ -213,29 +214,47 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="RUN.json", help="write positions, H_vis, convergence")
     s.add_argument("--plot", metavar="RUN.png", help="draw trajectories, final cells and H_vis")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+                   help="compute each step's cells on W processes (default: the machine's "
+                        "cores); the result is the same bit for bit as with 1")
     s.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
                    default="vlvc",
                    help="vlvc: this paper (default); lloyd, projected: Table I baselines; "
                         "exact: exact-gradient descent (after Marier et al.); lu: visibility "
                         "partition + path planner (after Lu et al.)")
+    from viscover.control.robot import add_robot_arguments
+
+    add_robot_arguments(s, role="simulate")
     s.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="benchmarks (printed, never asserted)",
                        description="'bench cells SCENARIO': time per agent-cell. "
-                                   "'bench run': distributed vs in-process steps per second.")
-    b.add_argument("what", choices=["cells", "run"])
+                                   "'bench run': distributed vs in-process steps per second, "
+                                   "an agent's CPU per tick, the bus's floor. "
+                                   "'bench swarm': the cores at N = 64..1,024 in memory: "
+                                   "messages and queries per agent-tick, wall time, memory.")
+    b.add_argument("what", choices=["cells", "run", "swarm"])
     b.add_argument("scenario", nargs="?", default="scene_b")
     b.add_argument("--repeat", type=int, default=20, metavar="N", help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
-    b.add_argument("--agents", default="4,8,16,32", help="bench run: agent counts")
-    b.add_argument("--steps", type=int, default=30, help="bench run: ticks per run")
+    b.add_argument("--agents", default=None,
+                   help="agent counts (bench run: 4,8,16,32; bench swarm: 64,256,1024)")
+    b.add_argument("--steps", type=int, default=30, help="bench run, swarm: ticks per run")
+    b.add_argument("--workers", type=_workers_arg, default=None, metavar="W",
+                   help="bench swarm: cell jobs on W processes (default: the cores)")
+    b.add_argument("--range", type=float, default=None, dest="sensing_range",
+                   help="bench swarm: sensing range r (default unlimited)")
     b.add_argument("--runs", type=int, default=3, metavar="K",
                    help="bench run: runs per N; speeds are their medians (default 3)")
+    b.add_argument("--auth", choices=["both", "agent", "run", "off"], default="both",
+                   help="bench run: message authentication of the runs; both = per-agent keys "
+                        "and --insecure, side by side (default)")
     b.set_defaults(func=cmd_bench)
 
-    from viscover.tools import export, grad_cli, log_cli, paper, run_cli, sweep
+    from viscover.tools import export, grad_cli, keys_cli, log_cli, paper, run_cli, sweep
 
     run_cli.add_commands(sub)
+    keys_cli.add_commands(sub)
     log_cli.add_commands(sub)
     paper.add_commands(sub)
     grad_cli.add_commands(sub)
@@ -245,8 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from viscover.tools.fileio import CliError
     from viscover.control.problem import ScenarioError
+    from viscover.tools.fileio import CliError, OutputError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -260,7 +279,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (ScenarioError, CliError) as exc:
+    except (ScenarioError, CliError, OutputError) as exc:
         print(f"viscover: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

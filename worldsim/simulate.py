@@ -39,6 +39,12 @@ class SimResult:
     steps: int = 0
     projections: int = 0       # steps projected back into Q_delta (controller "exact")
     final_commands: list[Command] = field(default_factory=list)
+    # robots (control.robot.RobotModel); positions are the body centres (axle centres)
+    headings: list[np.ndarray] = field(default_factory=list)    # (N,) per step, unicycles
+    controlled: list[np.ndarray] = field(default_factory=list)  # (N, 2) the agents' points
+    min_separation: list[float] = field(default_factory=list)   # per step
+    contacts: int = 0          # robot-pair steps closer than 2R
+    barrier_acts: int = 0      # robot-steps whose command the barrier changed
 
     def to_json(self) -> dict:
         return {
@@ -53,15 +59,40 @@ class SimResult:
             "violation_log": [list(v) for v in self.violation_log],
             "collisions": self.collisions,
             "projections": self.projections,
+            "min_separation": self.min_separation,
+            "contacts": self.contacts,
+            "barrier_acts": self.barrier_acts,
+            **({"headings": [h.tolist() for h in self.headings]} if self.headings else {}),
         }
 
 
+def _commands_of(problem: Problem, task) -> list:
+    """The commands of a slice of agents (a pool task: module level, so it pickles)."""
+    positions, lo, hi, hold_outside, controller = task
+    scn = problem.scenario
+    out = []
+    for i in range(lo, hi):
+        others = np.delete(positions, i, axis=0)
+        try:
+            out.append(control(problem.env, positions[i], others, density=problem.density,
+                               gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
+                               controller=controller))
+        except OutsideFreeSpaceError:
+            if not hold_outside:
+                raise
+            out.append(None)
+    return out
+
+
 def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False,
-             controller: str = "vlvc"):
+             controller: str = "vlvc", pool=None):
     """Every agent's command at the given configuration (central computation).
 
     With ``hold_outside`` an agent outside Q_delta (a Theorem 1 violation, which the
-    simulation reports) gets ``None`` instead of raising: it holds still.
+    simulation reports) gets ``None`` instead of raising: it holds still. With ``pool``
+    (a ``control.pool.WorkerPool`` over this problem) the agents are split into slices
+    computed on its workers; the commands are the same bit for bit (``exact`` and
+    ``lu``, which couple the agents' cells, run here either way).
     """
     scn = problem.scenario
     if controller == "exact":
@@ -76,46 +107,79 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
         return lu_commands(problem.env, positions, density=problem.density, gain=scn.gain,
                            dt=scn.dt, sensing_range=scn.sensing_range,
                            hold_outside=hold_outside)
-    cmds = []
-    for i in range(len(positions)):
-        others = np.delete(positions, i, axis=0)
-        try:
-            cmds.append(control(problem.env, positions[i], others, density=problem.density,
-                                gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
-                                controller=controller))
-        except OutsideFreeSpaceError:
-            if not hold_outside:
-                raise
-            cmds.append(None)
-    return cmds
+    n = len(positions)
+    if pool is None or pool.workers == 1 or n < 2 * pool.workers:
+        return _commands_of(problem, (positions, 0, n, hold_outside, controller))
+    # a few slices per worker: an uneven slice (a big cell) does not hold the others up
+    cuts = np.linspace(0, n, 4 * pool.workers + 1).astype(int)
+    tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
+             if hi > lo]
+    return [c for part in pool.map(_commands_of, tasks) for c in part]
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
              progress: Callable[[int, float], None] | None = None,
-             controller: str = "vlvc") -> SimResult:
+             controller: str = "vlvc", workers: int | None = 1, robot=None) -> SimResult:
     """Run the control law until max |c - p| < tolerance or ``steps`` steps.
 
     Every configuration is checked against Theorem 1 with the *true* delta (clearance to
-    dQ >= delta - 1e-9); violations are counted, never clamped.
+    dQ >= delta - 1e-9); violations are counted, never clamped. ``workers``: the cells
+    of a step are computed on this many processes (``None``: the machine's cores); the
+    result is the same bit for bit.
+
+    ``robot`` (``control.robot.RobotModel``, default the point robot) applies the same
+    physics as worldsim: limits, unicycles (``positions`` are then axle centres; the cells
+    are the lookahead points', in Q contracted by delta + l), the barrier certificate and
+    localization noise (the agents compute from their estimates; the truth is checked).
     """
+    from viscover.control.pool import WorkerPool
+    from viscover.control.robot import RobotModel, agent_problem
+
+    rb = robot or RobotModel()
+    plan = agent_problem(problem, rb.agent_margin)   # problem itself for the point robot
+    with WorkerPool(plan, workers) as pool:
+        return _simulate(problem, plan, rb, steps=steps, positions=positions,
+                         progress=progress, controller=controller, pool=pool)
+
+
+def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress, controller,
+              pool) -> SimResult:
+    from .barrier import filter_commands, walls_of
+    from .dynamics import (contact_pairs, initial_headings, localize, lookahead_points,
+                           min_separation, unicycle_step)
+
     scn = problem.scenario
     env = problem.env
+    walls = walls_of(plan.env) if rb.safety == "barrier" else None
+    radius = rb.body_radius(scn.delta)
     limit = scn.max_steps if steps is None else steps
     pos = np.array(scn.agents if positions is None else positions, dtype=float)
-    total = free_space_mass(env, problem.density)
+    heading = initial_headings(plan.env, pos, rb.lookahead) if rb.unicycle else None
+    # H_vis (eq. 7) of the problem the agents solve: over Q_(delta + margin)
+    total = free_space_mass(plan.env, problem.density)
     res = SimResult()
     for t in range(limit + 1):
         ok = env.in_true_free_space(pos)
         for i in np.flatnonzero(~ok):
             res.violations += 1
             res.violation_log.append((t, int(i), float(env.clearance(pos[i:i + 1])[0])))
-        cmds = step_all(problem, pos, hold_outside=True, controller=controller)
+        if len(pos) > 1:
+            res.min_separation.append(min_separation(pos))
+            res.contacts += len(contact_pairs(pos, radius))
+        est = pos if rb.position_noise == 0 else localize(
+            pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
+        ctrl = est if heading is None else lookahead_points(est, heading, rb.lookahead)
+        cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
         cells = [c.cell for c in cmds if c is not None]
         err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
-        res.centroids.append(np.array([c.centroid if c else pos[i] for i, c in enumerate(cmds)]))
+        if heading is not None:
+            res.headings.append(heading.copy())
+        if ctrl is not pos:
+            res.controlled.append(ctrl.copy())
+        res.centroids.append(np.array([c.centroid if c else ctrl[i] for i, c in enumerate(cmds)]))
         res.masses.append(np.array([c.cell.mass if c else 0.0 for c in cmds]))
-        res.H_vis.append(coverage_cost(cells, penalty=problem.penalty, total_mass=total))
+        res.H_vis.append(coverage_cost(cells, penalty=plan.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
         res.final_commands = cmds
@@ -128,7 +192,15 @@ def simulate(problem: Problem, *, steps: int | None = None, positions=None,
             break
         res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
         vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
-        new = integrate(pos, vel, scn.dt)
+        if not rb.is_default:
+            true_ctrl = pos if heading is None else lookahead_points(pos, heading, rb.lookahead)
+            vel, rep = filter_commands(rb, vel, true_ctrl, scn.dt, walls=walls, radius=radius)
+            res.barrier_acts += len(rep.acted)
+        if heading is not None:
+            new, heading = unicycle_step(pos, heading, vel, scn.dt, lookahead=rb.lookahead,
+                                         vmax=rb.vmax, wmax=rb.wmax)
+        else:
+            new = integrate(pos, vel, scn.dt)
         for i in count_collisions(env.region, pos, new):
             res.collisions += 1
             res.collision_log.append((t, i))
