@@ -166,21 +166,39 @@ def _expected_tick(pb, pos, tick, listen_cells):
         msg = m.Position(sender=i, tick=tick, position=tuple(map(float, pos[i])),
                          listen=[float(a) for a in sup], stamp_ns=STAMP_NS)
         pos_bytes += len(r) * len(m.encode(msg))
+    # exact: a Frontier to every plain Voronoi neighbour (within 2r), as the runtime
+    # sends them; neighbours from shapely's Voronoi diagram (cells sharing an edge)
+    r = pb.scenario.sensing_range
+    x0, y0, x1, y1 = pb.env.free.bounds
+    vor = shapely.voronoi_polygons(shapely.MultiPoint([tuple(q) for q in pos]),
+                                   extend_to=shapely.box(x0 - 1, y0 - 1, x1 + 1, y1 + 1))
+    vcells = [next(g for g in vor.geoms if g.contains(Point(*q))) for q in pos]
+    box = shapely.box(x0, y0, x1, y1)
+    vcells = [c.intersection(box) for c in vcells]
     pieces = [bisector_pieces(c) for c in cells]
-    piece_msgs = sum(len(pc) for pc in pieces)
-    piece_bytes = sum(len(json.dumps({"owner": [float(x) for x in pc.owner],
-                                      "segments": pc.segments.tolist()},
-                                     separators=(",", ":")))
-                      for s in pieces for pc in s.values())
+    piece_msgs = piece_bytes = 0
+    for i in range(n):
+        others = [k for k in range(n) if k != i]
+        by_id = {others[k]: pc for k, pc in pieces[i].items()}
+        for j in range(n):
+            shared = vcells[i].intersection(vcells[j]).length if j != i else 0.0
+            near = r is None or math.dist(pos[i], pos[j]) <= 2 * r
+            if not ((shared > 1e-9 and near) or j in by_id):
+                continue
+            segs = by_id[j].segments.tolist() if j in by_id else []
+            body = {"kind": "frontier", "stamp_ns": STAMP_NS, "sender": i, "tick": tick,
+                    "owner": [float(x) for x in pos[i]], "segments": segs}
+            piece_msgs += 1
+            piece_bytes += len(m.encode(m.Frontier.model_validate(body)))
     views = [agent_view(pb.env, q, sensing_range=pb.scenario.sensing_range) for q in pos]
     shapes = [shapely.Polygon(v.polygon) for v in views]
     view_msgs = view_bytes = 0
     for i in range(n):
         k = sum(1 for j in range(n) if j != i and shapes[i].intersects(shapes[j]))
         view_msgs += k
-        view_bytes += k * len(json.dumps({"owner": [float(x) for x in views[i].owner],
-                                          "polygon": views[i].polygon.tolist()},
-                                         separators=(",", ":")))
+        msg = m.View(sender=i, tick=tick, owner=tuple(float(x) for x in views[i].owner),
+                     polygon=[tuple(q) for q in views[i].polygon.tolist()], stamp_ns=STAMP_NS)
+        view_bytes += k * len(m.encode(msg))
     return cells, (pos_msgs, pos_bytes), (piece_msgs, piece_bytes), (view_msgs, view_bytes)
 
 
@@ -253,7 +271,7 @@ def test_summary_gap_is_paired_per_start():
                              "compute_ms_per_agent_step", "position_msgs_per_agent_tick",
                              "position_bytes_per_agent_tick", "extra_msgs_per_agent_tick",
                              "extra_bytes_per_agent_tick", "msgs_per_agent_tick",
-                             "bytes_per_agent_tick")}})
+                             "bytes_per_agent_tick", "sealed_bytes_per_agent_tick")}})
     s = summarize(runs, ["vlvc", "exact"])
     gaps = [10.0, 50.0, -20.0]
     lo, hi = stats.t.interval(0.95, 2, loc=np.mean(gaps), scale=stats.sem(gaps))
@@ -309,3 +327,38 @@ def test_cli_json(capsys, tmp_path):
     assert set(s) == {"vlvc", "exact", "lu"}
     assert s["vlvc"]["H_vis_final"]["n"] == 2 and len(s["vlvc"]["H_vis_final"]["ci95"]) == 2
     assert "angle_deg" in s["vlvc"] and "gap_to_exact_pct" in s["lu"]
+
+
+def test_sealed_bytes_add_what_a_real_auth_codec_adds():
+    """sealed = plain + per message the tag a real AuthCodec appends (pair key, per-agent
+    scheme, the default): checked against sealing one tick's Positions by hand."""
+    from viscover.protocol.auth import AuthCodec, RunSecrets, strip
+    from viscover.protocol.keys import RunKeys
+    from viscover.tools.sweep import seal_overhead
+
+    pb = _pb("scene_b")
+    n = len(pb.scenario.agents)
+    rec = run_start(pb, pb.scenario.agents, "vlvc", SweepSettings(steps=0, angles=False))
+    assert rec["ticks"] == 0
+    secrets_ = RunSecrets("another-run-id", n)
+    keys = RunKeys("another-run-id")
+    cells = [compute_cell(pb.env, p, np.delete(np.asarray(pb.scenario.agents), i, 0),
+                          density=pb.density)
+             for i, p in enumerate(np.asarray(pb.scenario.agents, float))]
+    from viscover.agentd.compute import cell_support
+
+    plain = sealed = 0
+    for j, c in enumerate(cells):
+        others = [k for k in range(n) if k != j]
+        for k in c.neighbor_index:
+            i = others[k]               # i sends its Position to j
+            body = position_body(i, 0, pb.scenario.agents[i], cell_support(cells[i]))
+            wire = AuthCodec(secrets_.keyring(str(i))).seal(body, key=keys.pos(j, i))
+            assert strip(wire) == body
+            plain += len(body)
+            sealed += len(wire)
+    assert sealed > plain
+    assert rec["bytes_per_agent_tick"] * n == pytest.approx(plain)
+    assert rec["sealed_bytes_per_agent_tick"] * n == pytest.approx(sealed)
+    assert seal_overhead(n)[0] == seal_overhead(n)[n - 1] == (sealed - plain) / (
+        rec["msgs_per_agent_tick"] * n)

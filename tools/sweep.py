@@ -39,14 +39,21 @@ its traffic counted at every tick:
     position, ``listen`` = the support samples of the agent's previous cell (tick 0: its
     current one; ``agentd.compute.cell_support``), and a 19-digit ``stamp_ns``
     (:data:`STAMP_NS`); one body per tick, the same for every receiver.
-  - ``exact`` also sends, in a second phase of the tick, its bisector pieces
-    (:func:`geometry.gradient.bisector_pieces`) to every agent k labelled on its cell
-    boundary: one message per such k, ``BisectorPieces.nbytes`` bytes (the payload's
-    compact JSON; a wire envelope would add the same ~60 bytes a Position has beyond its
-    payload).
-  - ``lu`` sends no Position: its view (:class:`control.lu.AgentView`, which carries the
-    owner's position) goes to every j whose view intersects its own (the views j needs),
-    one message each, ``AgentView.nbytes`` bytes.
+  - ``exact`` also sends, in a second phase of the tick, a
+    :class:`protocol.messages.Frontier` (its bisector pieces on that bisector,
+    :func:`geometry.gradient.bisector_pieces`, possibly none) to each of its plain
+    Voronoi neighbours within 2r, as the runtime's agent does (``agentd.compute`` phase 1
+    with every other agent known, ``agentd.core``); bytes: the message's body as the
+    runtime encodes it.
+  - ``lu`` sends no Position: its :class:`protocol.messages.View` (which carries the
+    owner's position) goes to every j whose view intersects its own (the views j needs;
+    the runtime sends it to every agent it knows, a superset), one message each.
+  - ``sealed_bytes_per_agent_tick``: the same messages with authentication on (the
+    runtime's default, per-agent keys): each gets the tag a real
+    :class:`protocol.auth.AuthCodec` appends (:func:`seal_overhead`, 56-57 bytes).
+    ``bytes_per_agent_tick`` is the plain (``--insecure``) figure.
+  - ``viscover paper`` measures the runtime's own counters next to these (the
+    discovery queries and the runtime's actual receiver sets included).
 
 **exact's step.** With the default penalty D (the bounding box's diagonal) the frontier
 terms are 10-100x the cell term and u = -k dH/dp / 2M explodes for an agent that sees
@@ -74,6 +81,7 @@ reported too.
 from __future__ import annotations
 
 import enum
+import functools
 import json
 import math
 import sys
@@ -268,13 +276,44 @@ def position_body(sender: int, tick: int, position, support) -> bytes:
     return PLAIN.body(msg)
 
 
+def view_body(sender: int, tick: int, view) -> bytes:
+    """The bytes of lu's :class:`protocol.messages.View` as ``agentd.core`` serialises it."""
+    from viscover.protocol import messages as m
+    from viscover.protocol.codec import PLAIN
+
+    poly = [(float(x), float(y)) for x, y in np.asarray(view.polygon, float).reshape(-1, 2)]
+    return PLAIN.body(m.View(sender=int(sender), tick=int(tick),
+                             owner=tuple(map(float, view.owner)), polygon=poly,
+                             reply=False, stamp_ns=STAMP_NS))
+
+
+@functools.lru_cache(maxsize=None)
+def seal_overhead(n: int) -> tuple[int, ...]:
+    """Bytes that authentication (on by default, per-agent keys) adds to one message of
+    each of n senders to another agent: measured by sealing with a real
+    :class:`protocol.auth.AuthCodec` (the pair-key tag, ``,"auth":"p<id>:<tag>"``)."""
+    from viscover.protocol.auth import AuthCodec, RunSecrets
+    from viscover.protocol.keys import RunKeys
+
+    run = "sweep0000000000000000"
+    secrets_ = RunSecrets(run, max(n, 2), scheme="agent")
+    keys = RunKeys(run)
+    out = []
+    for i in range(n):
+        j = (i + 1) % max(n, 2)
+        body = position_body(i, 0, (0.0, 0.0), [0.0])
+        sealed = AuthCodec(secrets_.keyring(str(i))).seal(body, key=keys.pos(j, i))
+        out.append(len(sealed) - len(body))
+    return tuple(out)
+
+
 def _global(i: int, k: int) -> int:
     """Neighbour index k of agent i's cell (into the others, i removed) -> agent index."""
     return k if k < i else k + 1
 
 
-def _position_traffic(cmds, pos, tick: int, prev_support: list) -> tuple[int, int]:
-    """(messages, bytes) of one tick's Position messages: agent i sends one to every j
+def _position_traffic(cmds, pos, tick: int, prev_support: list):
+    """(messages, bytes, messages per sender) of one tick's Position messages: agent i sends one to every j
     whose cell lists i; its body carries the support of i's previous cell (tick 0 or
     none yet: its current one; an agent with no cell ever: zeros). Updates
     ``prev_support`` in place to this tick's supports."""
@@ -299,7 +338,7 @@ def _position_traffic(cmds, pos, tick: int, prev_support: list) -> tuple[int, in
     for i in range(n):
         if now[i] is not None:
             prev_support[i] = now[i]
-    return int(listed.sum()), nbytes
+    return int(listed.sum()), nbytes, listed
 
 
 def _tick_plain(pb, pos, controller):
@@ -323,30 +362,40 @@ def _tick_plain(pb, pos, controller):
     return cmds, secs, np.zeros(n, int), np.zeros(n, int)
 
 
-def _tick_exact(pb, pos, limits):
+def _tick_exact(pb, pos, limits, tick: int = 0):
+    """exact: phase 1 as the runtime's agent computes it (``agentd.compute``'s job, with
+    every other agent known): the cell, its bisector pieces and its Voronoi neighbours;
+    a :class:`protocol.messages.Frontier` to each (pieces possibly none), as
+    ``agentd.core`` sends them; then phase 2 from what arrived."""
+    from viscover.agentd.compute import CellJob, run_job
     from viscover.control.exact import exact_command
-    from viscover.geometry import OutsideFreeSpaceError, compute_cell
-    from viscover.geometry.gradient import bisector_pieces
+    from viscover.protocol import messages as m
+    from viscover.protocol.codec import PLAIN
 
     scn = pb.scenario
     n = len(pos)
     secs = np.zeros(n)
-    cells, pieces = [], []
+    cells, pieces, sends = [], [], []
     for i in range(n):
+        nb = tuple((j, float(pos[j, 0]), float(pos[j, 1])) for j in range(n) if j != i)
+        job = CellJob(position=(float(pos[i, 0]), float(pos[i, 1])), neighbors=nb,
+                      density=pb.density, controller="exact")
         t0 = time.process_time()
-        try:
-            cell = compute_cell(pb.env, pos[i], np.delete(pos, i, axis=0), density=pb.density,
-                                sensing_range=scn.sensing_range)
-            sent = bisector_pieces(cell)
-        except OutsideFreeSpaceError:
-            cell, sent = None, {}
+        res = run_job(pb, job)
         secs[i] += time.process_time() - t0
-        cells.append(cell)
-        pieces.append(sent)
+        if not res.ok:
+            cells.append(None)
+            pieces.append({})
+            sends.append([])
+            continue
+        ph = res.phase1
+        cells.append(ph.cell)
+        pieces.append(ph.pieces)           # keyed by agent id
+        sends.append(sorted(set(ph.voronoi_neighbors) | set(ph.pieces)))
     inbox: list[list] = [[] for _ in range(n)]
     for j, sent in enumerate(pieces):
         for k, msg in sent.items():
-            inbox[_global(j, k)].append(msg)
+            inbox[int(k)].append(msg)
     cmds = []
     for i, cell in enumerate(cells):
         if cell is None:
@@ -357,12 +406,20 @@ def _tick_exact(pb, pos, limits):
                                   density=pb.density, penalty=pb.penalty, gain=scn.gain,
                                   dt=scn.dt, max_step=None if limits is None else limits[i]))
         secs[i] += time.process_time() - t0
-    msgs = np.array([len(s) for s in pieces])
-    nbytes = np.array([sum(m.nbytes for m in s.values()) for s in pieces])
+    msgs = np.array([len(s) for s in sends])
+    nbytes = np.zeros(n, int)
+    for i, to in enumerate(sends):
+        for j in to:
+            piece = pieces[i].get(j)
+            segs = [] if piece is None else [(tuple(a), tuple(b))
+                                             for a, b in piece.segments.tolist()]
+            nbytes[i] += len(PLAIN.body(m.Frontier(
+                sender=i, tick=int(tick), owner=(float(pos[i, 0]), float(pos[i, 1])),
+                segments=segs, stamp_ns=STAMP_NS)))
     return cmds, secs, msgs, nbytes
 
 
-def _tick_lu(pb, pos):
+def _tick_lu(pb, pos, tick: int = 0):
     import shapely
 
     from viscover.control.lu import AgentView, agent_view, lu_command, visibility_graph
@@ -399,7 +456,7 @@ def _tick_lu(pb, pos):
                                dt=scn.dt, graph=graph))
         secs[i] += time.process_time() - t0
     msgs = meets.sum(axis=0)   # agent i's view goes to every j it meets (symmetric)
-    nbytes = msgs * np.array([v.nbytes for v in views])
+    nbytes = msgs * np.array([len(view_body(i, tick, v)) for i, v in enumerate(views)])
     return cmds, secs, msgs, nbytes
 
 
@@ -448,6 +505,8 @@ def run_start(pb, start, controller: str, settings: SweepSettings, *, index: int
     H, errs, traj = [], [], []
     secs = 0.0
     pos_msgs = pos_bytes = extra_msgs = extra_bytes = 0
+    overhead = np.array(seal_overhead(n), dtype=np.int64)
+    sealed = 0     # what authentication adds to those messages, summed
     ang_moving, ang_start, ang_final = [], None, None
     ticks_run = 0
     last_cmds: list = []
@@ -456,9 +515,9 @@ def run_start(pb, start, controller: str, settings: SweepSettings, *, index: int
         for t in range(settings.steps + 1):
             rec["violations"] += int((~env.in_true_free_space(pos)).sum())
             if controller == "exact":
-                cmds, s, em, eb = _tick_exact(pb, pos, limits)
+                cmds, s, em, eb = _tick_exact(pb, pos, limits, t)
             elif controller == "lu":
-                cmds, s, em, eb = _tick_lu(pb, pos)
+                cmds, s, em, eb = _tick_lu(pb, pos, t)
             else:
                 cmds, s, em, eb = _tick_plain(pb, pos, controller)
             ticks_run += 1
@@ -466,10 +525,12 @@ def run_start(pb, start, controller: str, settings: SweepSettings, *, index: int
             secs += float(s.sum())
             extra_msgs += int(em.sum())
             extra_bytes += int(eb.sum())
+            sealed += int(np.dot(em, overhead))
             if controller != "lu":
-                m, b = _position_traffic(cmds, pos, t, prev_support)
+                m, b, per = _position_traffic(cmds, pos, t, prev_support)
                 pos_msgs += m
                 pos_bytes += b
+                sealed += int(np.dot(per, overhead))
             cells = [c.cell for c in cmds if c is not None]
             err = max((c.error for c in cmds if c is not None), default=0.0)
             H.append(coverage_cost(cells, penalty=pb.penalty, total_mass=total))
@@ -521,6 +582,7 @@ def run_start(pb, start, controller: str, settings: SweepSettings, *, index: int
         "extra_bytes_per_agent_tick": extra_bytes / denom,
         "msgs_per_agent_tick": (pos_msgs + extra_msgs) / denom,
         "bytes_per_agent_tick": (pos_bytes + extra_bytes) / denom,
+        "sealed_bytes_per_agent_tick": (pos_bytes + extra_bytes + sealed) / denom,
     })
     if controller == "exact":
         # what the last step would have been without the step limit: large where the
@@ -624,7 +686,8 @@ def summarize(runs: Sequence[dict], controllers: Sequence[str]) -> dict:
         for key in ("H_vis_final", "ticks", "compute_ms_per_agent_step",
                     "position_msgs_per_agent_tick", "position_bytes_per_agent_tick",
                     "extra_msgs_per_agent_tick", "extra_bytes_per_agent_tick",
-                    "msgs_per_agent_tick", "bytes_per_agent_tick"):
+                    "msgs_per_agent_tick", "bytes_per_agent_tick",
+                    "sealed_bytes_per_agent_tick"):
             s[key] = t_interval([r[key] for r in ok])
         if exact_h:
             s["gap_to_exact_pct"] = t_interval([
@@ -663,10 +726,11 @@ def sweep_report(problem, *, starts: int, seed: int, controllers: Sequence[str],
                        "max_step": None if settings.exact_step is ExactStep.OFF
                        else problem.env.delta},
         "counting": "per agent-tick = total over the run / (N x (ticks + 1)); receivers: "
-                    "the agents whose cell lists the sender (Position), the agents labelled "
-                    "on the sender's cell (exact's BisectorPieces), the agents whose view "
-                    "meets the sender's (lu's AgentView, no Position); bytes: compact JSON "
-                    "as the runtime encodes it (see tools/sweep.py)",
+                    "the agents whose cell lists the sender (Position), the sender's Voronoi "
+                    "neighbours within 2r (exact's Frontier), the agents whose view "
+                    "meets the sender's (lu's View, no Position); bytes: compact JSON "
+                    "as the runtime encodes it, sealed_bytes: with the authentication "
+                    "tag of the default per-agent keys (see tools/sweep.py)",
         "workers": w, "wall_s": wall,
         "runs": runs, "summary": summarize(runs, controllers),
     }
@@ -690,7 +754,7 @@ def format_summary(rep: dict) -> str:
              f"dt {rep['dt']:g}, delta {rep['delta']:g}; exact step {rep['exact_step']['rule']}; "
              f"{rep['wall_s']:.1f} s on {rep['workers']} worker(s)",
              f"{'controller':<10} {'final H_vis (95% CI)':>22} {'gap to exact %':>16} "
-             f"{'ticks':>12} {'ms/agent-step':>14} {'msgs':>6} {'bytes':>8} "
+             f"{'ticks':>12} {'ms/agent-step':>14} {'msgs':>6} {'bytes':>8} {'sealed':>8} "
              f"{'conv':>7} {'viol':>5} {'coll':>5} {'fail':>4}"]
     for c, s in rep["summary"].items():
         gap = _fmt_ci(s["gap_to_exact_pct"], 3) if "gap_to_exact_pct" in s else "–"
@@ -699,6 +763,7 @@ def format_summary(rep: dict) -> str:
             f"{_fmt_ci(s['compute_ms_per_agent_step'], 3):>14} "
             f"{s['msgs_per_agent_tick']['mean'] or 0:>6.2f} "
             f"{s['bytes_per_agent_tick']['mean'] or 0:>8.0f} "
+            f"{s['sealed_bytes_per_agent_tick']['mean'] or 0:>8.0f} "
             f"{s['converged']:>3}/{s['runs'] - s['failed']:<3} {s['violations']:>5} "
             f"{s['collisions']:>5} {s['failed']:>4}")
     v = rep["summary"].get("vlvc", {})
