@@ -123,7 +123,7 @@ def test_trajectories_from_both_sides(corner):
 
 # --------------------------------------------------------------------------- the report
 
-def _table(text, heading):
+def _table(text, heading, key=1):
     block = text.split(heading)[1]
     lines = [ln for ln in block.splitlines() if ln.startswith("|")]
     start = block.splitlines().index(lines[0])
@@ -132,7 +132,7 @@ def _table(text, heading):
         if not ln.startswith("|"):
             break
         rows.append(ln)
-    return {r.split("|")[1].strip(): r for r in rows[2:]}, rows
+    return {r.split("|")[key].strip(): r for r in rows[2:]}, rows
 
 
 def test_quick_report_without_the_runtime(tmp_path):
@@ -148,7 +148,17 @@ def test_quick_report_without_the_runtime(tmp_path):
     assert set(rows) == {"vlvc", "lu", "exact", "lloyd", "projected"}
     # exact's own gap is 0; vlvc never violates Q_delta
     assert rows["exact"].split("|")[2].strip().startswith("0 [0, 0]")
-    assert rows["vlvc"].split("|")[7].strip() == "0 (0)"
+    assert rows["vlvc"].split("|")[9].strip() == "0 (0)"
+    # over the runtime: only exact and lu have a second exchange; sealing adds bytes; the
+    # sweep's run of the same start followed the runtime's trajectory
+    tr, _ = _table(text, "### Traffic over the runtime, measured", key=2)
+    for ctl in ("vlvc", "exact", "lu"):
+        cols = [c.strip() for c in tr[ctl].split("|")]
+        extra_msgs, extra_bytes = (float(x) for x in cols[3].split(","))
+        sent_msgs, sent_bytes = (float(x) for x in cols[4].split(","))
+        assert (extra_msgs > 0) == (ctl != "vlvc") and (extra_bytes > 0) == (ctl != "vlvc")
+        assert sent_msgs > extra_msgs and sent_bytes > float(cols[5])   # auth > plain
+        assert float(cols[9]) <= 1e-9
     assert re.search(r"\*\*\d+ of 4 starts did not converge", text)
     for png in ("fig3-profiles.png", "fig3-trajectories.png", "hvis-scene_a.png"):
         assert (tmp_path / png).stat().st_size > 10_000

@@ -65,6 +65,8 @@ class PaperSettings:
     seed: int = 0
     workers: int | None = None
     distributed: bool = True
+    transport: str = "zenoh"
+    runtime_steps: int = 30
     fig3_grid: float = 0.02
     is_quick: bool = False
 
@@ -73,7 +75,7 @@ class PaperSettings:
         """A small version of everything (CI): two scenes, 40 distributed ticks, 2 starts
         of 40 steps for Table I, 8 convergence starts, a coarse Fig. 3 map."""
         base = dict(scenes=("scene_a", "scene_b_range"), steps=40, starts=2, sweep_steps=40,
-                    convergence_starts=8, fig3_grid=0.1, is_quick=True)
+                    convergence_starts=8, fig3_grid=0.1, runtime_steps=5, is_quick=True)
         base.update({k: v for k, v in kw.items() if v is not None})
         return cls(**base)
 
@@ -178,11 +180,70 @@ def _distributed(out: Path, st: PaperSettings, say) -> list[dict]:
             mcap = out / f"{scene}-{ctl}.mcap"
             summary = run_distributed(RunOptions(scenario=str(_scenario_path(scene)),
                                                  record=str(mcap), steps=st.steps,
-                                                 controller=ctl, foxglove=False),
+                                                 controller=ctl, foxglove=False,
+                                                 transport=st.transport,
+                                                 workers=st.workers),
                                       timeout=1800)
             if summary.get("worldsim_exit") != 0:
                 raise RuntimeError(f"{scene}/{ctl}: worldsim exited {summary.get('worldsim_exit')}")
             rows.append(measure_run(mcap, summary, ctl, out / f"{scene}-{ctl}.png"))
+    return rows
+
+
+# --------------------------------------------------------------------------- 1b. runtime traffic
+
+#: The controllers whose traffic is measured over the runtime (Table I's three methods).
+RUNTIME_CONTROLLERS = ("vlvc", "exact", "lu")
+
+
+def _counted(summary: dict) -> dict:
+    """Per agent-tick traffic from a run summary's agent counters: totals over the agents
+    divided by N x (ticks + 1) (the sweep's denominator). ``sent``: every message the
+    agent put on the bus (positions, the second exchange, discovery queries, stats)."""
+    agents = [a for a in summary["agents"].values() if a]
+    denom = len(agents) * (summary["ticks"] + 1)
+    tot = {k: sum(a[k] for a in agents) for k in ("sent_msgs", "sent_bytes", "extra_msgs",
+                                                  "extra_bytes", "queries")}
+    return {k: v / denom for k, v in tot.items()}
+
+
+def _runtime_traffic(st: PaperSettings, say) -> list[dict]:
+    """vlvc, exact and lu over the runtime (memory transport, lockstep, ``runtime_steps``
+    ticks from each scene's shipped start), authenticated (the default, per-agent keys)
+    and ``--insecure``: the agents' own counters, and beside them the sweep's count of
+    the same trajectory (exact without its step limit, as the runtime runs it)."""
+    from viscover.control.problem import load_scenario
+    from viscover.tools.launcher import RunOptions, run_distributed
+    from viscover.tools.sweep import ExactStep, SweepSettings, run_start
+
+    rows = []
+    for scene in st.scenes:
+        pb = load_scenario(_scenario_path(scene))
+        for ctl in RUNTIME_CONTROLLERS:
+            say(f"runtime traffic: {scene} / {ctl}")
+            row = {"scene": scene, "controller": ctl, "agents": len(pb.scenario.agents)}
+            for auth in ("agent", "off"):
+                summary = run_distributed(RunOptions(
+                    scenario=str(_scenario_path(scene)), steps=st.runtime_steps,
+                    controller=ctl, foxglove=False, transport="memory", workers=st.workers,
+                    insecure=auth == "off"))
+                if summary.get("worldsim_exit") not in (0, None):
+                    raise RuntimeError(f"{scene}/{ctl}: worldsim exited "
+                                       f"{summary.get('worldsim_exit')}")
+                row[auth] = _counted(summary)
+                row[auth]["authentication"] = summary.get("authentication")
+                row["ticks"] = summary["ticks"]
+                row["final_positions"] = summary["final_positions"]
+            rec = run_start(pb, np.asarray(pb.scenario.agents, float), ctl,
+                            SweepSettings(steps=row["ticks"], exact_step=ExactStep.OFF,
+                                          angles=False))
+            row["sweep"] = {k: rec[k] for k in ("msgs_per_agent_tick", "bytes_per_agent_tick",
+                                                "sealed_bytes_per_agent_tick",
+                                                "extra_msgs_per_agent_tick",
+                                                "extra_bytes_per_agent_tick")}
+            row["same_trajectory"] = float(np.abs(np.asarray(rec["final_positions"])
+                                                  - np.asarray(row["final_positions"])).max())
+            rows.append(row)
     return rows
 
 
@@ -552,6 +613,7 @@ def run_paper(out: Path, *, scenes=None, controllers=None, steps: int | None = N
         return value
 
     rows = timed("distributed", lambda: _distributed(out, st, say)) if st.distributed else []
+    traffic = timed("runtime", lambda: _runtime_traffic(st, say))
     reps = timed("table", lambda: _table_sweeps(st, say))
     say("Fig. 3")
     f3 = timed("fig3", lambda: fig3(out, grid=st.fig3_grid))
@@ -561,7 +623,7 @@ def run_paper(out: Path, *, scenes=None, controllers=None, steps: int | None = N
     prog = timed("progression", lambda: _progression(out, st))
     clock["total"] = time.perf_counter() - t_all
     report = out / "report.md"
-    report.write_text(_render(st, rows, reps, f3, conv, prog, clock, out))
+    report.write_text(_render(st, rows, reps, f3, conv, prog, clock, out, traffic))
     return report
 
 
@@ -615,17 +677,21 @@ def _position_sizes() -> tuple[int, int]:
     return full, bare
 
 
-def _render(st, rows, reps, f3, conv, prog, clock, out) -> str:
+def _render(st, rows, reps, f3, conv, prog, clock, out, traffic=()) -> str:
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     quick = st.is_quick
     cmd = f"viscover paper --out {out}" + (" --quick" if quick else "")
+    if st.transport != "zenoh":
+        cmd += f" --transport {st.transport}"
     if not quick and (st.starts, st.seed, st.scenes) != (20, 0, tuple(SCENES)):
         cmd += f" --starts {st.starts} --seed {st.seed} --scenes {','.join(st.scenes)}"
     L = [
         "# viscover: the paper's claims, measured", "",
         f"Generated {now} by `{cmd}` (seed {st.seed}) at commit `{_commit()}` on "
         f"{platform.platform()} ({os.cpu_count()} cores, Python {platform.python_version()}), "
-        f"in {clock['total'] / 60:.1f} min: distributed runs {clock.get('distributed', 0) / 60:.1f}, "
+        f"in {clock['total'] / 60:.1f} min: distributed runs ({st.transport}) "
+        f"{clock.get('distributed', 0) / 60:.1f}, runtime traffic "
+        f"{clock.get('runtime', 0) / 60:.1f}, "
         f"Table I sweeps {clock['table'] / 60:.1f}, Fig. 3 {clock['fig3'] / 60:.1f}, "
         f"convergence study {clock['convergence'] / 60:.1f}, H_vis plots "
         f"{clock['progression'] / 60:.1f} min.", "",
@@ -633,13 +699,14 @@ def _render(st, rows, reps, f3, conv, prog, clock, out) -> str:
     if quick:
         L += ["**This is the quick version (CI): a few starts and ticks, not the committed "
               "numbers.**", ""]
-    L += _render_table1(st, reps)
+    L += _render_table1(st, reps, traffic)
+    L += _render_traffic(st, traffic)
     L += _render_angles(reps)
     L += _render_fig3(f3)
     L += _render_convergence(st, conv)
     L += _render_progression(prog)
     L += _render_claims(st, rows, reps)
-    L += _render_findings(st, reps, f3, conv, prog)
+    L += _render_findings(st, reps, f3, conv, prog, traffic)
     L += ["## Figures", ""]
     for r in rows:
         L += [f"### {r['scene']} — {r['controller']} (distributed)", "",
@@ -647,7 +714,7 @@ def _render(st, rows, reps, f3, conv, prog, clock, out) -> str:
     return "\n".join(L) + "\n"
 
 
-def _render_table1(st, reps) -> list[str]:
+def _render_table1(st, reps, traffic=()) -> list[str]:
     from viscover.tools.sweep import t_interval
 
     any_rep = next(iter(reps.values()))
@@ -666,8 +733,12 @@ def _render_table1(st, reps) -> list[str]:
          f"work per tick (`time.process_time`; the machine was shared). Messages and bytes: "
          f"what the agent must send per tick, counted from each tick's cells (see "
          f"tools/sweep.py): vlvc, lloyd, projected a Position to every agent whose cell "
-         f"lists it; exact that plus its bisector pieces to every agent labelled on its "
-         f"cell; lu its view to every agent whose view meets its own (no Position).", "",
+         f"lists it; exact that plus a Frontier (its bisector pieces) to each Voronoi "
+         f"neighbour, as the runtime sends them; lu its View to every agent whose view "
+         f"meets its own (no Position). Bytes plain (`--insecure`) and authenticated (the "
+         f"default: each message sealed with the tag a real AuthCodec appends); the "
+         f"runtime's own counters are in the next section and in the column 'over the "
+         f"runtime' (mean over the scenes).", "",
          f"**exact's step** (said here, not hidden): the same dt = {ex['dt']:g}, and a step "
          f"of at most delta = {ex['max_step']:g} per tick, halved for an agent whose step "
          f"reverses and grown back 1.2x otherwise (rule `{ex['rule']}`). With the "
@@ -677,19 +748,24 @@ def _render_table1(st, reps) -> list[str]:
          f"wall. Its convergence then means that its steps vanished: at a kink of H_vis "
          f"the gradient does not (the column 'exact |u|/k left' below).", "",
          "| controller | final H_vis: gap to exact, % (mean [95 % CI]) | median gap | "
-         "CPU per agent-step, ms | messages / agent-tick | bytes / agent-tick | "
-         "runs with violations (agent-ticks) | runs with collisions | converged | failed |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "CPU per agent-step, ms | messages / agent-tick | bytes / agent-tick (plain) | "
+         "bytes / agent-tick (authenticated) | over the runtime: msgs, bytes / agent-tick "
+         "(measured) | runs with violations (agent-ticks) | runs with collisions | "
+         "converged | failed |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for ctl in st.table_controllers:
         gap, gaps = _pooled_gaps(reps, ctl)
         cpu, _ = _pooled(reps, ctl, "compute_ms_per_agent_step")
         msgs, _ = _pooled(reps, ctl, "msgs_per_agent_tick")
         byt, _ = _pooled(reps, ctl, "bytes_per_agent_tick")
+        sbyt, _ = _pooled(reps, ctl, "sealed_bytes_per_agent_tick")
+        rt = _runtime_pooled(traffic, ctl)
+        rt_s = (f"{_fmt(rt['sent_msgs'])}, {_fmt(rt['sent_bytes'], 4)}" if rt else "–")
         sums = [rep["summary"][ctl] for rep in reps.values()]
         n_ok = sum(s["runs"] - s["failed"] for s in sums)
         L.append(
             f"| {ctl} | {_ci(gap)} | {_fmt(float(np.median(gaps)) if gaps else None)} | "
-            f"{_ci(cpu)} | {_ci(msgs)} | {_ci(byt, 4)} | "
+            f"{_ci(cpu)} | {_ci(msgs)} | {_ci(byt, 4)} | {_ci(sbyt, 4)} | {rt_s} | "
             f"{sum(s['runs_with_violations'] for s in sums)} ({sum(s['violations'] for s in sums)}) | "
             f"{sum(sum(r['collisions'] > 0 for r in rep['runs'] if r['controller'] == ctl) for rep in reps.values())} | "
             f"{sum(s['converged'] for s in sums)}/{n_ok} | {sum(s['failed'] for s in sums)} |")
@@ -708,14 +784,21 @@ def _render_table1(st, reps) -> list[str]:
         if ctl not in st.table_controllers:
             continue
         meas[ctl] = (_pooled_gaps(reps, ctl)[0], _pooled(reps, ctl, "compute_ms_per_agent_step")[0],
-                     _pooled(reps, ctl, "bytes_per_agent_tick")[0])
+                     _pooled(reps, ctl, "sealed_bytes_per_agent_tick")[0],
+                     _runtime_pooled(traffic, ctl))
     if len(meas) == 3:
         L.append("| optimality (measured: mean gap to exact) | "
                  + " | ".join(f"{_fmt(meas[c][0]['mean'])} %" for c in ("lu", "exact", "vlvc")) + " |")
         L.append("| computation (measured: CPU ms per agent-step) | "
                  + " | ".join(_fmt(meas[c][1]["mean"]) for c in ("lu", "exact", "vlvc")) + " |")
-        L.append("| communication (measured: bytes per agent-tick) | "
+        L.append("| communication (measured: authenticated bytes per agent-tick, sweep) | "
                  + " | ".join(_fmt(meas[c][2]["mean"], 4) for c in ("lu", "exact", "vlvc")) + " |")
+        if all(meas[c][3] for c in meas):
+            L.append("| communication (measured over the runtime: all bytes sent per "
+                     "agent-tick; of them the second exchange) | "
+                     + " | ".join(f"{_fmt(meas[c][3]['sent_bytes'], 4)}; "
+                                  f"{_fmt(meas[c][3]['extra_bytes'], 4)}"
+                                  for c in ("lu", "exact", "vlvc")) + " |")
     L += ["", "### Table I per scene", "",
           "| scene | controller | final H_vis (mean [CI]) | gap to exact, % | ticks | "
           "CPU ms / agent-step | msgs / agent-tick | bytes / agent-tick | violations | "
@@ -734,6 +817,48 @@ def _render_table1(st, reps) -> list[str]:
                      f"{_fmt(left)} |")
     L += ["", "Sweep times: " + ", ".join(f"{k} {v['wall_s'] / 60:.1f} min" for k, v in reps.items())
           + f" ({any_rep['workers']} workers).", ""]
+    return L
+
+
+def _runtime_pooled(traffic, ctl: str) -> dict | None:
+    """Mean over the scenes of the runtime's per agent-tick counters (authenticated)."""
+    rows = [r for r in traffic if r["controller"] == ctl]
+    if not rows:
+        return None
+    return {k: float(np.mean([r["agent"][k] for r in rows]))
+            for k in ("sent_msgs", "sent_bytes", "extra_msgs", "extra_bytes", "queries")}
+
+
+def _render_traffic(st, traffic) -> list[str]:
+    if not traffic:
+        return []
+    L = ["### Traffic over the runtime, measured", "",
+         f"vlvc, exact and lu over the runtime (`viscover run --transport memory`, lockstep, "
+         f"{st.runtime_steps} ticks from each scene's shipped start): the agents' own "
+         f"counters (`Stats`, the run summary), per agent-tick = total / (N x (ticks + 1)). "
+         f"'all sent' is every message an agent put on the bus: positions, the second "
+         f"exchange (exact: a `Frontier` to each Voronoi neighbour; lu: a `View` to every "
+         f"agent it knows, and replies), discovery queries. Authenticated = the default "
+         f"(per-agent keys, every message sealed); plain = `--insecure`. Beside them, the "
+         f"sweep's count of the same run (same trajectory, exact without its step limit as "
+         f"the runtime runs it; idealised receivers, no discovery): the sweep is what "
+         f"Table I uses for every start.", "",
+         "| scene | controller | second exchange: msgs, bytes (auth) | all sent: msgs, "
+         "bytes (auth) | all sent bytes (plain) | discovery queries | sweep: msgs, bytes "
+         "(auth) | sweep: second exchange msgs, bytes (plain) | same trajectory (max "
+         "deviation) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in traffic:
+        a, o, w = r["agent"], r["off"], r["sweep"]
+        L.append(f"| {r['scene']} | {r['controller']} | {a['extra_msgs']:.2f}, "
+                 f"{a['extra_bytes']:.0f} | {a['sent_msgs']:.2f}, {a['sent_bytes']:.0f} | "
+                 f"{o['sent_bytes']:.0f} | {a['queries']:.2f} | "
+                 f"{w['msgs_per_agent_tick']:.2f}, {w['sealed_bytes_per_agent_tick']:.0f} | "
+                 f"{w['extra_msgs_per_agent_tick']:.2f}, {w['extra_bytes_per_agent_tick']:.0f} | "
+                 f"{r['same_trajectory']:.2g} |")
+    L += ["", "Mean over the scenes, authenticated, per agent-tick: " + "; ".join(
+        f"{c}: {_fmt(p['sent_msgs'])} msgs, {_fmt(p['sent_bytes'], 4)} B sent, of them "
+        f"{_fmt(p['extra_msgs'])} msgs, {_fmt(p['extra_bytes'], 4)} B the second exchange"
+        for c in RUNTIME_CONTROLLERS if (p := _runtime_pooled(traffic, c))) + ".", ""]
     return L
 
 
@@ -876,7 +1001,10 @@ def _render_claims(st, rows, reps) -> list[str]:
          f"{agent_ticks} agent-ticks ({len(vl)} runs).", ""]
     if not rows:
         return L + ["(distributed runs skipped)", ""]
-    L += ["Distributed runs (agents as processes over zenoh, lockstep, MCAP beside this file "
+    how = ("agents as processes over zenoh" if st.transport == "zenoh" else
+           "the same agent and world cores in one process over the in-memory bus, which "
+           "sends the same messages and writes the same MCAP")
+    L += [f"Distributed runs ({how}, authenticated, lockstep, MCAP beside this file "
           f"as `<scene>-<controller>.mcap`, not committed), step limit "
           f"{st.steps if st.steps is not None else 'the scenario max_steps'}:", "",
           "| scene | controller | least distance to dQ over the run | delta | violations | collisions |",
@@ -910,7 +1038,7 @@ def _render_claims(st, rows, reps) -> list[str]:
     return L + [""]
 
 
-def _render_findings(st, reps, f3, conv, prog) -> list[str]:
+def _render_findings(st, reps, f3, conv, prog, traffic=()) -> list[str]:
     """Where the measurements agree with the paper and where they do not, from the data."""
     L = ["## What agrees with the paper, and what does not", ""]
     if {"vlvc", "exact", "lu"} <= set(st.table_controllers):
@@ -944,6 +1072,17 @@ def _render_findings(st, reps, f3, conv, prog) -> list[str]:
                     if byt["vlvc"] <= min(byt["exact"], byt["lu"]) else "vlvc does **not** send the least")
                  + "; exact's pieces are small, so its margin over vlvc is the second message per "
                    "neighbour, not the volume; lu's views grow with what an agent sees.")
+        rt = {c: _runtime_pooled(traffic, c) for c in ("vlvc", "exact", "lu")}
+        if all(rt.values()):
+            least = min(rt, key=lambda c: rt[c]["sent_bytes"])
+            L.append(f"* **Communication over the runtime** (measured counters, "
+                     f"authenticated, {st.runtime_steps} ticks): vlvc "
+                     f"{_fmt(rt['vlvc']['sent_bytes'], 4)} B, exact "
+                     f"{_fmt(rt['exact']['sent_bytes'], 4)} B, lu {_fmt(rt['lu']['sent_bytes'], 4)} B "
+                     f"per agent-tick ({_fmt(rt['vlvc']['sent_msgs'])}, "
+                     f"{_fmt(rt['exact']['sent_msgs'])}, {_fmt(rt['lu']['sent_msgs'])} messages): "
+                     + ("vlvc sends the least, as the paper says." if least == "vlvc" else
+                        f"**{least}, not vlvc, sends the least**."))
     vl = [r for rep in reps.values() for r in rep["runs"] if r["controller"] == "vlvc"]
     L.append(f"* **Theorem 1.** {sum(r['violations'] for r in vl) + sum(r['violations'] for r in conv['runs'])} "
              f"violations of Q_delta by vlvc over the {len(vl)} Table I runs and the "
@@ -994,7 +1133,9 @@ def cmd_paper(args) -> int:
         if c not in CONTROLLERS:
             raise CliError(f"--controllers: unknown controller {c!r} (distributed runs: "
                            f"{', '.join(CONTROLLERS)})")
-    kw = dict(workers=workers_arg(args.workers),
+    if args.transport not in ("zenoh", "memory"):
+        raise CliError(f"--transport: unknown transport {args.transport!r} (known: zenoh, memory)")
+    kw = dict(workers=workers_arg(args.workers), transport=args.transport,
               starts=None if args.starts is None else int_arg("--starts", args.starts, 1),
               seed=None if args.seed is None else int_arg("--seed", args.seed, 0))
     if args.quick:
@@ -1028,6 +1169,9 @@ def add_commands(sub) -> None:
     p.add_argument("--starts", help="Table I: random starts per scene (default 20)")
     p.add_argument("--seed", help="seed of the random starts (default 0)")
     p.add_argument("--workers", help="processes for the sweeps (default: the machine's cores)")
+    p.add_argument("--transport", default="zenoh", metavar="T",
+                   help="distributed runs: zenoh (agents as processes, default) or memory "
+                        "(the same cores in one process: the same messages and MCAP, faster)")
     p.add_argument("--quick", action="store_true",
                    help="two scenes, 40 ticks, 2 starts, 8 convergence starts: a smoke test")
     p.set_defaults(func=cmd_paper)
