@@ -85,7 +85,9 @@ def _commit() -> str:
         root = Path(__file__).resolve().parents[1]
         sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, cwd=root, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+        # the code and the scenes only: the report being written is not a change to them
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                "*.py", "pyproject.toml", "scenarios"],
                                capture_output=True, text=True, cwd=root, timeout=10).stdout
         return (sha + ("+changes" if dirty.strip() else "")) if sha else "unknown"
     except (OSError, subprocess.SubprocessError):
