@@ -802,7 +802,7 @@ def workers_arg(value) -> int | None:
 
 
 def cmd_sweep(args) -> int:
-    from viscover.cli import _load
+    from viscover.tools.inputs import load_problem as _load
     from viscover.control.law import CONTROLLERS
     from viscover.geometry.checks import InputError
     from viscover.tools.fileio import CliError, atomic_write_json
