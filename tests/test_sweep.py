@@ -273,7 +273,7 @@ def test_summary_gap_is_paired_per_start():
                              "extra_bytes_per_agent_tick", "msgs_per_agent_tick",
                              "bytes_per_agent_tick", "sealed_bytes_per_agent_tick")}})
     s = summarize(runs, ["vlvc", "exact"])
-    gaps = [10.0, 50.0, -20.0]
+    gaps = np.array([10.0, 50.0, -20.0])   # an array: another test may stub torch, which scipy probes lists for
     lo, hi = stats.t.interval(0.95, 2, loc=np.mean(gaps), scale=stats.sem(gaps))
     assert s["vlvc"]["gap_to_exact_pct"]["mean"] == pytest.approx(np.mean(gaps))
     assert s["vlvc"]["gap_to_exact_pct"]["ci95"] == pytest.approx([lo, hi])
