@@ -287,7 +287,7 @@ def build_parser():
                         "and --insecure, side by side (default)")
     b.set_defaults(func=cmd_bench)
 
-    from viscover.tools import export, grad_cli, keys_cli, log_cli, paper, run_cli
+    from viscover.tools import export, grad_cli, keys_cli, log_cli, paper, run_cli, sweep
 
     run_cli.add_commands(sub)
     keys_cli.add_commands(sub)
@@ -295,6 +295,7 @@ def build_parser():
     paper.add_commands(sub)
     grad_cli.add_commands(sub)
     export.add_commands(sub)
+    sweep.add_commands(sub)
     for cmd in set(sub.choices.values()):  # every command, also those added above
         ca.add_common_arguments(cmd, sub=True)
     return p
