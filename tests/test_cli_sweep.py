@@ -38,9 +38,8 @@ from viscover.control import cliargs as ca
 
 SCEN = str(ROOT / "scenarios" / "scene_b.json")
 
-#: ``viscover paper`` is left out: tools/paper.py is being reworked on another branch, and
-#: its options are not typed yet (see the report of the cli branch)
-SKIP_COMMANDS = {"paper", "sweep"}
+#: every command is swept (paper and sweep took the typed options once their branch landed)
+SKIP_COMMANDS: set[str] = set()
 
 
 # -- the commands and a valid command line for each ----------------------------------------
@@ -62,6 +61,8 @@ def _bases(files) -> dict[str, tuple[list[str], dict[str, str]]]:
         "commload": (["commload"], {"mcap": mcap}),
         "grad": (["grad"], {"scenario": SCEN}),
         "export": (["export"], {"mcap": mcap}),
+        "sweep": (["sweep"], {"scenario": SCEN}),
+        "paper": (["paper", "--quick"], {}),
     }
 
 

@@ -1,14 +1,17 @@
 """Baselines, the paper report (reduced settings), and Fig. 3's concave corner."""
 
+import json
 import math
 import re
 
 import numpy as np
 import pytest
+from scipy.spatial.distance import pdist
 
 from conftest import ROOT
 from viscover.control.problem import load_scenario
 from viscover.geometry.gradient import all_cells, approx_gradient, exact_gradient, objective
+from viscover.tools.mcap_io import read_run
 from viscover.tools.paper import PaperSettings, corner_problem, run_paper, symmetric_equilibrium
 from viscover.tools.sweep import SweepSettings, run_start
 from viscover.worldsim.simulate import simulate
@@ -138,7 +141,16 @@ def _table(text, heading, key=1):
 def test_quick_report_without_the_runtime(tmp_path):
     st = PaperSettings.quick(distributed=False, scenes=("scene_a",), starts=2,
                              convergence_starts=4)
-    text = run_paper(tmp_path, settings=st).read_text()
+    robots = json.loads((ROOT / "docs" / "robots.json").read_text())
+    text = run_paper(tmp_path, settings=st, robots=robots).read_text()
+    # every number also in report.json; the robots' recorded tables as a section
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert set(doc["table1"]) == {"scene_a"}
+    assert {k: len(v) for k, v in doc["robots"].items() if isinstance(v, list)} == \
+        {k: len(v) for k, v in robots.items() if isinstance(v, list)}  # (NaN -> null)
+    assert "## From points to robots" in text and "### Robot-robot contacts" in text
+    crowd = [r for r in robots["contacts"] if r.get("safety") == "none"]
+    assert crowd and all(f"| {r['scene']} |" in text for r in crowd)
     for heading in ["## Table I, measured", "### Table I per scene", "### Assumption 1",
                     "### Fig. 3", "### Convergence of 1,000 random starts",
                     "### H_vis progression of scenes A and C", "## Claims",
@@ -181,8 +193,28 @@ def test_report_has_every_section_with_numbers(tmp_path):
             if r.startswith("| scene_b | vlvc")][0]
     assert int(lloyd.split("|")[5]) + int(lloyd.split("|")[6]) > 0
     assert int(vlvc.split("|")[5]) == 0 and int(vlvc.split("|")[6]) == 0
+    # the least robot-robot distance, against the recorded states (an independent pass)
+    log = read_run(tmp_path / "scene_b-vlvc.mcap")
+    by_tick = {}
+    for r in log.by_kind("state"):
+        d = json.loads(r.data)
+        by_tick.setdefault(d["tick"], []).append(d["position"])
+    least = min(float(np.min(pdist(np.array(ps)))) for ps in by_tick.values() if len(ps) > 1)
+    assert float(vlvc.split("|")[7]) == pytest.approx(least, rel=1e-3)
     table, _ = _table(text, "## Table I, measured")
     assert set(table) == {"vlvc", "lu", "exact", "lloyd", "projected"}
     for ctl in ("vlvc", "lloyd"):
         assert (tmp_path / f"scene_b-{ctl}.png").stat().st_size > 10_000
         assert (tmp_path / f"scene_b-{ctl}.mcap").exists()
+
+
+def test_paper_refuses_a_robots_file_that_is_not_one(tmp_path, capsys):
+    from viscover.cli import main
+
+    bad = tmp_path / "summary.json"
+    bad.write_text(json.dumps({"contacts": 0, "min_separation": 0.3}))  # a run's SUMMARY.json
+    out = tmp_path / "paper"
+    assert main(["paper", "--robots", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--robots" in err[0]
+    assert not out.exists()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import datetime
 import math
+import json
 import os
 import platform
 import subprocess
@@ -166,6 +167,10 @@ def measure_run(mcap: Path, worldsim_summary: dict, controller: str, png: Path |
         "pos_bytes_per_agent_tick": sum(x[3] for x in run.pos) / n / (last + 1),
         "seen_fraction": _seen_fraction(pb, final),
         "png": png.name if png is not None else None,
+        # robot-robot clearance, as worldsim measured it every tick (robots issue)
+        "min_separation": worldsim_summary.get("min_separation"),
+        "contacts": int(worldsim_summary.get("contacts") or 0),
+        "robot_radius": (worldsim_summary.get("robot") or {}).get("radius", pb.scenario.delta),
     }
 
 
@@ -589,11 +594,14 @@ def _progression(out: Path, st: PaperSettings) -> dict:
 # --------------------------------------------------------------------------- the report
 
 def run_paper(out: Path, *, scenes=None, controllers=None, steps: int | None = None,
-              settings: PaperSettings | None = None, progress=None) -> Path:
+              settings: PaperSettings | None = None, progress=None,
+              robots: dict | None = None) -> Path:
     """Run everything and write ``out/report.md`` (returned) with its PNGs.
 
     ``scenes``, ``controllers`` and ``steps`` override ``settings`` (default: the full
-    report, :class:`PaperSettings`). ``progress(line)`` gets one line per stage."""
+    report, :class:`PaperSettings`). ``progress(line)`` gets one line per stage.
+    ``robots``: a recorded ``robots.json`` (the robot models' tables), rendered as a
+    section. Every number also goes to ``out/report.json``."""
     st = settings or PaperSettings()
     over = {k: v for k, v in (("scenes", scenes), ("controllers", controllers)) if v}
     st = replace(st, **{k: tuple(v) for k, v in over.items()})
@@ -625,8 +633,57 @@ def run_paper(out: Path, *, scenes=None, controllers=None, steps: int | None = N
     prog = timed("progression", lambda: _progression(out, st))
     clock["total"] = time.perf_counter() - t_all
     report = out / "report.md"
-    report.write_text(_render(st, rows, reps, f3, conv, prog, clock, out, traffic))
+    text = _render(st, rows, reps, f3, conv, prog, clock, out, traffic)
+    if robots is not None:
+        text += "\n" + _render_robots(robots)
+    report.write_text(text)
+    results = {"report": str(report), "settings": _jsonable(vars(st)), "clock_s": clock,
+               "distributed": rows, "runtime_traffic": list(traffic),
+               "table1": {scene: rep["summary"] for scene, rep in reps.items()},
+               "convergence": {k: v for k, v in conv.items() if k != "runs"},
+               "nonconverged": [r for r in conv["runs"] if not r["converged"] or r["failed"]],
+               "fig3": f3, "progression": prog, "robots": robots}
+    (out / "report.json").write_text(json.dumps(_jsonable(results), indent=1) + "\n")
     return report
+
+
+def _jsonable(x):
+    """``x`` with numpy numbers and arrays, paths, tuples and dataclasses made JSON's own
+    (NaN and infinities become null)."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, set)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (str, int, bool)) or x is None:
+        return x
+    if hasattr(x, "value") and isinstance(getattr(x, "value"), (str, int)):
+        return x.value  # an enum
+    return str(x)
+
+
+def _render_robots(robots: dict) -> str:
+    """The robots issue's tables (``robots.json`` as ``make bench-robots`` writes it),
+    under this report's heading levels."""
+    from viscover.tools.robots_report import render
+
+    took = robots.get("seconds")
+    head = ("The robot models' tables, from the recorded measurement passed with "
+            "`--robots` (`python -m viscover.benchmarks.bench_robots`"
+            + (f", {took / 60:.0f} min" if isinstance(took, (int, float)) else "") + ").")
+    body = render(robots).split("\n", 2)
+    return "\n".join([body[0], "", head, body[2] if len(body) > 2 else ""])
 
 
 def _fmt(x, nd=3):
@@ -1009,11 +1066,13 @@ def _render_claims(st, rows, reps) -> list[str]:
     L += [f"Distributed runs ({how}, authenticated, lockstep, MCAP beside this file "
           f"as `<scene>-<controller>.mcap`, not committed), step limit "
           f"{st.steps if st.steps is not None else 'the scenario max_steps'}:", "",
-          "| scene | controller | least distance to dQ over the run | delta | violations | collisions |",
-          "|---|---|---|---|---|---|"]
+          "| scene | controller | least distance to dQ over the run | delta | violations | collisions "
+          "| least distance between two robots | contacts (pair-ticks closer than 2R) |",
+          "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['scene']} | {r['controller']} | {r['min_clearance']:.6f} | {r['delta']} | "
-                 f"{r['violations']} | {r['collisions']} |")
+                 f"{r['violations']} | {r['collisions']} | {_fmt(r.get('min_separation'), 4)} | "
+                 f"{r.get('contacts', '–')} (R = {_fmt(r.get('robot_radius'))}) |")
     L += ["", "### Convergence", "",
           "| scene | controller | ticks | converged | max \\|c − p\\| at the end | Q_delta seen at the end |",
           "|---|---|---|---|---|---|"]
@@ -1123,23 +1182,21 @@ def _render_findings(st, reps, f3, conv, prog, traffic=()) -> list[str]:
 # --------------------------------------------------------------------------- CLI
 
 def cmd_paper(args) -> int:
+    from viscover.control.cliargs import read_json
     from viscover.tools.fileio import CliError
-    from viscover.tools.sweep import int_arg, workers_arg
 
-    scenes = args.scenes.split(",") if args.scenes else None
-    for s in scenes or []:
-        if s not in SCENES:
-            raise CliError(f"--scenes: unknown scene {s!r} (known: {', '.join(SCENES)})")
-    ctls = args.controllers.split(",") if args.controllers else None
-    for c in ctls or []:
-        if c not in CONTROLLERS:
-            raise CliError(f"--controllers: unknown controller {c!r} (distributed runs: "
-                           f"{', '.join(CONTROLLERS)})")
-    if args.transport not in ("zenoh", "memory"):
-        raise CliError(f"--transport: unknown transport {args.transport!r} (known: zenoh, memory)")
-    kw = dict(workers=workers_arg(args.workers), transport=args.transport,
-              starts=None if args.starts is None else int_arg("--starts", args.starts, 1),
-              seed=None if args.seed is None else int_arg("--seed", args.seed, 0))
+    robots = None
+    if args.robots is not None:
+        robots = read_json(args.robots)
+        tables = ("dynamics", "contacts", "noise", "loss")
+        ok = isinstance(robots, dict) and any(t in robots for t in tables) and all(
+            isinstance(robots[t], list) and all(isinstance(r, dict) and "scene" in r
+                                                for r in robots[t])
+            for t in tables if t in robots)
+        if not ok:
+            raise CliError(f"--robots {args.robots}: not a robots.json (tables "
+                           f"{', '.join(tables)}: lists of rows with a scene)")
+    kw = dict(workers=args.workers, transport=args.transport, starts=args.starts, seed=args.seed)
     if args.quick:
         st = PaperSettings.quick(**kw)
     else:
@@ -1147,33 +1204,55 @@ def cmd_paper(args) -> int:
     t0 = time.perf_counter()
 
     def say(line):
-        print(f"[{(time.perf_counter() - t0) / 60:6.1f} min] {line}", file=sys.stderr, flush=True)
+        if not args.quiet:
+            print(f"[{(time.perf_counter() - t0) / 60:6.1f} min] {line}", file=sys.stderr,
+                  flush=True)
 
+    scenes = args.scenes.split(",") if args.scenes else None
+    ctls = args.controllers.split(",") if args.controllers else None
     report = run_paper(Path(args.out), scenes=scenes, controllers=ctls, steps=args.steps,
-                       settings=st, progress=say)
-    print(f"wrote {report} in {(time.perf_counter() - t0) / 60:.1f} min")
+                       settings=st, progress=say, robots=robots)
+    if args.json:
+        sys.stdout.write((report.parent / "report.json").read_text())
+    else:
+        print(f"wrote {report} in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 
 
 def add_commands(sub) -> None:
+    from viscover.control import cliargs as ca
+
     p = sub.add_parser("paper", help="reproduce the paper's claims and a measured Table I",
                        description="Run every shipped scene with vlvc, lloyd, projected over "
                                    "zenoh, sweep every controller (vlvc, lu, exact, lloyd, "
                                    "projected) from random starts in process, reproduce Fig. 3, "
-                                   "and write DIR/report.md with figures, claims and Table I. "
-                                   "The full report takes hours on 2 cores; --quick minutes.")
-    p.add_argument("--out", default="out/paper", metavar="DIR")
-    p.add_argument("--scenes", help="comma-separated subset of the shipped scenes")
-    p.add_argument("--controllers", help="distributed runs: comma-separated subset of "
-                                         "vlvc,lloyd,projected")
-    p.add_argument("--steps", type=int, help="tick limit of the distributed runs "
-                                             "(default: the scenario's)")
-    p.add_argument("--starts", help="Table I: random starts per scene (default 20)")
-    p.add_argument("--seed", help="seed of the random starts (default 0)")
-    p.add_argument("--workers", help="processes for the sweeps (default: the machine's cores)")
-    p.add_argument("--transport", default="zenoh", metavar="T",
+                                   "and write DIR/report.md with figures, claims and Table I "
+                                   "(and every number in DIR/report.json). The full report "
+                                   "takes about an hour on 2 cores with --transport memory; "
+                                   "--quick minutes.")
+    p.add_argument("--out", default="out/paper", metavar="DIR", type=ca.OutputDir(),
+                   help="folder of the report, its figures and report.json (default out/paper)")
+    p.add_argument("--scenes", type=ca.ChoiceList(SCENES),
+                   help="comma-separated subset of the shipped scenes")
+    p.add_argument("--controllers", type=ca.ChoiceList(CONTROLLERS),
+                   help="distributed runs: comma-separated subset of " + ",".join(CONTROLLERS))
+    p.add_argument("--steps", type=ca.positive_int, metavar="N",
+                   help="tick limit of the distributed runs (default: the scenario's)")
+    p.add_argument("--starts", type=ca.positive_int, metavar="K",
+                   help="Table I: random starts per scene (default 20)")
+    p.add_argument("--seed", type=ca.nonnegative_int, metavar="S",
+                   help="seed of the random starts (default 0)")
+    p.add_argument("--workers", metavar="W",
+                   type=ca.Number(integer=True, minimum=1, maximum=ca.MAX_WORKERS),
+                   help="processes for the sweeps (default: the machine's cores)")
+    p.add_argument("--transport", default="zenoh", choices=["zenoh", "memory"],
                    help="distributed runs: zenoh (agents as processes, default) or memory "
                         "(the same cores in one process: the same messages and MCAP, faster)")
+    p.add_argument("--robots", metavar="ROBOTS.json", type=ca.InputFile(text=True),
+                   help="add the robot models' tables from a recorded robots.json "
+                        "(python -m viscover.benchmarks.bench_robots; docs/robots.json)")
     p.add_argument("--quick", action="store_true",
                    help="two scenes, 40 ticks, 2 starts, 8 convergence starts: a smoke test")
+    p.add_argument("--json", action="store_true",
+                   help="print report.json (every number of the report) instead of a line")
     p.set_defaults(func=cmd_paper)

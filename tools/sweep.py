@@ -860,24 +860,33 @@ def add_commands(sub) -> None:
         description="Draw K random starts (deterministic for --seed; agents >= 2 delta apart, "
                     "inside Q_delta), run every controller from each in process (both cores), "
                     "and report final H_vis, compute per agent-step, messages and bytes per "
-                    "agent-tick, violations, convergence, with 95%% t-intervals over starts.")
-    p.add_argument("scenario", help="scenario JSON file (or a shipped scenario's name)")
-    p.add_argument("--starts", default="20", metavar="K",
+                    "agent-tick, violations, convergence, with 95 % t-intervals over starts.")
+    from viscover.control import cliargs as ca
+    from viscover.control.law import CONTROLLERS
+
+    p.add_argument("scenario", type=ca.ScenarioFile(),
+                   help="scenario JSON file (or a shipped scenario's name)")
+    p.add_argument("--starts", default=20, metavar="K", type=ca.positive_int,
                    help="number of random starts (default 20)")
-    p.add_argument("--seed", default="0", metavar="S", help="seed of the starts (default 0)")
+    p.add_argument("--seed", default=0, metavar="S", type=ca.nonnegative_int,
+                   help="seed of the starts (default 0)")
     p.add_argument("--controllers", default="vlvc,exact,lu", metavar="LIST",
+                   type=ca.ChoiceList(CONTROLLERS),
                    help="comma-separated: vlvc, lloyd, projected, exact, lu (default "
                         "vlvc,exact,lu)")
-    p.add_argument("--steps", metavar="N",
+    p.add_argument("--steps", metavar="N", type=ca.positive_int,
                    help="tick limit of every run (default: the scenario's max_steps)")
-    p.add_argument("--start", default="uniform", metavar="MODE",
+    p.add_argument("--start", default="uniform", choices=list(START_MODES),
                    help="uniform (in Q_delta, default) or corner (clustered in one corner)")
-    p.add_argument("--workers", metavar="W", help="processes (default: the machine's cores)")
-    p.add_argument("--exact-step", default="adaptive", metavar="RULE",
+    p.add_argument("--workers", metavar="W",
+                   type=ca.Number(integer=True, minimum=1, maximum=ca.MAX_WORKERS),
+                   help="processes (default: the machine's cores)")
+    p.add_argument("--exact-step", default="adaptive", choices=[e.value for e in ExactStep],
                    help="exact's step: adaptive (default: at most delta, halved when the "
                         "step reverses), fixed (at most delta), off (plain gradient step)")
     p.add_argument("--no-angles", action="store_true",
                    help="skip the exact-vs-approximate gradient angle along vlvc runs")
     p.add_argument("--json", action="store_true", help="print the JSON report")
-    p.add_argument("--out", metavar="SWEEP.json", help="also write the JSON report here")
+    p.add_argument("--out", metavar="SWEEP.json", type=ca.OutputFile(),
+                   help="also write the JSON report here")
     p.set_defaults(func=cmd_sweep)
