@@ -283,14 +283,15 @@ def test_summary_gap_is_paired_per_start():
 # --------------------------------------------------------------------------- CLI
 
 @pytest.mark.parametrize("argv, says", [
-    (["--controllers", "vlvc,bogus"], "unknown controller 'bogus'"),
-    (["--start", "middle"], "unknown start mode 'middle'"),
-    (["--starts", "0"], "--starts must be >= 1"),
-    (["--starts", "-3"], "--starts must be >= 1"),
-    (["--steps", "0"], "--steps must be >= 1"),
-    (["--workers", "0"], "--workers must be >= 1"),
-    (["--starts", "two"], "--starts must be an integer"),
-    (["--exact-step", "sometimes"], "unknown rule"),
+    (["--controllers", "vlvc,bogus"], "--controllers: unknown name 'bogus'"),
+    (["--controllers", "vlvc,vlvc"], "--controllers: a controller is named twice"),
+    (["--start", "middle"], "--start: invalid choice: 'middle'"),
+    (["--starts", "0"], "--starts: must be an integer >= 1"),
+    (["--starts", "-3"], "--starts: must be an integer >= 1"),
+    (["--steps", "0"], "--steps: must be an integer >= 1"),
+    (["--workers", "0"], "--workers: must be an integer >= 1"),
+    (["--starts", "two"], "--starts: must be an integer >= 1, got 'two'"),
+    (["--exact-step", "sometimes"], "--exact-step: invalid choice: 'sometimes'"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, says, capsys):
     rc = main(["sweep", "scene_a", "--steps", "3", *argv])

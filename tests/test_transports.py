@@ -53,7 +53,15 @@ def _structure(path):
                           sch.encoding if sch else None, sch.data if sch else None)
     meta["run"].pop("run_id", None)
     meta["run"].pop("scenario_file", None)
+    # how many were recorded, less the agents' stats (whose last copy on exit depends on
+    # whether their counters moved after the last one: see the stats test)
+    rec = meta["recorder"]
+    rec["recorded"] = str(int(rec["recorded"]) - _count_stats(path))
     return channels, meta
+
+
+def _count_stats(path) -> int:
+    return sum(1 for _ in read_run(path).by_kind("stats"))
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +91,10 @@ def test_every_other_kind_of_message_is_the_same(both, kind):
         # cumulative counters, sent at the same ticks; their values may differ in what the
         # bus did before lockstep began (a retried discovery on a loaded machine), so the
         # totals are compared where they are decided: the summaries' per-agent counters
+        # (an agent whose counters moved after its last stats, say by a resend on a loaded
+        # machine, sends them once more on exit, at the same tick: hence sets)
         def ticks(c):
-            return Counter((topic, json.loads(content)["tick"]) for topic, content in c.elements())
+            return {(topic, json.loads(content)["tick"]) for topic, content in c}
         assert ticks(z) == ticks(m)
         return
     assert z == m, kind
