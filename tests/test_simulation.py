@@ -134,3 +134,9 @@ def test_simulate_on_two_workers_is_bit_identical_to_one():
     assert len(a.positions) == len(b.positions) == 5
     assert all(np.array_equal(x, y) for x, y in zip(a.positions, b.positions))
     assert a.H_vis == b.H_vis and a.errors == b.errors
+    # the workers send slim commands back; the last step's come in full, the same cells
+    from viscover.control.law import Command
+
+    assert all(isinstance(c, Command) for c in b.final_commands)
+    assert all(np.array_equal(x.cell.ring, y.cell.ring) and np.array_equal(x.velocity, y.velocity)
+               and x.cell.mass == y.cell.mass for x, y in zip(a.final_commands, b.final_commands))

@@ -66,6 +66,41 @@ class SimResult:
         }
 
 
+@dataclass(frozen=True)
+class _SlimCell:
+    position: np.ndarray
+    mass: float
+    polar_moment: float
+
+
+@dataclass(frozen=True)
+class _SlimCommand:
+    """What the simulation reads of a command at every step but the last (the same
+    floats): pool workers send this instead of the cell's rings and segments, which cost
+    ~950 KB of pickles a step at 1,024 agents, unpickled serially by the parent."""
+
+    cell: _SlimCell
+    centroid: np.ndarray
+    velocity: np.ndarray
+    clipped: bool
+
+    @property
+    def error(self) -> float:
+        return float(np.hypot(*(self.centroid - self.cell.position)))
+
+
+def _slim(c):
+    if c is None:
+        return None
+    return _SlimCommand(_SlimCell(c.cell.position, c.cell.mass, c.cell.polar_moment),
+                        c.centroid, c.velocity, c.clipped)
+
+
+def _slim_commands_of(problem: Problem, task) -> list:
+    """:func:`_commands_of`, slimmed for the trip back (a pool task)."""
+    return [_slim(c) for c in _commands_of(problem, task)]
+
+
 def _commands_of(problem: Problem, task) -> list:
     """The commands of a slice of agents (a pool task: module level, so it pickles)."""
     positions, lo, hi, hold_outside, controller = task
@@ -85,14 +120,16 @@ def _commands_of(problem: Problem, task) -> list:
 
 
 def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False,
-             controller: str = "vlvc", pool=None):
+             controller: str = "vlvc", pool=None, slim: bool = False):
     """Every agent's command at the given configuration (central computation).
 
     With ``hold_outside`` an agent outside Q_delta (a Theorem 1 violation, which the
     simulation reports) gets ``None`` instead of raising: it holds still. With ``pool``
     (a ``control.pool.WorkerPool`` over this problem) the agents are split into slices
     computed on its workers; the commands are the same bit for bit (``exact`` and
-    ``lu``, which couple the agents' cells, run here either way).
+    ``lu``, which couple the agents' cells, run here either way). ``slim``: commands
+    from the pool carry only the cell's position, mass and polar moment (what a step
+    of the simulation reads), not its polygon.
     """
     scn = problem.scenario
     if controller == "exact":
@@ -110,11 +147,12 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     n = len(positions)
     if pool is None or pool.workers == 1 or n < 2 * pool.workers:
         return _commands_of(problem, (positions, 0, n, hold_outside, controller))
-    # a few slices per worker: an uneven slice (a big cell) does not hold the others up
-    cuts = np.linspace(0, n, 4 * pool.workers + 1).astype(int)
+    # many slices per worker: the slow ones (big cells) do not leave a worker idle at the end
+    cuts = np.linspace(0, n, 16 * pool.workers + 1).astype(int)
     tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
              if hi > lo]
-    return [c for part in pool.map(_commands_of, tasks) for c in part]
+    fn = _slim_commands_of if slim else _commands_of
+    return [c for part in pool.map(fn, tasks) for c in part]
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
@@ -169,7 +207,8 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         est = pos if rb.position_noise == 0 else localize(
             pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
         ctrl = est if heading is None else lookahead_points(est, heading, rb.lookahead)
-        cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
+        cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool,
+                        slim=True)
         cells = [c.cell for c in cmds if c is not None]
         err = max((c.error for c in cmds if c is not None), default=0.0)
         res.positions.append(pos.copy())
@@ -182,6 +221,10 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         res.H_vis.append(coverage_cost(cells, penalty=plan.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
+        last = err < scn.tolerance or t == limit
+        if last and any(isinstance(c, _SlimCommand) for c in cmds):
+            # the last step's commands with their cells (the same computation, in full)
+            cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
         res.final_commands = cmds
         if progress:
             progress(t, err)
