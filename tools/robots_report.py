@@ -118,32 +118,34 @@ def _dev(r) -> str:
     return "ended at another tick" if not math.isfinite(d) else f"{d:.2g}"
 
 
+#: The sections of ``render``: (key in robots.json, heading, what the rows are, table).
+_SECTIONS = (
+    ("dynamics", "Speed limit and unicycles: ticks to converge",
+     "In-process (equal to the lockstep runtime), each scene's own start. The "
+     "unicycle's agents plan in Q_(delta+l) (l = 0.05), so their axle centres "
+     "keep delta; H_vis is the paper's (true delta) at the controlled points.",
+     dynamics_table),
+    ("contacts", "Robot-robot contacts (R = delta), random starts",
+     "Seeded random starts, uniform in Q_delta and at least 2R apart; point "
+     "robots; without and with the barrier certificate (gain 0.5).", contacts_table),
+    ("noise", "Position noise",
+     "Each robot's own estimate is the truth + N(0, sigma^2 I); it computes its "
+     "cell from it and sends it to the others. delta' - delta > 0: the agents "
+     "contract by delta' = delta + sigma sqrt(2 ln(N T / 1e-3)).", noise_table),
+    ("loss", "A lossy network (memory transport, lockstep)",
+     "Each position message between agents is lost with probability p (seeded); "
+     "a receiver waits one control period (dt) for it. *query*: it then asks who "
+     "is there (discovery is reliable); *justified*: it moves only as far as its "
+     "certified knowledge justifies; *broadcast, hold*: the baseline without "
+     "discovery holds still.", loss_table),
+)
+
+
 def render(results: dict) -> str:
     """The robots section as markdown (headings at level 2)."""
     lines = ["## From points to robots", ""]
-    if results.get("dynamics"):
-        lines += ["### Speed limit and unicycles: ticks to converge", "",
-                  "In-process (equal to the lockstep runtime), each scene's own start. The "
-                  "unicycle's agents plan in Q_(delta+l) (l = 0.05), so their axle centres "
-                  "keep delta; H_vis is the paper's (true delta) at the controlled points.", ""]
-        lines += dynamics_table(results["dynamics"]) + [""]
-    if results.get("contacts"):
-        lines += ["### Robot-robot contacts (R = delta), random starts", "",
-                  "Seeded random starts, uniform in Q_delta and at least 2R apart; point "
-                  "robots; without and with the barrier certificate (gain 0.5).", ""]
-        lines += contacts_table(results["contacts"]) + [""]
-    if results.get("noise"):
-        lines += ["### Position noise", "",
-                  "Each robot's own estimate is the truth + N(0, sigma^2 I); it computes its "
-                  "cell from it and sends it to the others. delta' - delta > 0: the agents "
-                  "contract by delta' = delta + sigma sqrt(2 ln(N T / 1e-3)).", ""]
-        lines += noise_table(results["noise"]) + [""]
-    if results.get("loss"):
-        lines += ["### A lossy network (memory transport, lockstep)", "",
-                  "Each position message between agents is lost with probability p (seeded); "
-                  "a receiver waits one control period (dt) for it. *query*: it then asks who "
-                  "is there (discovery is reliable); *justified*: it moves only as far as its "
-                  "certified knowledge justifies; *broadcast, hold*: the baseline without "
-                  "discovery holds still.", ""]
-        lines += loss_table(results["loss"]) + [""]
+    for key, heading, intro, table in _SECTIONS:
+        if results.get(key):
+            lines += [f"### {heading}", "", intro, ""]
+            lines += table(results[key]) + [""]
     return "\n".join(lines) + "\n"

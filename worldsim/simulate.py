@@ -84,9 +84,7 @@ class _SlimCommand:
     velocity: np.ndarray
     clipped: bool
 
-    @property
-    def error(self) -> float:
-        return float(np.hypot(*(self.centroid - self.cell.position)))
+    error = Command.error  # |c - p|, read the same way
 
 
 def _slim(c):
