@@ -93,7 +93,7 @@ import numpy as np
 
 __all__ = ["START_MODES", "STAMP_NS", "ExactStep", "SweepSettings", "StartsError",
            "draw_starts", "run_start", "sweep", "summarize", "t_interval", "sweep_report",
-           "format_summary", "position_body", "int_arg", "workers_arg", "cmd_sweep",
+           "format_summary", "position_body", "cmd_sweep",
            "add_commands"]
 
 START_MODES = ("uniform", "corner")
@@ -775,57 +775,16 @@ def format_summary(rep: dict) -> str:
     return "\n".join(lines)
 
 
-def int_arg(name: str, value, least: int) -> int:
-    """A CLI value as an int >= ``least``, or a one-line CliError naming ``name``."""
-    from viscover.tools.fileio import CliError
-
-    try:
-        n = int(value)
-    except (TypeError, ValueError):
-        raise CliError(f"{name} must be an integer >= {least}, got {value!r}") from None
-    if n < least:
-        raise CliError(f"{name} must be >= {least}, got {n}")
-    return n
-
-
-def workers_arg(value) -> int | None:
-    """A --workers value (None: the default) as an int >= 1, or a one-line CliError."""
-    from viscover.control.pool import check_workers
-    from viscover.tools.fileio import CliError
-
-    if value is None:
-        return None
-    try:
-        return check_workers(value)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-
-
 def cmd_sweep(args) -> int:
     from viscover.tools.inputs import load_problem as _load
-    from viscover.control.law import CONTROLLERS
     from viscover.geometry.checks import InputError
     from viscover.tools.fileio import CliError, atomic_write_json
 
-    ctls = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    if not ctls:
-        raise CliError("--controllers: give at least one controller")
-    for c in ctls:
-        if c not in CONTROLLERS:
-            raise CliError(f"--controllers: unknown controller {c!r} "
-                           f"(known: {', '.join(CONTROLLERS)})")
+    # the options' values were checked when parsed (control.cliargs); what is left:
+    ctls = args.controllers.split(",")
     if len(set(ctls)) != len(ctls):
         raise CliError("--controllers: a controller is named twice")
-    if args.start not in START_MODES:
-        raise CliError(f"--start: unknown start mode {args.start!r} "
-                       f"(known: {', '.join(START_MODES)})")
-    if args.exact_step not in [e.value for e in ExactStep]:
-        raise CliError(f"--exact-step: unknown rule {args.exact_step!r} "
-                       f"(known: {', '.join(e.value for e in ExactStep)})")
-    k = int_arg("--starts", args.starts, 1)
-    steps = None if args.steps is None else int_arg("--steps", args.steps, 1)
-    seed = int_arg("--seed", args.seed, 0)
-    workers = workers_arg(args.workers)
+    k, steps, seed, workers = args.starts, args.steps, args.seed, args.workers
     pb = _load(args.scenario)
     if steps is None:
         steps = pb.scenario.max_steps
