@@ -8,7 +8,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test test-containers bench bench-peer bench-run bench-soak bench-swarm simulate-all clean
+.PHONY: demo test test-containers bench bench-peer bench-run bench-soak bench-swarm bench-workers simulate-all clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,9 @@ bench-peer: $(VENV)/.installed
 
 bench-run: $(VENV)/.installed
 	$(VENV)/bin/viscover bench run
+
+bench-workers: $(VENV)/.installed
+	$(VENV)/bin/viscover bench workers
 
 bench-swarm: $(VENV)/.installed
 	$(VENV)/bin/viscover bench swarm

@@ -18,7 +18,7 @@ import os
 import signal
 from collections.abc import Callable, Sequence
 
-__all__ = ["WorkerPool", "default_workers", "check_workers"]
+__all__ = ["WorkerPool", "Pending", "default_workers", "check_workers"]
 
 _STATE: dict = {}
 
@@ -57,6 +57,20 @@ def _call(args):
     return fn(_STATE["context"], item)
 
 
+class Pending:
+    """A result to come: ``get()`` waits for it (once computed, it is kept)."""
+
+    __slots__ = ("_fn", "_done", "_value")
+
+    def __init__(self, fn: Callable[[], object]):
+        self._fn, self._done, self._value = fn, False, None
+
+    def get(self):
+        if not self._done:
+            self._value, self._done, self._fn = self._fn(), True, None
+        return self._value
+
+
 class WorkerPool:
     """``map(fn, items)`` = ``[fn(context, item) for item in items]``, on ``workers``
     forked processes. ``fn`` must be a module-level function (it is pickled by name);
@@ -90,11 +104,19 @@ class WorkerPool:
             self._key = key
 
     def map(self, fn: Callable, items: Sequence) -> list:
+        return self.map_async(fn, items).get()
+
+    def map_async(self, fn: Callable, items: Sequence) -> "Pending":
+        """:meth:`map` started now, its result at ``.get()``: the caller works meanwhile.
+        Inline (``workers=1`` or few items) the work is done at ``.get()``."""
         items = list(items)
         if self._pool is None or len(items) < self.min_batch:
-            return [fn(self.context, it) for it in items]
-        chunk = max(1, len(items) // (self.workers * 4))
-        return self._pool.map(_call, [(fn, it) for it in items], chunksize=chunk)
+            return Pending(lambda: [fn(self.context, it) for it in items])
+        # callers cut their work into many items so that a slow one does not leave a
+        # worker idle at the end; chunks of one keep that (a task's trip costs ~0.1 ms)
+        chunk = max(1, len(items) // (self.workers * 16))
+        res = self._pool.map_async(_call, [(fn, it) for it in items], chunksize=chunk)
+        return Pending(res.get)
 
     def close(self, *, now: bool = False) -> None:
         """Let the workers finish and exit (``now``: stop them at once)."""

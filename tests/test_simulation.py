@@ -140,3 +140,55 @@ def test_simulate_on_two_workers_is_bit_identical_to_one():
     assert all(isinstance(c, Command) for c in b.final_commands)
     assert all(np.array_equal(x.cell.ring, y.cell.ring) and np.array_equal(x.velocity, y.velocity)
                and x.cell.mass == y.cell.mass for x, y in zip(a.final_commands, b.final_commands))
+
+
+def test_simulate_with_robots_on_two_workers_is_bit_identical_to_one():
+    """The pipelined loop (step t + 1's cells on the workers while step t is booked)
+    with the paths that reorder most: unicycles (headings, lookahead points), the
+    barrier and localization noise (drawn per step)."""
+    from viscover.control.robot import RobotModel
+    from viscover.tools.scenegen import swarm_scenario
+
+    pb = parse_scenario(swarm_scenario(40, layout="strip", seed=5))
+    rb = RobotModel(dynamics="unicycle", vmax=0.3, wmax=2.0, safety="barrier",
+                    position_noise=0.01, noise_seed=7)
+    a = simulate(pb, steps=5, workers=1, robot=rb)
+    b = simulate(pb, steps=5, workers=2, robot=rb)
+    assert a.steps == b.steps == 5
+    for xs, ys in ((a.positions, b.positions), (a.headings, b.headings),
+                   (a.controlled, b.controlled), (a.centroids, b.centroids),
+                   (a.masses, b.masses)):
+        assert len(xs) == len(ys) == 6 and all(np.array_equal(x, y) for x, y in zip(xs, ys))
+    assert a.H_vis == b.H_vis and a.errors == b.errors and a.barrier_acts == b.barrier_acts
+    # and the pipeline books what the serial loop would: the step's H_vis from its cells
+    from viscover.geometry.objective import coverage_cost, free_space_mass
+    from viscover.control.robot import agent_problem
+
+    plan = agent_problem(pb, rb.agent_margin)
+    last = [c.cell for c in b.final_commands if c is not None]
+    assert b.H_vis[-1] == coverage_cost(last, penalty=plan.penalty,
+                                        total_mass=free_space_mass(plan.env, pb.density))
+
+
+def _square(_context, x):
+    return x * x
+
+
+def test_pool_map_async_defers_inline_work_and_keeps_the_order():
+    from viscover.control.pool import WorkerPool
+
+    calls = []
+
+    def counted(context, x):
+        calls.append(x)
+        return context + x
+
+    with WorkerPool(10, workers=1) as pool:
+        pending = pool.map_async(counted, [1, 2, 3])
+        assert calls == []                      # inline work waits for get()
+        assert pending.get() == [11, 12, 13] and calls == [1, 2, 3]
+        assert pending.get() == [11, 12, 13] and calls == [1, 2, 3]   # computed once
+    with WorkerPool(None, workers=2) as pool:
+        items = list(range(50))
+        assert pool.map_async(_square, items).get() == [x * x for x in items]
+        assert pool.map(_square, items[:3]) == [0, 1, 4]   # few items: inline

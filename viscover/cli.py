@@ -191,6 +191,18 @@ def cmd_bench(args) -> int:
         if args.json:
             print(json.dumps(rows, indent=1))
         return 0
+    if args.what == "workers":
+        from viscover.benchmarks import bench_workers
+
+        out = _to_stderr if args.json else print
+        reps = [bench_workers.bench_workers(n, args.steps, args.runs, args.workers, out=out)
+                for n in [int(x) for x in (args.agents or "1024").split(",")]]
+        for rep in reps:
+            for line in bench_workers.format_rows(rep):
+                out(line)
+        if args.json:
+            print(json.dumps(reps, indent=1))
+        return 0
     from viscover.benchmarks import bench_run
 
     if args.agents is None:
@@ -266,22 +278,26 @@ def build_parser():
                                    "'bench run': distributed vs in-process steps per second, "
                                    "an agent's CPU per tick, the bus's floor. "
                                    "'bench swarm': the cores at N = 64..1,024 in memory: "
-                                   "messages and queries per agent-tick, wall time, memory.")
-    b.add_argument("what", choices=["cells", "run", "swarm"])
+                                   "messages and queries per agent-tick, wall time, memory. "
+                                   "'bench workers': simulate on 1 worker against W on a "
+                                   "1,024-agent swarm, in alternating pairs.")
+    b.add_argument("what", choices=["cells", "run", "swarm", "workers"])
     b.add_argument("scenario", nargs="?", default="scene_b", type=scenario)
     b.add_argument("--repeat", type=ca.positive_int, default=20, metavar="N",
                    help="bench cells: timing repetitions")
     b.add_argument("--json", action="store_true")
     b.add_argument("--agents", default=None, type=ca.IntList(minimum=1),
-                   help="agent counts (bench run: 4,8,16,32; bench swarm: 64,256,1024)")
+                   help="agent counts (bench run: 4,8,16,32; bench swarm: 64,256,1024; "
+                        "bench workers: 1024)")
     b.add_argument("--steps", type=ca.positive_int, default=30,
-                   help="bench run, swarm: ticks per run")
+                   help="bench run, swarm, workers: ticks per run (default 30)")
     b.add_argument("--workers", type=workers, default=None, metavar="W",
-                   help="bench swarm: cell jobs on W processes (default: the cores)")
+                   help="bench swarm, workers: cell jobs on W processes (default: the cores)")
     b.add_argument("--range", type=ca.positive_float, default=None, dest="sensing_range",
                    help="bench swarm: sensing range r (default unlimited)")
     b.add_argument("--runs", type=ca.positive_int, default=3, metavar="K",
-                   help="bench run: runs per N; speeds are their medians (default 3)")
+                   help="bench run: runs per N; speeds are their medians; bench workers: "
+                        "pairs of runs (default 3)")
     b.add_argument("--auth", choices=["both", "agent", "run", "off"], default="both",
                    help="bench run: message authentication of the runs; both = per-agent keys "
                         "and --insecure, side by side (default)")

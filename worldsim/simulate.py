@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from viscover.control.law import Command, control
+from viscover.control.pool import Pending
 from viscover.geometry import OutsideFreeSpaceError
 from viscover.geometry.objective import coverage_cost, free_space_mass
 from viscover.control.problem import Problem
@@ -87,16 +88,32 @@ class _SlimCommand:
     error = Command.error  # |c - p|, read the same way
 
 
-def _slim(c):
-    if c is None:
-        return None
-    return _SlimCommand(_SlimCell(c.cell.position, c.cell.mass, c.cell.polar_moment),
-                        c.centroid, c.velocity, c.clipped)
+def _slim_commands_of(problem: Problem, task):
+    """:func:`_commands_of`, packed for the trip back (a pool task): one float array of
+    (cell position, mass, polar moment, centroid, velocity) per agent and two flags. One
+    array pickles in microseconds; 1,024 small objects of three arrays each cost ~18 ms
+    of CPU a step to pickle and unpickle, half of it in the parent."""
+    cmds = _commands_of(problem, task)
+    packed = np.zeros((len(cmds), 8))
+    clipped = np.zeros(len(cmds), dtype=bool)
+    valid = np.zeros(len(cmds), dtype=bool)
+    for k, c in enumerate(cmds):
+        if c is not None:
+            packed[k, 0:2] = c.cell.position
+            packed[k, 2] = c.cell.mass
+            packed[k, 3] = c.cell.polar_moment
+            packed[k, 4:6] = c.centroid
+            packed[k, 6:8] = c.velocity
+            clipped[k], valid[k] = c.clipped, True
+    return packed, clipped, valid
 
 
-def _slim_commands_of(problem: Problem, task) -> list:
-    """:func:`_commands_of`, slimmed for the trip back (a pool task)."""
-    return [_slim(c) for c in _commands_of(problem, task)]
+def _unpack(part) -> list:
+    """The commands of one :func:`_slim_commands_of` slice (the same floats, bit for bit)."""
+    packed, clipped, valid = part
+    return [_SlimCommand(_SlimCell(row[0:2], float(row[2]), float(row[3])), row[4:6], row[6:8],
+                         bool(cl)) if ok else None
+            for row, cl, ok in zip(packed, clipped, valid)]
 
 
 def _commands_of(problem: Problem, task) -> list:
@@ -129,28 +146,40 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     from the pool carry only the cell's position, mass and polar moment (what a step
     of the simulation reads), not its polygon.
     """
+    return step_all_async(problem, positions, hold_outside=hold_outside, controller=controller,
+                          pool=pool, slim=slim).get()
+
+
+def step_all_async(problem: Problem, positions: np.ndarray, *, hold_outside: bool = False,
+                   controller: str = "vlvc", pool=None, slim: bool = False) -> Pending:
+    """:func:`step_all` started on the pool's workers; the commands at ``.get()``. Without
+    workers (or for ``exact`` and ``lu``) the work is done at ``.get()``."""
     scn = problem.scenario
     if controller == "exact":
         from viscover.control.exact import exact_commands
 
-        return exact_commands(problem.env, positions, density=problem.density,
-                              penalty=problem.penalty, gain=scn.gain, dt=scn.dt,
-                              sensing_range=scn.sensing_range, hold_outside=hold_outside)
+        return Pending(lambda: exact_commands(
+            problem.env, positions, density=problem.density, penalty=problem.penalty,
+            gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
+            hold_outside=hold_outside))
     if controller == "lu":
         from viscover.control.lu import lu_commands
 
-        return lu_commands(problem.env, positions, density=problem.density, gain=scn.gain,
-                           dt=scn.dt, sensing_range=scn.sensing_range,
-                           hold_outside=hold_outside)
+        return Pending(lambda: lu_commands(
+            problem.env, positions, density=problem.density, gain=scn.gain, dt=scn.dt,
+            sensing_range=scn.sensing_range, hold_outside=hold_outside))
     n = len(positions)
     if pool is None or pool.workers == 1 or n < 2 * pool.workers:
-        return _commands_of(problem, (positions, 0, n, hold_outside, controller))
+        return Pending(lambda: _commands_of(problem, (positions, 0, n, hold_outside, controller)))
     # many slices per worker: the slow ones (big cells) do not leave a worker idle at the end
     cuts = np.linspace(0, n, 16 * pool.workers + 1).astype(int)
     tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
              if hi > lo]
-    fn = _slim_commands_of if slim else _commands_of
-    return [c for part in pool.map(fn, tasks) for c in part]
+    if slim:
+        parts = pool.map_async(_slim_commands_of, tasks)
+        return Pending(lambda: [c for part in parts.get() for c in _unpack(part)])
+    parts = pool.map_async(_commands_of, tasks)
+    return Pending(lambda: [c for part in parts.get() for c in part])
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
@@ -194,6 +223,17 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
     # H_vis (eq. 7) of the problem the agents solve: over Q_(delta + margin)
     total = free_space_mass(plan.env, problem.density)
     res = SimResult()
+
+    def controlled(pos, heading, t):
+        est = pos if rb.position_noise == 0 else localize(
+            pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
+        return est if heading is None else lookahead_points(est, heading, rb.lookahead)
+
+    # pipelined: a step's cells are computed on the workers while this process checks
+    # the configuration and books the step before (the same results, in the same order)
+    ctrl = controlled(pos, heading, 0)
+    pending = step_all_async(plan, ctrl, hold_outside=True, controller=controller, pool=pool,
+                             slim=True)
     for t in range(limit + 1):
         ok = env.in_true_free_space(pos)
         for i in np.flatnonzero(~ok):
@@ -202,13 +242,33 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         if len(pos) > 1:
             res.min_separation.append(min_separation(pos))
             res.contacts += len(contact_pairs(pos, radius))
-        est = pos if rb.position_noise == 0 else localize(
-            pos, t, sigma=rb.position_noise, seed=rb.noise_seed, region=env.region)
-        ctrl = est if heading is None else lookahead_points(est, heading, rb.lookahead)
-        cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool,
-                        slim=True)
-        cells = [c.cell for c in cmds if c is not None]
+        cmds = pending.get()
         err = max((c.error for c in cmds if c is not None), default=0.0)
+        last = err < scn.tolerance or t == limit
+        if last and any(isinstance(c, _SlimCommand) for c in cmds):
+            # the last step's commands with their cells (the same computation, in full)
+            cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
+        new = None
+        if not last:
+            res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
+            vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
+            if not rb.is_default:
+                true_ctrl = pos if heading is None else lookahead_points(pos, heading,
+                                                                         rb.lookahead)
+                vel, rep = filter_commands(rb, vel, true_ctrl, scn.dt, walls=walls,
+                                           radius=radius)
+                res.barrier_acts += len(rep.acted)
+            if heading is not None:
+                new, new_heading = unicycle_step(pos, heading, vel, scn.dt,
+                                                 lookahead=rb.lookahead, vmax=rb.vmax,
+                                                 wmax=rb.wmax)
+            else:
+                new, new_heading = integrate(pos, vel, scn.dt), None
+            next_ctrl = controlled(new, new_heading, t + 1)
+            pending = step_all_async(plan, next_ctrl, hold_outside=True, controller=controller,
+                                     pool=pool, slim=True)
+        # the book of step t (while the workers compute step t + 1)
+        cells = [c.cell for c in cmds if c is not None]
         res.positions.append(pos.copy())
         if heading is not None:
             res.headings.append(heading.copy())
@@ -219,31 +279,14 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         res.H_vis.append(coverage_cost(cells, penalty=plan.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
-        last = err < scn.tolerance or t == limit
-        if last and any(isinstance(c, _SlimCommand) for c in cmds):
-            # the last step's commands with their cells (the same computation, in full)
-            cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
         res.final_commands = cmds
         if progress:
             progress(t, err)
-        if err < scn.tolerance:
-            res.converged = True
+        if last:
+            res.converged = err < scn.tolerance
             break
-        if t == limit:
-            break
-        res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
-        vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
-        if not rb.is_default:
-            true_ctrl = pos if heading is None else lookahead_points(pos, heading, rb.lookahead)
-            vel, rep = filter_commands(rb, vel, true_ctrl, scn.dt, walls=walls, radius=radius)
-            res.barrier_acts += len(rep.acted)
-        if heading is not None:
-            new, heading = unicycle_step(pos, heading, vel, scn.dt, lookahead=rb.lookahead,
-                                         vmax=rb.vmax, wmax=rb.wmax)
-        else:
-            new = integrate(pos, vel, scn.dt)
         for i in count_collisions(env.region, pos, new):
             res.collisions += 1
             res.collision_log.append((t, i))
-        pos = new
+        pos, heading, ctrl = new, new_heading, next_ctrl
     return res
