@@ -138,10 +138,18 @@ def _main(argv) -> int:
 
     conf = client_config(connect_endpoints(args), config_file=args.zenoh_config, role="agent",
                          ident=args.id)
+    mark_tick: list[int] = []  # the tick closed when the profile's clocks were marked
     with open_client(conf, connect_endpoints(args)) as session:
         core = AgentCore(pb, args.id, keys, config=config, now=time.monotonic(),
                          router_zid=router_zid(session), wall_ns=time.time_ns(), codec=codec,
                          roster=roster)
+
+        def first_tick_closed() -> bool:
+            if core.closed_tick < 0:
+                return False
+            mark_tick.append(core.closed_tick)
+            return True
+
         driver = ZenohDriver(
             session, core, token=keys.alive_agent(args.id),
             subscriptions=[keys.state(args.id), keys.pos_inbox(args.id), keys.world(),
@@ -149,27 +157,35 @@ def _main(argv) -> int:
                                               if args.controller in TWO_PHASE else []),
             liveliness=[keys.alive_agents(), keys.alive_world()],
             compute=lambda job: run_job(pb, job), publisher_wait=("/pos/", "/cmd/"),
-            compute_delay=args.delay_ms / 1000.0, faults=FaultInjector.of(faults))
+            compute_delay=args.delay_ms / 1000.0, faults=FaultInjector.of(faults),
+            mark_when=first_tick_closed if args.profile_out else None)
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())
         code = driver.run()
     if args.profile_out:
-        _write_profile(args.profile_out, driver, core)
+        _write_profile(args.profile_out, driver, core, mark_tick)
     return code
 
 
-def _write_profile(path, driver, core) -> None:
+def _write_profile(path, driver, core, mark_tick) -> None:
     """CPU seconds split into the cell jobs, zenoh's threads (the network and the
     callbacks that enqueue) and the rest of the main thread (the core: decode, decide,
-    encode), with the ticks they were spent on."""
+    encode), with the ticks they were spent on: from the end of the first tick on (the
+    start-up, discovery and tick 0, is left out; without a mark, everything)."""
 
     from viscover.control.fileio import atomic_write_json
 
+    process, main, compute = driver.cpu_process, driver.cpu_main, driver.cpu_compute
+    ticks = core.closed_tick + 1 if core.closed_tick >= 0 else 0
+    if driver.mark is not None:
+        process, main, compute = (process - driver.mark[0], main - driver.mark[1],
+                                  compute - driver.mark[2])
+        ticks = core.closed_tick - mark_tick[0]
     atomic_write_json(path, {
-        "agent": core.id, "ticks": core.closed_tick + 1 if core.closed_tick >= 0 else 0,
-        "cpu_s": driver.cpu_process, "cell_s": driver.cpu_compute,
-        "messaging_s": max(driver.cpu_process - driver.cpu_main, 0.0),
-        "rest_s": max(driver.cpu_main - driver.cpu_compute, 0.0),
+        "agent": core.id, "ticks": ticks,
+        "cpu_s": process, "cell_s": compute,
+        "messaging_s": max(process - main, 0.0),
+        "rest_s": max(main - compute, 0.0),
         "sent_msgs": core.counters.sent_msgs, "recv_msgs": core.counters.recv_msgs})
 
 

@@ -102,35 +102,48 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
     path = tmp / f"swarm{n}.json"
     path.write_text(json.dumps(d))
     pb = parse_scenario(d)
-    inproc_runs, dist_runs, rss, pss, cpu = [], [], [], [], []
+    inproc_runs, dist_runs, rss, pss, cpu, world, launcher = [], [], [], [], [], [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
         simulate(pb, steps=steps)
         inproc_runs.append((steps + 1) / (time.perf_counter() - t0))
         mcap = tmp / f"swarm{n}.mcap"
         prof = {i: tmp / f"prof{n}-{i}.json" for i in range(n)}
+        wprof = tmp / f"prof{n}-world.json"
         launch = Launch(RunOptions(scenario=str(path), record=str(mcap), steps=steps,
                                    agent_args={i: ["--profile-out", str(f)] for i, f in prof.items()},
+                                   world_args=["--profile-out", str(wprof)],
                                    insecure=insecure, key_scheme=key_scheme), n)
+        c0 = time.process_time()  # this process hosts the router
         with launch:
             while launch.world.poll() is None:
                 rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
                 pss.append(max(_pss_kb(p.pid) for p in launch.agents.values()))
                 time.sleep(0.25)
+            launcher_s = time.process_time() - c0
             summary = launch.summary()
             launch.wait_agents(timeout=15)
         launch.cleanup()
         dist_runs.append((summary["ticks"] + 1) / summary["wall_time_s"])
+        launcher.append(launcher_s / (summary["ticks"] + 1) * 1e6)
         for f in prof.values():
             try:
                 cpu.append(json.loads(f.read_text()))
             except (OSError, ValueError):
                 pass
+        try:
+            w = json.loads(wprof.read_text())
+            world.append(w["cpu_s"] / max(w["ticks"], 1) * 1e6)
+        except (OSError, ValueError, KeyError):
+            pass
     inproc, dist = statistics.median(inproc_runs), statistics.median(dist_runs)
     log = read_run(mcap)
     pos = log.by_kind("pos")
     ticks = summary["ticks"] + 1
     return {"agents": n, "ticks": ticks, "distributed_steps_per_s": dist,
+            "msgs_per_tick": len(log.records) / ticks, "pos_msgs_per_tick": len(pos) / ticks,
+            "world_cpu_us_per_tick": statistics.median(world) if world else None,
+            "launcher_cpu_us_per_tick": statistics.median(launcher),
             "in_process_steps_per_s": inproc, "slowdown": inproc / dist,
             "pos_msgs_per_agent_tick": len(pos) / n / ticks,
             "pos_bytes_per_agent_tick": sum(len(r.data) for r in pos) / n / ticks,
@@ -152,6 +165,43 @@ def _cpu_split(profiles: list[dict]) -> dict | None:
         out[part.replace("_s", "")] = statistics.median(p[part] / p["ticks"] * 1e6 for p in rows)
     out["agents"] = len(rows)
     return out
+
+
+def budget(row: dict, floor: dict, cores: int) -> dict:
+    """Where a distributed tick's CPU goes, measured, against a floor estimate.
+
+    Measured: the agents' CPU per tick (the median agent times N), worldsim's (all its
+    threads: the recorder's writer and zenoh's), the launcher's (it hosts the router;
+    start-up included). Floor: every message the MCAP holds costs the bus floor's CPU at
+    each end it touches (a position: its sender, its recipient and the recorder; any
+    other: two), beside the in-process step's own time, spread over ``cores``. No
+    runtime that sends these messages over this bus can be faster than that here (the
+    router's own CPU is left out, so it is a lower bound)."""
+    per_end = (floor["cpu_us_per_roundtrip_ping"] + floor["cpu_us_per_roundtrip_pong"]) / 4.0
+    other = row["msgs_per_tick"] - row["pos_msgs_per_tick"]
+    bus_us = (3 * row["pos_msgs_per_tick"] + 2 * other) * per_end
+    step_us = 1e6 / row["in_process_steps_per_s"]
+    floor_ratio = (step_us + bus_us) / cores / step_us
+    c = row.get("agent_cpu_us_per_tick") or {}
+    agents = c.get("cpu", 0.0) * row["agents"]
+    world = row.get("world_cpu_us_per_tick") or 0.0
+    return {"per_end_us": per_end, "bus_floor_us_per_tick": bus_us, "in_process_step_us": step_us,
+            "floor_ratio": floor_ratio, "agents_us_per_tick": agents, "world_us_per_tick": world,
+            "launcher_us_per_tick": row["launcher_cpu_us_per_tick"],
+            "tick_us": 1e6 / row["distributed_steps_per_s"], "cores": cores}
+
+
+def describe_budget(row: dict, b: dict) -> list[str]:
+    total = b["agents_us_per_tick"] + b["world_us_per_tick"] + b["launcher_us_per_tick"]
+    return [f"       CPU per tick, measured: agents {b['agents_us_per_tick'] / 1e3:.1f} ms + worldsim "
+            f"{b['world_us_per_tick'] / 1e3:.1f} ms + launcher with the router "
+            f"{b['launcher_us_per_tick'] / 1e3:.1f} ms = {total / 1e3:.1f} ms on {b['cores']} cores "
+            f"(a tick is {b['tick_us'] / 1e3:.1f} ms of wall time)",
+            f"       floor estimate: {row['msgs_per_tick']:.0f} messages per tick "
+            f"({row['pos_msgs_per_tick']:.0f} positions: 3 ends each, the rest 2) x "
+            f"{b['per_end_us']:.0f} us = {b['bus_floor_us_per_tick'] / 1e3:.1f} ms of CPU beside the "
+            f"in-process step's {b['in_process_step_us'] / 1e3:.1f} ms: no runtime sending these "
+            f"messages runs faster than {b['floor_ratio']:.2f}x in-process here"]
 
 
 def _auth_cost(rows: list[dict]) -> list[str]:
@@ -188,6 +238,7 @@ def _targets(rows: list[dict]) -> list[str]:
 
 def main(args) -> int:
     from viscover.benchmarks import bus_floor
+    from viscover.control.pool import default_workers
 
     ns = [int(x) for x in str(args.agents).split(",")]
     rows = []
@@ -218,6 +269,9 @@ def main(args) -> int:
                 print(f"       an agent's CPU per tick (median of {c['agents']}): {c['cpu']:.0f} us = "
                       f"cell {c['cell']:.0f} + messaging {c['messaging']:.0f} (zenoh's threads) "
                       f"+ rest {c['rest']:.0f} (the core: decode, decide, encode)", flush=True)
+            r["budget"] = budget(r, floor, default_workers())
+            for line in describe_budget(r, r["budget"]):
+                print(line, flush=True)
     for line in _auth_cost(rows):
         print(line)
     for line in _targets([r for r in rows if r.get("authentication") == rows[0].get("authentication")]):

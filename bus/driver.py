@@ -73,12 +73,14 @@ class ZenohDriver:
         whose planner runs on another core would.
     faults : a :class:`bus.faults.FaultInjector` or None: puts on its keys (the position
         messages) are dropped or sent late, as the in-memory bus does on virtual time.
+    mark_when : a predicate checked after every event until it first holds; then the CPU
+        clocks are noted in :attr:`mark` (benchmarks: the steady state, after start-up).
     """
 
     def __init__(self, session: zenoh.Session, core, *, subscriptions=(), liveliness=(),
                  token: str | None = None, compute: Callable | None = None, publisher_wait=(),
                  handlers: dict | None = None, raw: dict | None = None,
-                 compute_delay: float = 0.0, faults=None):
+                 compute_delay: float = 0.0, faults=None, mark_when: Callable | None = None):
         self.s = session
         self.core = core
         self.events: queue.SimpleQueue = queue.SimpleQueue()
@@ -97,6 +99,10 @@ class ZenohDriver:
         self.cpu_compute = 0.0
         self.cpu_main = 0.0
         self.cpu_process = 0.0
+        self._mark_when = mark_when
+        #: (process, main thread, compute) CPU seconds since the loop began, when
+        #: ``mark_when`` first held; None until then
+        self.mark: tuple[float, float, float] | None = None
         self.pubs = PublisherCache(session, wait_for=publisher_wait)
         self._queryables: dict[str, zenoh.Queryable] = {}
         self._gets: dict[int, list] = {}
@@ -259,6 +265,10 @@ class ZenohDriver:
                 if self.exit_code is None and deadline is not None and \
                         time.monotonic() >= deadline:
                     self._timer()
+                if self._mark_when is not None and self._mark_when():
+                    self._mark_when = None
+                    self.mark = (time.process_time() - proc0, time.thread_time() - main0,
+                                 self.cpu_compute)
             return self.exit_code
         finally:
             self.cpu_main = time.thread_time() - main0

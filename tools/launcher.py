@@ -73,6 +73,7 @@ class RunOptions:
     beams: int = 360
     sensor_range: float | None = None
     agent_args: dict[int, list[str]] = field(default_factory=dict)
+    world_args: list[str] = field(default_factory=list)  # extra worldsim arguments
     router_timeout: float | None = None  # None: the daemons' default (300 s)
     foxglove_view: tuple[str, int] | None = None  # serve a live Foxglove view on (host, port)
     transport: str = "zenoh"             # "memory": the same cores in this process
@@ -218,7 +219,7 @@ class Launch:
             cmd += ["--sensor", o.sensor, "--beams", str(o.beams)]
             if o.sensor_range is not None:
                 cmd += ["--sensor-range", str(o.sensor_range)]
-        return cmd
+        return cmd + list(o.world_args)
 
     def _spawn(self, cmd) -> subprocess.Popen:
         # its own session: a Ctrl-C on the terminal reaches the launcher only, which stops

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--router-timeout", type=ca.positive_float, default=300.0,
                     help="seconds to hold the run without a router before ending it "
                          "(exit status 3; the MCAP is finished)")
+    ap.add_argument("--profile-out", metavar="FILE", type=ca.OutputFile(),
+                    help="benchmarking: at exit, write worldsim's CPU time (all threads, and "
+                         "the main thread's) from its first event on, and its ticks, as JSON")
     ca.add_common_arguments(ap)  # -q, -v, --log-level, --debug
     from viscover.control.robot import add_robot_arguments
 
@@ -164,7 +167,8 @@ def _main(argv) -> int:
             session, core, token=keys.alive_world(),
             subscriptions=[keys.cmd_all(), f"{keys.prefix}/stats/*"],
             liveliness=[keys.alive_agents()], publisher_wait=("/state/",),
-            raw={keys.everything(): recorder.put} if recorder is not None else None)
+            raw={keys.everything(): recorder.put} if recorder is not None else None,
+            mark_when=(lambda: core.ticks >= 1) if args.profile_out else None)
         signal.signal(signal.SIGTERM, lambda *_: driver.stop())
         signal.signal(signal.SIGINT, lambda *_: driver.stop())
         try:
@@ -179,6 +183,15 @@ def _main(argv) -> int:
             if recorder is not None:
                 summary["recorder"] = recorder.counts()
             atomic_write_json(args.summary, summary)
+        if args.profile_out:
+            from viscover.control.fileio import atomic_write_json
+
+            # from the end of tick 1 on (start-up and the first ticks left out); the
+            # recorder's writer thread and zenoh's threads are in cpu_s, not in main_s
+            cpu, main, ticks = driver.cpu_process, driver.cpu_main, core.ticks + 1
+            if driver.mark is not None:
+                cpu, main, ticks = cpu - driver.mark[0], main - driver.mark[1], core.ticks - 1
+            atomic_write_json(args.profile_out, {"ticks": ticks, "cpu_s": cpu, "main_s": main})
         return code
 
 
