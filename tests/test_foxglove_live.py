@@ -123,7 +123,8 @@ def test_scene_state_emits_each_tick_one_tick_late():
     assert f1.tick == 1 and f1.cells[0] == f0.cells[0] and f1.trails[0] == [(1.0, 1.0), (1.5, 1.0)]
     assert st.feed(f"{k}/cmd/1", _cmd(1, 1, (2, 2)), 10) == [] and st.late == 1
     f2, f3 = st.feed(f"{k}/world", m.encode(m.World(status="done", tick=3)), 11)
-    assert f2.gone == [1] and f2.trails[0] == [(1.5, 1.0), (2.0, 1.0)]  # trail=2 keeps two
+    # trail=2 keeps the newest two as they came; three points are below 2 * 2: no thinning
+    assert f2.gone == [1] and f2.trails[0] == [(1.0, 1.0), (1.5, 1.0), (2.0, 1.0)]
     assert f3.tick == 3 and f3.gone == []
     schema = fv.schemas()[fv.SCENE_TOPIC]
     update = _classes(bytes(schema.data), schema.name).FromString(fv.scene_update(f2).encode())
@@ -408,3 +409,29 @@ def test_a_live_run_serves_foxglove_while_it_runs():
 
 def load_scenario_agents():
     return json.loads((SCENARIOS / "forest.json").read_text())["agents"]
+
+
+def test_a_trail_keeps_the_newest_points_and_thins_the_old_ones_within_a_bound():
+    """A 1,000-tick run: never more than 2 * recent points, the newest ``recent`` exactly
+    as they came, the first position always, and the rest an ordered subsequence of the
+    path, sparser the older it is."""
+    recent = 8
+    tr = fv.Trail(recent)
+    path = [(float(k), float(k % 7)) for k in range(1000)]
+    for k, p in enumerate(path):
+        tr.append(p)
+        assert len(tr.points) <= 2 * recent
+        assert tr.points[-min(k + 1, recent):] == path[max(0, k + 1 - recent):k + 1]
+        assert tr.points[0] == path[0]
+    idx = [int(x) for x, _ in tr.points]
+    assert idx == sorted(set(idx))                       # in order, no repeats
+    gaps = [b - a for a, b in zip(idx, idx[1:])]
+    assert gaps[-recent:] == [1] * recent                # the newest as they came
+    assert gaps[0] >= gaps[len(gaps) // 2] >= 1          # the oldest part the sparsest
+    assert gaps[0] > 1
+    short = fv.Trail(recent)
+    for p in path[:2 * recent]:
+        short.append(p)
+    assert short.points == path[:2 * recent]             # up to the bound nothing is dropped
+    with pytest.raises(ValueError):
+        fv.Trail(0)

@@ -43,13 +43,12 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from viscover.protocol import messages as m
 
-__all__ = ["SCENE_TOPIC", "AGENTS_TOPIC", "ENVIRONMENT_TOPIC", "FRAME", "Frame", "SceneState",
+__all__ = ["SCENE_TOPIC", "AGENTS_TOPIC", "ENVIRONMENT_TOPIC", "FRAME", "Frame", "SceneState", "Trail",
            "environment_update", "scene_update", "agents_poses", "frame_messages",
            "schemas", "McapSceneWriter", "write_scene_mcap", "FoxgloveBridge", "serve_recording",
            "parse_hostport", "TRAIL"]
@@ -60,8 +59,9 @@ SCENE_TOPIC = "/viscover/scene"
 AGENTS_TOPIC = "/viscover/agents"
 ENVIRONMENT_TOPIC = "/viscover/environment"
 FRAME = "map"
-#: trail length per agent (points) unless told otherwise
-TRAIL = 500
+#: an agent's trail keeps its newest TRAIL positions as they came and the older ones
+#: thinned (see :class:`Trail`): at most 2 * TRAIL points, whatever the run's length
+TRAIL = 32
 
 _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
             (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5),
@@ -86,6 +86,29 @@ class Frame:
     gone: list[int] = field(default_factory=list)
 
 
+class Trail:
+    """An agent's path for the viewer, in bounded points: the newest ``recent`` positions
+    as they came; each time the trail reaches ``2 * recent`` points, the older ones are
+    thinned to every other one (so the older a part, the sparser; the first position
+    always stays). Every tick's scene carries the whole trail, so its cost per tick must
+    not grow with the run: with a plain 500-point trail the scene of a 16-agent,
+    1,000-tick run was 138 MB (the bus records beside it 46 MB)."""
+
+    __slots__ = ("recent", "points")
+
+    def __init__(self, recent: int):
+        if recent < 1:
+            raise ValueError(f"trail must be >= 1, got {recent}")
+        self.recent = recent
+        self.points: list[tuple[float, float]] = []
+
+    def append(self, p: tuple[float, float]) -> None:
+        pts = self.points
+        pts.append(p)
+        if len(pts) > 2 * self.recent:
+            self.points = pts[:-self.recent:2] + pts[-self.recent:]
+
+
 class SceneState:
     """Turns a run's bus records into :class:`Frame` s, one per tick (sans-I/O).
 
@@ -97,19 +120,19 @@ class SceneState:
     Records of a tick already emitted are dropped (``late``); records that do not decode
     are skipped (``skipped``). A command of tick t describes the cell at tick t's
     positions; an agent without a command at t shows its latest earlier one (realtime
-    runs). ``trail``: how many past positions each agent's trail keeps.
+    runs). ``trail``: how many of an agent's newest positions its trail keeps as they
+    came (older ones are thinned: :class:`Trail`).
     """
 
     def __init__(self, *, trail: int = TRAIL):
-        if trail < 1:
-            raise ValueError(f"trail must be >= 1, got {trail}")
+        Trail(trail)  # refuses trail < 1 here, not at the first frame
         self._trail_len = trail
         self._states: dict[int, dict[int, m.State]] = {}
         self._stamp: dict[int, int] = {}
         self._cmds: dict[int, dict[int, m.Command]] = {}
         self._links: dict[int, set[tuple[int, int]]] = {}
         self._latest_cmd: dict[int, m.Command] = {}
-        self._trails: dict[int, deque] = {}
+        self._trails: dict[int, Trail] = {}
         self._shown: set[int] = set()
         self.last_tick = -1  # the last tick emitted
         self.skipped = 0
@@ -169,7 +192,10 @@ class SceneState:
         stamp = self._stamp.pop(t)
         positions = {i: (float(s.position[0]), float(s.position[1])) for i, s in sorted(states.items())}
         for i, p in positions.items():
-            self._trails.setdefault(i, deque(maxlen=self._trail_len)).append(p)
+            trail = self._trails.get(i)
+            if trail is None:
+                trail = self._trails[i] = Trail(self._trail_len)
+            trail.append(p)
         for k in sorted(k for k in self._cmds if k <= t):
             self._latest_cmd.update(self._cmds[k])
         cells, centroids, certified = {}, {}, {}
@@ -190,7 +216,7 @@ class SceneState:
         self.last_tick = t
         self.frames += 1
         return Frame(tick=t, time_ns=stamp, positions=positions, cells=cells, centroids=centroids,
-                     certified=certified, trails={i: list(self._trails[i]) for i in positions},
+                     certified=certified, trails={i: list(self._trails[i].points) for i in positions},
                      links=links, gone=gone)
 
 
