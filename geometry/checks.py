@@ -13,7 +13,18 @@ from shapely.validation import explain_validity
 
 from .environment import Environment
 
-__all__ = ["InputError", "check_ring", "check_region", "check_agents"]
+__all__ = ["InputError", "check_ring", "check_region", "check_agents", "MAX_COORDINATE",
+           "EXTENT_RANGE"]
+
+#: |x| and |y| of any vertex at most this (a georeferenced map, UTM say, is ~1e7): beyond
+#: it the float spacing eats the tolerances the geometry works to
+MAX_COORDINATE = 1e12
+#: the boundary's size (the longer side of its box) within this range: a cell's polar
+#: moment grows as the fourth power of the map's size and GEOS's predicates as the
+#: square, so far outside it they over- or underflow (measured: scene_b scaled by 1e100
+#: overflowed the moments, by 1e160 GEOS refused its own coordinates, by 1e-200 the
+#: area underflowed to zero)
+EXTENT_RANGE = (1e-6, 1e9)
 
 
 class InputError(ValueError):
@@ -51,8 +62,28 @@ def check_ring(field: str, coords) -> Polygon:
     return poly
 
 
+def check_scale(boundary, obstacles) -> None:
+    """Coordinates and the map's size within what float arithmetic here carries (see
+    :data:`MAX_COORDINATE`, :data:`EXTENT_RANGE`)."""
+    xy = np.asarray(boundary, dtype=float).reshape(-1, 2)
+    if len(xy):
+        extent = float((xy.max(0) - xy.min(0)).max())
+        lo, hi = EXTENT_RANGE
+        if extent > 0 and not lo <= extent <= hi:
+            raise InputError("boundary", f"the map is {extent:.3g} across, outside "
+                                         f"[{lo:g}, {hi:g}]: give it in other units")
+    for field, coords in [("boundary", boundary)] + [(f"obstacles[{k}]", o)
+                                                      for k, o in enumerate(obstacles)]:
+        xy = np.asarray(coords, dtype=float).reshape(-1, 2)
+        big = float(np.abs(xy).max(initial=0.0))
+        if not big <= MAX_COORDINATE:
+            raise InputError(field, f"a coordinate of magnitude {big:.3g} is beyond "
+                                    f"{MAX_COORDINATE:g}: move the map's origin nearer")
+
+
 def check_region(boundary, obstacles) -> Polygon:
     """B minus the obstacles, each obstacle strictly inside B and disjoint from the others."""
+    check_scale(boundary, obstacles)
     outer = check_ring("boundary", boundary)
     holes = [check_ring(f"obstacles[{k}]", o) for k, o in enumerate(obstacles)]
     for k, h in enumerate(holes):
@@ -85,7 +116,15 @@ def check_agents(env: Environment, agents) -> None:
     if len(bad):
         i = int(bad[0])
         clearance = float(env.clearance(pts[i:i + 1])[0])
+        if clearance >= env.delta:
+            # in the true Q_delta, not in its polygon: the arcs around concave corners are
+            # circumscribed polylines, so the polygon lies a little inside (see
+            # geometry.environment); "clearance 0.5 < delta 0.5" would say nothing
+            why = (f"its clearance to the walls, {clearance:.6g}, is at least delta = "
+                   f"{env.delta}, but Q_delta's polygon lies slightly inside the true Q_delta "
+                   f"(its corner arcs are circumscribed, so that no robot comes nearer than "
+                   f"delta to a wall): move it {d[i]:.4g} farther from the walls")
+        else:
+            why = f"clearance to the walls {clearance:.6g} < delta = {env.delta}"
         raise InputError(
-            f"agents[{i}]",
-            f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} "
-            f"(clearance to walls {clearance:.4g} < delta {env.delta})")
+            f"agents[{i}]", f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} ({why})")

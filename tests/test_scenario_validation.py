@@ -74,6 +74,29 @@ def test_agent_error_names_agent_and_distance(write_scenario, capsys):
     assert 0.09 < dist < 0.11
 
 
+def test_an_agent_at_exactly_delta_is_told_why_the_polygon_refuses_it(write_scenario, capsys):
+    """Clearance exactly delta: inside the true Q_delta, but not inside its polygon, which
+    the circumscribed corner arcs put a little inside (delta / cos(pi / 4q) - delta on a
+    straight part). The line must not read "clearance 0.5 < delta 0.5"."""
+    import math
+
+    from viscover.geometry.environment import DEFAULT_ARC_SEGMENTS
+
+    d = {"name": "ring", "boundary": [[0, 0], [10, 0], [10, 10], [0, 10]],
+         "obstacles": [[[4, 4], [6, 4], [6, 6], [4, 6]]], "delta": 0.5,
+         "agents": [[3.5, 5], [8, 8]]}
+    assert main(["validate", str(write_scenario(d))]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "agents[0]:" in err
+    assert "is at least delta = 0.5" in err and "farther from the walls" in err and " < " not in err
+    dist = float(err.split("outside Q_delta by ")[1].split()[0])
+    shift = 0.5 / math.cos(math.pi / (4 * DEFAULT_ARC_SEGMENTS)) - 0.5
+    assert shift * 0.99 <= dist <= shift * 1.5   # GEOS may enlarge the offset a hair
+    d["agents"] = [[3.6, 5], [8, 8]]             # really too close (0.4 from the obstacle)
+    assert main(["validate", str(write_scenario(d))]) == 2
+    assert "clearance to the walls 0.4 < delta = 0.5" in capsys.readouterr().err
+
+
 def test_no_traceback_from_console_script(write_scenario):
     path = write_scenario(_with(delta=-1))
     proc = subprocess.run([sys.executable, "-m", "viscover", "validate", str(path)],
@@ -104,3 +127,44 @@ def test_shipped_scenarios_valid(name, capsys):
     assert main(["validate", str(ROOT / "scenarios" / f"{name}.json")]) == 0
     d = scenario_dict(name)
     assert d["delta"] == 0.15
+
+
+def _moved(d, scale=1.0, offset=0.0):
+    def f(pts):
+        return [[x * scale + offset, y * scale + offset] for x, y in pts]
+    out = dict(d, boundary=f(d["boundary"]), obstacles=[f(o) for o in d["obstacles"]],
+               agents=f(d["agents"]), delta=d["delta"] * scale)
+    if out.get("sensing_range"):
+        out["sensing_range"] = d["sensing_range"] * scale
+    out.pop("density", None)
+    return out
+
+
+@pytest.mark.parametrize("scale, field, reason", [
+    (1e100, "boundary", "across, outside"),       # the cells' moments overflowed
+    (1e160, "boundary", "across, outside"),       # GEOS refused its coordinates
+    (1e-200, "boundary", "across, outside"),      # the area underflowed: "collinear"
+])
+def test_a_map_beyond_what_floats_carry_is_refused_in_one_line(scale, field, reason,
+                                                               write_scenario, capsys):
+    assert main(["simulate", str(write_scenario(_moved(BASE, scale=scale))),
+                 "--steps", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{field}: the map is" in err[0] and reason in err[0], err
+
+
+def test_coordinates_far_from_the_origin_are_refused_and_a_georeferenced_map_works(
+        write_scenario, capsys):
+    from viscover.control.problem import parse_scenario
+    from viscover.worldsim.simulate import simulate
+
+    assert main(["validate", str(write_scenario(_moved(BASE, offset=1e13)))]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "boundary: a coordinate of magnitude 1e+13" in err and "origin" in err
+    # a map in UTM-like coordinates (5e6 from the origin) runs as the same map at 0
+    here, there = _moved(BASE), _moved(BASE, offset=5e6)
+    a = simulate(parse_scenario(here), steps=15)
+    b = simulate(parse_scenario(there), steps=15)
+    assert a.steps == b.steps
+    assert max(abs(x - y) for x, y in zip(a.H_vis, b.H_vis)) <= 1e-6 * max(a.H_vis)
+    assert abs((b.positions[-1] - 5e6) - a.positions[-1]).max() <= 1e-6
