@@ -443,11 +443,27 @@ def read_json(path, *, max_depth: int = MAX_JSON_DEPTH, max_bytes: int = MAX_JSO
         raise UsageError(f"{path}: nested {depth} deep (a JSON input here is at most "
                          f"{max_depth} deep)")
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_no_duplicate_keys)
+    except _DuplicateKey as exc:
+        raise UsageError(f"{path}: key {exc.args[0]!r} appears twice in one object (JSON "
+                         "would keep the last silently)") from None
     except RecursionError:  # pragma: no cover - the depth check comes first
         raise UsageError(f"{path}: nested too deeply") from None
     except ValueError as exc:
         raise UsageError(f"{path}: not valid JSON: {exc}") from None
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _no_duplicate_keys(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
 
 
 def _max_depth(text: str) -> int:

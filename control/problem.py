@@ -6,6 +6,9 @@ the field and the reason; the CLI prints it and exits with status 2.
 
 from __future__ import annotations
 
+import json
+import logging
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +41,10 @@ class Problem:
         return self.scenario.penalty(self.env.scale)
 
 
+#: a tolerance above this fraction of the map's size draws a warning at load
+TOLERANCE_WARN = 0.01
+
+
 def _loc(loc) -> str:
     out = ""
     for part in loc:
@@ -50,6 +57,14 @@ def _loc(loc) -> str:
     return out or "scenario"
 
 
+def _as_json(value) -> str:
+    """A value as the file spelled it (true, "0.5"), for an error line."""
+    try:
+        return json.dumps(value)[:80]
+    except (TypeError, ValueError):
+        return repr(value)[:80]
+
+
 def _first_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
     field = _loc(err["loc"])
@@ -58,6 +73,10 @@ def _first_error(exc: ValidationError) -> str:
         msg = "unknown field (typo?)"
     elif err["type"] == "finite_number":
         msg = f"must be a finite number, got {err.get('input')!r}"
+    elif err["type"] == "float_type":
+        msg = f"must be a JSON number, got {_as_json(err.get('input'))}"
+    elif err["type"] == "int_type":
+        msg = f"must be a whole JSON number (no decimal point), got {_as_json(err.get('input'))}"
     msg = msg.removeprefix("Value error, ")
     return f"{field}: {msg}"
 
@@ -77,9 +96,27 @@ def prepare(scn: Scenario, *, source: str = "scenario") -> Problem:
         env = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
                                 delta=scn.delta, arc_segments=scn.arc_segments)
         check_agents(env, scn.agents)
+        density = density_of(scn.density)
+        if not density.is_uniform and density.base == 0:
+            from viscover.geometry.objective import free_space_mass
+
+            # peaks far from the map: phi underflows to 0 on all of Q_delta, every cell
+            # weighs nothing and the run "converges" at once
+            mass = free_space_mass(env, density)
+            if not mass > 0:
+                raise InputError("density", f"its mass over Q_delta is {mass:g}: every "
+                                            "component lies too far from the map to weigh")
     except InputError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
-    return Problem(scenario=scn, env=env, density=density_of(scn.density))
+    size = env.scale
+    if scn.tolerance > TOLERANCE_WARN * size:
+        # the tolerance is in the map's units: a small map with the default 1e-3 stops
+        # at once (measured: a map 0.015 across "converged" at step 0)
+        logging.getLogger("viscover").warning(
+            "%s: tolerance %g is %.1f %% of the map's size (%.3g): a run stops as soon as "
+            "every agent is that near its centroid; give a smaller \"tolerance\"",
+            source, scn.tolerance, 100 * scn.tolerance / size, size)
+    return Problem(scenario=scn, env=env, density=density)
 
 
 def load_scenario(path) -> Problem:

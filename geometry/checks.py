@@ -128,3 +128,18 @@ def check_agents(env: Environment, agents) -> None:
             why = f"clearance to the walls {clearance:.6g} < delta = {env.delta}"
         raise InputError(
             f"agents[{i}]", f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} ({why})")
+    # two agents nearer than the cells' coincident radius would share one cell for good
+    # (each ignores the other: geometry.local.COINCIDENT)
+    from scipy.spatial import cKDTree
+
+    from .local import COINCIDENT, coincident_radius
+
+    same = coincident_radius(env.free.bounds)
+    if len(pts) > 1:
+        pairs = cKDTree(pts).query_pairs(same, output_type="ndarray")
+        if len(pairs):
+            i, j = sorted(int(x) for x in pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))][0])
+            gap = float(np.hypot(*(pts[i] - pts[j])))
+            raise InputError(f"agents[{j}]", f"agent {j} is {gap:.3g} from agent {i}, closer than "
+                                             f"{same:.3g} ({COINCIDENT:g} of Q_delta's size): "
+                                             "the two would share one cell")

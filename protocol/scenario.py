@@ -26,16 +26,20 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator, model_validator
 
 __all__ = [
     "Scenario", "DensityChange", "DensitySchedule", "UniformDensity", "GaussianMixtureDensity", "GaussianComponent",
-    "DensitySpec", "Point",
+    "DensitySpec", "Point", "Real", "Count",
 ]
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-Point = tuple[float, float]
+#: numbers as JSON numbers: "0.1" or true for a length is a mistake, not 0.1 or 1.0
+#: (an integer is a fine real; a real is no count)
+Real = Annotated[float, Strict()]
+Count = Annotated[int, Strict()]
+Point = tuple[Real, Real]
 
 
 class UniformDensity(BaseModel):
@@ -50,8 +54,8 @@ class GaussianComponent(BaseModel):
 
     model_config = _STRICT
     mean: Point
-    variance: tuple[Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]]
-    peak: Annotated[float, Field(ge=0, description="height; negative would allow phi < 0")]
+    variance: tuple[Annotated[Real, Field(gt=0)], Annotated[Real, Field(gt=0)]]
+    peak: Annotated[Real, Field(ge=0, description="height; negative would allow phi < 0")]
 
 
 class GaussianMixtureDensity(BaseModel):
@@ -59,7 +63,7 @@ class GaussianMixtureDensity(BaseModel):
 
     model_config = _STRICT
     kind: Literal["gaussian_mixture"]
-    base: Annotated[float, Field(ge=0)] = 0.0
+    base: Annotated[Real, Field(ge=0)] = 0.0
     components: list[GaussianComponent] = Field(default_factory=list)
 
     @model_validator(mode="after")
@@ -81,17 +85,17 @@ class Scenario(BaseModel):
     name: Annotated[str, Field(min_length=1, max_length=200)]
     boundary: Annotated[list[Point], Field(min_length=3)]
     obstacles: list[Annotated[list[Point], Field(min_length=3)]] = Field(default_factory=list)
-    delta: Annotated[float, Field(gt=0, description="clearance delta of Q_delta")]
-    sensing_range: Annotated[float, Field(gt=0)] | None = None
+    delta: Annotated[Real, Field(gt=0, description="clearance delta of Q_delta")]
+    sensing_range: Annotated[Real, Field(gt=0)] | None = None
     density: DensitySpec = Field(default_factory=UniformDensity)
     agents: Annotated[list[Point], Field(min_length=1)]
-    gain: Annotated[float, Field(gt=0, description="k of u = k (c - p)")] = 1.0
-    dt: Annotated[float, Field(gt=0, description="integration step, seconds")] = 0.1
-    penalty_D: Annotated[float, Field(gt=0)] | None = None
-    arc_segments: Annotated[int, Field(ge=1, le=64,
+    gain: Annotated[Real, Field(gt=0, description="k of u = k (c - p)")] = 1.0
+    dt: Annotated[Real, Field(gt=0, description="integration step, seconds")] = 0.1
+    penalty_D: Annotated[Real, Field(gt=0)] | None = None
+    arc_segments: Annotated[Count, Field(ge=1, le=64,
                             description="segments per quarter circle on Q_delta's arcs")] = 8
-    tolerance: Annotated[float, Field(gt=0, description="convergence: max |c - p|")] = 1e-3
-    max_steps: Annotated[int, Field(ge=1)] = 1000
+    tolerance: Annotated[Real, Field(gt=0, description="convergence: max |c - p|")] = 1e-3
+    max_steps: Annotated[Count, Field(ge=1)] = 1000
 
     @field_validator("agents")
     @classmethod
@@ -122,7 +126,7 @@ class DensityChange(BaseModel):
     """From ``tick`` on, phi is ``density`` (scenario format)."""
 
     model_config = _STRICT
-    tick: Annotated[int, Field(ge=0)]
+    tick: Annotated[Count, Field(ge=0)]
     density: DensitySpec
 
 

@@ -1,5 +1,6 @@
 """Every rejection listed in the issue: one line, naming the field and the reason, exit 2."""
 
+import json
 import subprocess
 import sys
 
@@ -168,3 +169,63 @@ def test_coordinates_far_from_the_origin_are_refused_and_a_georeferenced_map_wor
     assert a.steps == b.steps
     assert max(abs(x - y) for x, y in zip(a.H_vis, b.H_vis)) <= 1e-6 * max(a.H_vis)
     assert abs((b.positions[-1] - 5e6) - a.positions[-1]).max() <= 1e-6
+
+
+@pytest.mark.parametrize("changes, field, reason", [
+    ({"delta": "0.15"}, "delta", 'must be a JSON number, got "0.15"'),
+    ({"delta": True}, "delta", "must be a JSON number, got true"),
+    ({"gain": "1"}, "gain", 'must be a JSON number, got "1"'),
+    ({"agents": [[1, 1], [6, "8"], [12, 3], [8, 5]]}, "agents[1][1]", 'got "8"'),
+    ({"max_steps": 100.0}, "max_steps", "must be a whole JSON number (no decimal point), got 100.0"),
+    ({"arc_segments": True}, "arc_segments", "got true"),
+])
+def test_numbers_must_be_json_numbers(changes, field, reason, write_scenario, capsys):
+    """Lax parsing read "0.15" as 0.15 and true as 1.0 (then failed later, naming another
+    field): a number in quotes or a boolean is a mistake in the file."""
+    assert main(["validate", str(write_scenario(_with(**changes)))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{field}: " in err[0] and reason in err[0], err
+    assert main(["validate", str(write_scenario(_with(gain=2, max_steps=50)))]) == 0  # ints are reals
+
+
+def test_a_key_given_twice_is_refused(write_scenario, capsys):
+    text = json.dumps(BASE)[:-1] + ', "delta": 0.3}'   # a second "delta": JSON keeps the last
+    assert main(["validate", str(write_scenario(text))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'delta' appears twice" in err[0], err
+
+
+def test_agents_within_the_coincident_radius_are_refused(write_scenario, capsys):
+    """Nearer than 1e-12 of Q_delta's size the cells ignore each other (both got the
+    whole free space and never parted); exactly equal points were already refused."""
+    a = [list(p) for p in BASE["agents"]]
+    twin = [[a[1][0] + 1e-12, a[1][1]]]
+    assert main(["validate", str(write_scenario(_with(agents=a[:2] + twin + a[2:])))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "agents[2]: agent 2 is 1e-12 from agent 1" in err[0], err
+    near = [[a[1][0] + 1e-9, a[1][1]]]     # 1e-9 apart: two cells, as the geometry tests hold
+    assert main(["validate", str(write_scenario(_with(agents=a[:2] + near + a[2:])))]) == 0
+
+
+def test_a_density_that_weighs_nothing_on_the_map_is_refused(write_scenario, capsys):
+    far = {"kind": "gaussian_mixture", "base": 0,
+           "components": [{"mean": [400, 400], "variance": [1, 1], "peak": 5}]}
+    assert main(["validate", str(write_scenario(_with(density=far)))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "density: its mass over Q_delta is 0" in err[0], err
+    near = dict(far, components=[{"mean": [20, 12], "variance": [4, 4], "peak": 5}])
+    assert main(["validate", str(write_scenario(_with(density=near)))]) == 0  # a tail weighs
+
+
+def test_a_tolerance_large_for_the_map_draws_a_warning(write_scenario, caplog):
+    from viscover.control.problem import load_scenario
+
+    small = _moved(BASE, scale=1e-3)               # 0.015 across, default tolerance 1e-3
+    with caplog.at_level("WARNING", logger="viscover"):
+        load_scenario(write_scenario(small))
+    assert "tolerance 0.001 is " in caplog.text and "% of the map's size" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="viscover"):
+        load_scenario(write_scenario(dict(small, tolerance=1e-6)))
+        load_scenario(write_scenario(BASE))
+    assert "tolerance" not in caplog.text
