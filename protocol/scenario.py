@@ -93,7 +93,10 @@ class Scenario(BaseModel):
     dt: Annotated[Real, Field(gt=0, description="integration step, seconds")] = 0.1
     penalty_D: Annotated[Real, Field(gt=0)] | None = None
     arc_segments: Annotated[Count, Field(ge=1, le=64,
-                            description="segments per quarter circle on Q_delta's arcs")] = 8
+                            description="segments per quarter circle on Q_delta's arcs; "
+                                        "the walls are offset by delta / cos(pi / (4 "
+                                        "arc_segments)) so that no chord cuts into delta "
+                                        "(8: 1.0048 delta; 1: 1.41 delta)")] = 8
     tolerance: Annotated[Real, Field(gt=0, description="convergence: max |c - p|")] = 1e-3
     max_steps: Annotated[Count, Field(ge=1)] = 1000
 

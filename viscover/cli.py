@@ -55,7 +55,8 @@ def cmd_validate(args) -> int:
     print(f"  environment   {len(s.boundary)}-gon boundary, {len(s.obstacles)} obstacles, "
           f"area {env.region.area:.4g}")
     print(f"  Q_delta       delta={s.delta}, {len(env.components)} component(s), "
-          f"{env.n_edges} edges, area {env.free.area:.4g} (arc segments {s.arc_segments}/quarter)")
+          f"{env.n_edges} edges, area {env.free.area:.4g} (arc segments {s.arc_segments}/quarter; "
+          f"walls offset by {env.offset / s.delta:.4g} delta, so that the arcs' chords keep delta)")
     print(f"  agents        {len(s.agents)}")
     print(f"  sensing range {s.sensing_range if s.sensing_range is not None else 'unlimited'}")
     print(f"  density       {s.density.kind}")
