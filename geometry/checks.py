@@ -130,16 +130,31 @@ def check_agents(env: Environment, agents) -> None:
             f"agents[{i}]", f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} ({why})")
     # two agents nearer than the cells' coincident radius would share one cell for good
     # (each ignores the other: geometry.local.COINCIDENT)
-    from scipy.spatial import cKDTree
-
     from .local import COINCIDENT, coincident_radius
 
     same = coincident_radius(env.free.bounds)
-    if len(pts) > 1:
-        pairs = cKDTree(pts).query_pairs(same, output_type="ndarray")
-        if len(pairs):
-            i, j = sorted(int(x) for x in pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))][0])
-            gap = float(np.hypot(*(pts[i] - pts[j])))
-            raise InputError(f"agents[{j}]", f"agent {j} is {gap:.3g} from agent {i}, closer than "
-                                             f"{same:.3g} ({COINCIDENT:g} of Q_delta's size): "
-                                             "the two would share one cell")
+    pair = _pair_within(pts, same)
+    if pair is not None:
+        i, j = pair
+        gap = float(np.hypot(*(pts[i] - pts[j])))
+        raise InputError(f"agents[{j}]", f"agent {j} is {gap:.3g} from agent {i}, closer than "
+                                         f"{same:.3g} ({COINCIDENT:g} of Q_delta's size): "
+                                         "the two would share one cell")
+
+
+def _pair_within(pts: np.ndarray, r: float) -> tuple[int, int] | None:
+    """The first pair (i < j, in j's order) of points at most ``r`` apart, or None: a
+    grid of cells r wide, each point against the 3 x 3 cells around it (no k-d tree:
+    scipy.spatial is ~30 MB of RSS in every agent process that loads a scenario)."""
+    if len(pts) < 2 or not r > 0:
+        return None
+    keys = np.floor((pts - pts.min(0)) / r).astype(np.int64).tolist()
+    cells: dict[tuple[int, int], list[int]] = {}
+    for j, (kx, ky) in enumerate(keys):
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for i in cells.get((kx + dx, ky + dy), ()):
+                    if np.hypot(*(pts[i] - pts[j])) <= r:
+                        return i, j
+        cells.setdefault((kx, ky), []).append(j)
+    return None

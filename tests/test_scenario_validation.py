@@ -229,3 +229,27 @@ def test_a_tolerance_large_for_the_map_draws_a_warning(write_scenario, caplog):
         load_scenario(write_scenario(dict(small, tolerance=1e-6)))
         load_scenario(write_scenario(BASE))
     assert "tolerance" not in caplog.text
+
+
+def test_the_coincident_pair_search_agrees_with_brute_force():
+    import numpy as np
+
+    from viscover.geometry.checks import _pair_within
+
+    rng = np.random.default_rng(4)
+    for trial in range(200):
+        n = int(rng.integers(2, 40))
+        pts = rng.uniform(-1, 1, (n, 2)) * 10 ** rng.uniform(-3, 3)
+        r = 10 ** rng.uniform(-4, 0) * np.ptp(pts)
+        if trial % 3 == 0:  # a near twin, sometimes just inside r, sometimes just outside
+            k = int(rng.integers(n))
+            step = r * (0.999 if trial % 2 else 1.001)
+            pts = np.vstack([pts, pts[k] + step * np.array([np.cos(trial), np.sin(trial)])])
+        d = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+        close = [(i, j) for j in range(len(pts)) for i in range(j) if d[i, j] <= r]
+        got = _pair_within(pts, r)
+        if not close:
+            assert got is None, trial
+        else:
+            assert got is not None and d[got] <= r and got[0] < got[1], trial
+            assert got[1] == min(j for _, j in close)   # the first j that has a near i
