@@ -90,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(exit status 3; the MCAP is finished)")
     ap.add_argument("--profile-out", metavar="FILE", type=ca.OutputFile(),
                     help="benchmarking: at exit, write worldsim's CPU time (all threads, and "
-                         "the main thread's) from its first event on, and its ticks, as JSON")
+                         "the main thread's) after tick 1 (start-up left out), and the ticks it "
+                         "was spent on, as JSON")
     ca.add_common_arguments(ap)  # -q, -v, --log-level, --debug
     from viscover.control.robot import add_robot_arguments
 
