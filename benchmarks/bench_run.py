@@ -122,6 +122,9 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
                 time.sleep(0.25)
             launcher_s = time.process_time() - c0
             summary = launch.summary()
+            if summary is None:
+                raise RuntimeError(f"the distributed run of {n} agents left no summary "
+                                   f"(worldsim exit status {launch.world.returncode})")
             launch.wait_agents(timeout=15)
         launch.cleanup()
         dist_runs.append((summary["ticks"] + 1) / summary["wall_time_s"])
@@ -170,9 +173,10 @@ def _cpu_split(profiles: list[dict]) -> dict | None:
 def budget(row: dict, floor: dict, cores: int) -> dict:
     """Where a distributed tick's CPU goes, measured, against a floor estimate.
 
-    Measured: the agents' CPU per tick (the median agent times N), worldsim's (all its
-    threads: the recorder's writer and zenoh's), the launcher's (it hosts the router;
-    start-up included). Floor: every message the MCAP holds costs the bus floor's CPU at
+    Measured: the agents' CPU per tick (the median agent times N) and worldsim's (all its
+    threads: the recorder's writer and zenoh's), both after start-up; the launcher's (it
+    hosts the router), an upper bound: its start-up and this benchmark's polling of
+    /proc are in it. Floor: every message the MCAP holds costs the bus floor's CPU at
     each end it touches (a position: its sender, its recipient and the recorder; any
     other: two), beside the in-process step's own time, spread over ``cores``. No
     runtime that sends these messages over this bus can be faster than that here (the
@@ -192,10 +196,13 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
 
 
 def describe_budget(row: dict, b: dict) -> list[str]:
-    total = b["agents_us_per_tick"] + b["world_us_per_tick"] + b["launcher_us_per_tick"]
+    world = row.get("world_cpu_us_per_tick")
+    total = b["agents_us_per_tick"] + (world or 0.0) + b["launcher_us_per_tick"]
+    ws = "n/a (no profile)" if world is None else f"{world / 1e3:.1f} ms"
     return [f"       CPU per tick, measured: agents {b['agents_us_per_tick'] / 1e3:.1f} ms + worldsim "
-            f"{b['world_us_per_tick'] / 1e3:.1f} ms + launcher with the router "
-            f"{b['launcher_us_per_tick'] / 1e3:.1f} ms = {total / 1e3:.1f} ms on {b['cores']} cores "
+            f"{ws} + launcher {b['launcher_us_per_tick'] / 1e3:.1f} ms (the router, with the "
+            f"start-up and this benchmark's /proc polling: an upper bound) = "
+            f"{total / 1e3:.1f} ms on {b['cores']} cores "
             f"(a tick is {b['tick_us'] / 1e3:.1f} ms of wall time)",
             f"       floor estimate: {row['msgs_per_tick']:.0f} messages per tick "
             f"({row['pos_msgs_per_tick']:.0f} positions: 3 ends each, the rest 2) x "

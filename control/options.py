@@ -21,7 +21,7 @@ from pathlib import Path
 
 from pydantic import TypeAdapter, ValidationError
 
-from .cliargs import UsageError
+from .cliargs import UsageError, read_json
 
 from viscover.geometry import Density
 from viscover.protocol.scenario import (DensitySchedule, DensitySpec, GaussianMixtureDensity,
@@ -145,18 +145,30 @@ def check_retires(retires: list[Retire], n_agents: int, *,
                               f"{joined} (its --spawn); retire it after that")
 
 
-def load_density_schedule(path) -> DensitySchedule:
-    """Read and validate a density schedule file."""
+def load_density_schedule(path, *, env=None) -> DensitySchedule:
+    """Read and validate a density schedule file (the same JSON rules as a scenario's:
+    ``cliargs.read_json``). With ``env`` (the run's Environment) a change whose density
+    weighs nothing on Q_delta is refused too, as a scenario's is."""
     try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise OptionError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        data = read_json(path)
+    except UsageError as exc:
+        raise OptionError(str(exc)) from None
     try:
-        return DensitySchedule.model_validate_json(raw)
+        schedule = DensitySchedule.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         loc = ".".join(str(x) for x in err["loc"]) or "schedule"
         raise OptionError(f"{path}: {loc}: {err['msg']}") from None
+    if env is not None:
+        from viscover.geometry.objective import free_space_mass
+
+        for k, change in enumerate(schedule.changes):
+            density = density_of(change.density)
+            if not density.is_uniform and density.base == 0 and \
+                    not free_space_mass(env, density) > 0:
+                raise OptionError(f"{path}: changes.{k}.density: its mass over Q_delta is 0: "
+                                  "every component lies too far from the map to weigh")
+    return schedule
 
 
 _SPEC = TypeAdapter(DensitySpec)

@@ -13,12 +13,15 @@ from shapely.validation import explain_validity
 
 from .environment import Environment
 
-__all__ = ["InputError", "check_ring", "check_region", "check_agents", "MAX_COORDINATE",
-           "EXTENT_RANGE"]
+__all__ = ["InputError", "check_ring", "check_region", "check_agents", "check_scale",
+           "MAX_COORDINATE", "MAX_OFFSET_RATIO", "EXTENT_RANGE"]
 
-#: |x| and |y| of any vertex at most this (a georeferenced map, UTM say, is ~1e7): beyond
-#: it the float spacing eats the tolerances the geometry works to
+#: |x| and |y| of any vertex at most this (a georeferenced map, UTM say, is ~1e7)
 MAX_COORDINATE = 1e12
+#: and at most this many times the map's size: a float's spacing at |x| is ~2e-16 |x|,
+#: and the geometry works to ~1e-9 of the map's size (measured: scene_b shrunk to 1.2e-4
+#: across and moved to 1e9 lost every cell's mass, and "converged" at step 0)
+MAX_OFFSET_RATIO = 1e6
 #: the boundary's size (the longer side of its box) within this range: a cell's polar
 #: moment grows as the fourth power of the map's size and GEOS's predicates as the
 #: square, so far outside it they over- or underflow (measured: scene_b scaled by 1e100
@@ -72,13 +75,20 @@ def check_scale(boundary, obstacles) -> None:
         if extent > 0 and not lo <= extent <= hi:
             raise InputError("boundary", f"the map is {extent:.3g} across, outside "
                                          f"[{lo:g}, {hi:g}]: give it in other units")
+    else:
+        extent = 0.0
     for field, coords in [("boundary", boundary)] + [(f"obstacles[{k}]", o)
                                                       for k, o in enumerate(obstacles)]:
         xy = np.asarray(coords, dtype=float).reshape(-1, 2)
         big = float(np.abs(xy).max(initial=0.0))
         if not big <= MAX_COORDINATE:
-            raise InputError(field, f"a coordinate of magnitude {big:.3g} is beyond "
+            raise InputError(field, f"a coordinate of magnitude {big:.6g} is beyond "
                                     f"{MAX_COORDINATE:g}: move the map's origin nearer")
+        if extent > 0 and big > MAX_OFFSET_RATIO * extent:
+            raise InputError(field, f"a coordinate of magnitude {big:.6g} is more than "
+                                    f"{MAX_OFFSET_RATIO:g} times the map's size ({extent:.3g}): "
+                                    "floats that far from 0 lose the precision the geometry "
+                                    "needs; move the map's origin nearer")
 
 
 def check_region(boundary, obstacles) -> Polygon:

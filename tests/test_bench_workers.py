@@ -28,3 +28,12 @@ def test_bench_workers_refuses_a_bad_option_in_one_line(capsys):
     assert main(["bench", "workers", "--runs", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--runs" in err[0]
+
+
+def test_bench_workers_refuses_one_worker_and_an_unbuildable_swarm(capsys):
+    assert main(["bench", "workers", "--workers", "1"]) == 2
+    assert "give W >= 2" in capsys.readouterr().err
+    # one agent: the generator's obstacle fills the 2 x 2 room (it looped forever)
+    assert main(["bench", "workers", "--agents", "1", "--steps", "1", "--runs", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--agents: cannot place 1 agent" in err[0], err

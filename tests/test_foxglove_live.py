@@ -73,7 +73,13 @@ def check_scene(run, scene, seen_ticks):
         assert (cen.pose.position.x, cen.pose.position.y) == tuple(cmd.centroid)
         if t > 0:
             trail = [(p.x, p.y) for p in kinds[0].points]
-            assert trail[-1] == tuple(st.position) and len(trail) == t + 1
+            # the agent's positions up to t, as a Trail keeps them (the whole path while it
+            # is short; beyond 2 * TRAIL ticks the older part at a stride)
+            expect = fv.Trail(fv.TRAIL)
+            for k in sorted(k for k in run.states if k <= t and i in run.states[k]):
+                expect.append(tuple(run.states[k][i].position))
+            assert trail[-1] == tuple(st.position) and trail == expect.points
+            assert len(trail) == t + 1 or t + 1 > 2 * fv.TRAIL
         recipients = sorted(to for frm, to in sent if frm == i)
         if recipients:
             pts = [(p.x, p.y) for p in kinds[2].points]
@@ -411,27 +417,33 @@ def load_scenario_agents():
     return json.loads((SCENARIOS / "forest.json").read_text())["agents"]
 
 
-def test_a_trail_keeps_the_newest_points_and_thins_the_old_ones_within_a_bound():
-    """A 1,000-tick run: never more than 2 * recent points, the newest ``recent`` exactly
-    as they came, the first position always, and the rest an ordered subsequence of the
-    path, sparser the older it is."""
+def test_a_trail_keeps_the_newest_points_and_samples_the_whole_path_within_a_bound():
+    """Runs of 1 to 10,000 ticks: never more than 2 * recent points, the newest
+    ``recent`` exactly as they came, and before them the path from its first position on
+    at one uniform stride, no coarser than needed (the whole path is drawn, never a
+    straight jump from the start to the recent part)."""
     recent = 8
-    tr = fv.Trail(recent)
-    path = [(float(k), float(k % 7)) for k in range(1000)]
-    for k, p in enumerate(path):
-        tr.append(p)
-        assert len(tr.points) <= 2 * recent
-        assert tr.points[-min(k + 1, recent):] == path[max(0, k + 1 - recent):k + 1]
-        assert tr.points[0] == path[0]
-    idx = [int(x) for x, _ in tr.points]
-    assert idx == sorted(set(idx))                       # in order, no repeats
-    gaps = [b - a for a, b in zip(idx, idx[1:])]
-    assert gaps[-recent:] == [1] * recent                # the newest as they came
-    assert gaps[0] >= gaps[len(gaps) // 2] >= 1          # the oldest part the sparsest
-    assert gaps[0] > 1
-    short = fv.Trail(recent)
-    for p in path[:2 * recent]:
-        short.append(p)
-    assert short.points == path[:2 * recent]             # up to the bound nothing is dropped
+    for length in (1, 5, 16, 17, 100, 1000, 10000):
+        tr = fv.Trail(recent)
+        path = [(float(k), float(k % 7)) for k in range(length)]
+        for k, p in enumerate(path):
+            tr.append(p)
+            assert len(tr.points) <= 2 * recent
+        pts = tr.points
+        assert pts[-min(length, recent):] == path[-recent:]      # the newest as they came
+        assert pts[0] == path[0]
+        idx = [int(x) for x, _ in pts]
+        old = idx[:len(idx) - min(length, recent)]
+        assert idx == sorted(set(idx))                            # in order, no repeats
+        gaps = [b - a for a, b in zip(old, old[1:])]
+        assert len(set(gaps)) <= 1, (length, gaps)                # one stride
+        if length > recent:
+            # the samples reach the recent part: no gap wider than the stride
+            assert idx[len(old)] - (old[-1] if old else 0) <= max(gaps, default=1)
+            # and the stride is the finest that keeps at most `recent` samples
+            stride = gaps[0] if gaps else 1
+            assert stride == 1 or (length - 1) // (stride // 2) + 1 > recent
+        if length <= 2 * recent:
+            assert pts == path                                    # nothing dropped yet
     with pytest.raises(ValueError):
         fv.Trail(0)

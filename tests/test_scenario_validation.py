@@ -253,3 +253,41 @@ def test_the_coincident_pair_search_agrees_with_brute_force():
         else:
             assert got is not None and d[got] <= r and got[0] < got[1], trial
             assert got[1] == min(j for _, j in close)   # the first j that has a near i
+
+
+def test_a_small_map_far_from_the_origin_is_refused(write_scenario, capsys):
+    """scene_b shrunk to 1.5e-4 across and moved to 1e9: both absolute limits pass, but
+    floats there have ~2e-7 spacing, and every cell lost its mass ('converged' at 0)."""
+    assert main(["validate", str(write_scenario(_moved(BASE, scale=1e-5, offset=1e9)))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "more than 1e+06 times the map's size" in err[0], err
+
+
+def _schedule_file(tmp_path, text):
+    p = tmp_path / "sched.json"
+    p.write_text(text)
+    return p
+
+
+def test_a_density_schedule_follows_the_scenario_rules(tmp_path):
+    from viscover.control.options import OptionError, load_density_schedule
+    from viscover.control.problem import parse_scenario
+
+    env = parse_scenario(BASE).env
+    near = {"kind": "gaussian_mixture", "base": 0,
+            "components": [{"mean": [5, 5], "variance": [2, 2], "peak": 3}]}
+    ok = load_density_schedule(_schedule_file(tmp_path, json.dumps(
+        {"changes": [{"tick": 3, "density": near}]})), env=env)
+    assert ok.changes[0].tick == 3
+    twice = '{"changes": [{"tick": 3, "tick": 5, "density": {"kind": "uniform"}}]}'
+    with pytest.raises(OptionError, match="'tick' appears twice"):
+        load_density_schedule(_schedule_file(tmp_path, twice))
+    far = dict(near, components=[{"mean": [1e6, 1e6], "variance": [1, 1], "peak": 3}])
+    far_file = _schedule_file(tmp_path, json.dumps(
+        {"changes": [{"tick": 3, "density": near}, {"tick": 9, "density": far}]}))
+    with pytest.raises(OptionError, match=r"changes\.1\.density: its mass over Q_delta is 0"):
+        load_density_schedule(far_file, env=env)
+    assert len(load_density_schedule(far_file).changes) == 2   # without a map: not judged
+    with pytest.raises(OptionError, match="tick"):
+        load_density_schedule(_schedule_file(tmp_path, '{"changes": [{"tick": "3", '
+                                                       '"density": {"kind": "uniform"}}]}'))

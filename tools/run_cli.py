@@ -79,14 +79,14 @@ def _retires(items, pb, spawns):
     return [(r.tick, r.agent) for r in retires]
 
 
-def _schedule(path):
+def _schedule(path, pb):
     if not path:
         return None
     from viscover.control.options import OptionError, load_density_schedule
     from viscover.tools.fileio import CliError
 
     try:
-        load_density_schedule(path)
+        load_density_schedule(path, env=pb.env)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     return str(Path(path).resolve())
@@ -176,7 +176,7 @@ def cmd_run(args) -> int:
                       router_config=_path(args.router_config), listen_scheme=args.listen,
                       log_level=args.agent_log_level, controller=args.controller,
                       spawn=spawns, retire=_retires(args.retire, pb, spawns),
-                      density_schedule=_schedule(args.density_schedule), map_mode=args.map,
+                      density_schedule=_schedule(args.density_schedule, pb), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
                       foxglove_view=args.foxglove, insecure=args.insecure,

@@ -36,7 +36,12 @@ def swarm_scenario(n: int, *, area_per_agent: float = 4.0, seed: int = 0,
         if all(abs(c[0] - o[0][0] - 0.0) > 2.5 or abs(c[1] - o[0][1]) > 2.5 for o in obstacles):
             obstacles.append(box)
     agents = []
+    draws = 0
     while len(agents) < n:
+        draws += 1
+        if draws > 1000 * n + 10_000:  # a tiny room that its obstacle fills (n = 1)
+            raise ValueError(f"cannot place {n} agent(s) in a generated {width:.3g} x "
+                             f"{height:.3g} room: too few agents for its obstacles")
         q = rng.uniform([0.5, 0.5], [width - 0.5, height - 0.5])
         if any(o[0][0] - 0.4 < q[0] < o[1][0] + 0.4 and o[0][1] - 0.4 < q[1] < o[2][1] + 0.4
                for o in obstacles):

@@ -195,9 +195,18 @@ def cmd_bench(args) -> int:
     if args.what == "workers":
         from viscover.benchmarks import bench_workers
 
+        from viscover.tools.fileio import CliError
+
+        if args.workers is not None and args.workers < 2:
+            raise CliError(f"--workers {args.workers}: bench workers compares 1 worker with W; "
+                           "give W >= 2")
+
         out = _to_stderr if args.json else print
-        reps = [bench_workers.bench_workers(n, args.steps, args.runs, args.workers, out=out)
-                for n in [int(x) for x in (args.agents or "1024").split(",")]]
+        try:
+            reps = [bench_workers.bench_workers(n, args.steps, args.runs, args.workers, out=out)
+                    for n in [int(x) for x in (args.agents or "1024").split(",")]]
+        except ValueError as exc:  # the generator cannot build that swarm
+            raise CliError(f"--agents: {exc}") from None
         for rep in reps:
             for line in bench_workers.format_rows(rep):
                 out(line)

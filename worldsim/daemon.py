@@ -121,7 +121,8 @@ def _main(argv) -> int:
         spawn_list = parse_spawns(args.spawn)
         check_spawns(pb.env, spawn_list)
         spawns = {len(pb.scenario.agents) + k: s.position for k, s in enumerate(spawn_list)}
-        schedule = load_density_schedule(args.density_schedule) if args.density_schedule else None
+        schedule = (load_density_schedule(args.density_schedule, env=pb.env)
+                    if args.density_schedule else None)
         from viscover.protocol.auth import codec_from_args
 
         roster = len(pb.scenario.agents) + len(spawns)

@@ -43,6 +43,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -59,8 +60,8 @@ SCENE_TOPIC = "/viscover/scene"
 AGENTS_TOPIC = "/viscover/agents"
 ENVIRONMENT_TOPIC = "/viscover/environment"
 FRAME = "map"
-#: an agent's trail keeps its newest TRAIL positions as they came and the older ones
-#: thinned (see :class:`Trail`): at most 2 * TRAIL points, whatever the run's length
+#: an agent's trail keeps its newest TRAIL positions as they came and the older path at
+#: a uniform stride (see :class:`Trail`): at most 2 * TRAIL points, whatever the run's length
 TRAIL = 32
 
 _PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
@@ -87,26 +88,43 @@ class Frame:
 
 
 class Trail:
-    """An agent's path for the viewer, in bounded points: the newest ``recent`` positions
-    as they came; each time the trail reaches ``2 * recent`` points, the older ones are
-    thinned to every other one (so the older a part, the sparser; the first position
-    always stays). Every tick's scene carries the whole trail, so its cost per tick must
-    not grow with the run: with a plain 500-point trail the scene of a 16-agent,
-    1,000-tick run was 138 MB (the bus records beside it 46 MB)."""
+    """An agent's path for the viewer, in bounded points: its newest ``recent`` positions
+    as they came, and the older path sampled at a uniform stride from the start (every
+    ``stride``-th position, the first always among them), the stride doubling whenever
+    more than ``recent`` samples would be kept. At most ``2 * recent`` points, whatever
+    the run's length, and the whole path is drawn. Every tick's scene carries the whole
+    trail, so its cost per tick must not grow with the run: with a plain 500-point trail
+    the scene of a 16-agent, 1,000-tick run was 138 MB (the bus records beside it 46 MB).
+    """
 
-    __slots__ = ("recent", "points")
+    __slots__ = ("recent", "stride", "_n", "_old", "_new")
 
     def __init__(self, recent: int):
         if recent < 1:
             raise ValueError(f"trail must be >= 1, got {recent}")
         self.recent = recent
-        self.points: list[tuple[float, float]] = []
+        self.stride = 1
+        self._n = 0
+        self._old: list[tuple[int, tuple[float, float]]] = []   # (index, point), on stride
+        self._new: deque[tuple[int, tuple[float, float]]] = deque(maxlen=recent)
 
     def append(self, p: tuple[float, float]) -> None:
-        pts = self.points
-        pts.append(p)
-        if len(pts) > 2 * self.recent:
-            self.points = pts[:-self.recent:2] + pts[-self.recent:]
+        i, self._n = self._n, self._n + 1
+        if i % self.stride == 0:
+            self._old.append((i, p))
+        self._new.append((i, p))
+        # the samples drawn are those older than the newest `recent`; keep at most that many
+        window = self._n - self.recent
+        while sum(1 for k, _ in self._old if k < window) > self.recent:
+            self.stride *= 2
+            self._old = [(k, q) for k, q in self._old if k % self.stride == 0]
+
+    @property
+    def points(self) -> list[tuple[float, float]]:
+        if not self._new:
+            return []
+        first_new = self._new[0][0]
+        return [q for k, q in self._old if k < first_new] + [q for _, q in self._new]
 
 
 class SceneState:
