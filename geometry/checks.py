@@ -132,8 +132,9 @@ def check_agents(env: Environment, agents) -> None:
             # geometry.environment); "clearance 0.5 < delta 0.5" would say nothing
             why = (f"its clearance to the walls, {clearance:.6g}, is at least delta = "
                    f"{env.delta}, but Q_delta's polygon lies slightly inside the true Q_delta "
-                   f"(its corner arcs are circumscribed, so that no robot comes nearer than "
-                   f"delta to a wall): move it {d[i]:.4g} farther from the walls")
+                   f"(its walls are offset by {env.offset / env.delta:.5g} delta, so that the "
+                   f"corner arcs' chords keep delta; more arc_segments bring them nearer): "
+                   f"move it {d[i]:.4g} farther from the walls")
         else:
             why = f"clearance to the walls {clearance:.6g} < delta = {env.delta}"
         raise InputError(
