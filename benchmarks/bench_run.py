@@ -188,7 +188,7 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
     floor_ratio = (step_us + bus_us) / cores / step_us
     c = row.get("agent_cpu_us_per_tick") or {}
     agents = c.get("cpu", 0.0) * row["agents"]
-    world = row.get("world_cpu_us_per_tick") or 0.0
+    world = row.get("world_cpu_us_per_tick")  # None: worldsim left no profile
     return {"per_end_us": per_end, "bus_floor_us_per_tick": bus_us, "in_process_step_us": step_us,
             "floor_ratio": floor_ratio, "agents_us_per_tick": agents, "world_us_per_tick": world,
             "launcher_us_per_tick": row["launcher_cpu_us_per_tick"],
@@ -196,7 +196,7 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
 
 
 def describe_budget(row: dict, b: dict) -> list[str]:
-    world = row.get("world_cpu_us_per_tick")
+    world = b["world_us_per_tick"]
     total = b["agents_us_per_tick"] + (world or 0.0) + b["launcher_us_per_tick"]
     ws = "n/a (no profile)" if world is None else f"{world / 1e3:.1f} ms"
     return [f"       CPU per tick, measured: agents {b['agents_us_per_tick'] / 1e3:.1f} ms + worldsim "

@@ -29,6 +29,7 @@ from viscover.protocol.scenario import (DensitySchedule, DensitySpec, GaussianMi
 
 __all__ = ["Mode", "Comm", "MapMode", "OptionError", "Spawn", "Retire", "parse_spawn", "parse_retire", "parse_spawns",
            "parse_retires", "load_density_schedule", "density_from_spec", "density_of",
+           "weighs_nothing",
            "check_spawns", "check_retires"]
 
 
@@ -160,15 +161,22 @@ def load_density_schedule(path, *, env=None) -> DensitySchedule:
         loc = ".".join(str(x) for x in err["loc"]) or "schedule"
         raise OptionError(f"{path}: {loc}: {err['msg']}") from None
     if env is not None:
-        from viscover.geometry.objective import free_space_mass
-
         for k, change in enumerate(schedule.changes):
-            density = density_of(change.density)
-            if not density.is_uniform and density.base == 0 and \
-                    not free_space_mass(env, density) > 0:
+            if weighs_nothing(env, density_of(change.density)):
                 raise OptionError(f"{path}: changes.{k}.density: its mass over Q_delta is 0: "
                                   "every component lies too far from the map to weigh")
     return schedule
+
+
+def weighs_nothing(env, density: Density) -> bool:
+    """True for a density that is 0 on all of Q_delta: a mixture without a base whose
+    peaks lie so far from the map that phi underflows there (every cell would weigh
+    nothing and a run "converge" at once). Computed only for such mixtures."""
+    if density.is_uniform or density.base != 0:
+        return False
+    from viscover.geometry.objective import free_space_mass
+
+    return not free_space_mass(env, density) > 0
 
 
 _SPEC = TypeAdapter(DensitySpec)

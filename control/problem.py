@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from viscover.geometry import Density, Environment, build_environment
 
 from .cliargs import UsageError, read_json
-from .options import density_of
+from .options import density_of, weighs_nothing
 from viscover.geometry.checks import InputError, check_agents, check_region
 from viscover.protocol.scenario import Scenario
 
@@ -97,15 +97,9 @@ def prepare(scn: Scenario, *, source: str = "scenario") -> Problem:
                                 delta=scn.delta, arc_segments=scn.arc_segments)
         check_agents(env, scn.agents)
         density = density_of(scn.density)
-        if not density.is_uniform and density.base == 0:
-            from viscover.geometry.objective import free_space_mass
-
-            # peaks far from the map: phi underflows to 0 on all of Q_delta, every cell
-            # weighs nothing and the run "converges" at once
-            mass = free_space_mass(env, density)
-            if not mass > 0:
-                raise InputError("density", f"its mass over Q_delta is {mass:g}: every "
-                                            "component lies too far from the map to weigh")
+        if weighs_nothing(env, density):
+            raise InputError("density", "its mass over Q_delta is 0: every component lies "
+                                        "too far from the map to weigh")
     except InputError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
     size = env.scale

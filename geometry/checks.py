@@ -12,6 +12,7 @@ from shapely.geometry import LinearRing, Polygon
 from shapely.validation import explain_validity
 
 from .environment import Environment
+from .local import COINCIDENT, coincident_radius
 
 __all__ = ["InputError", "check_ring", "check_region", "check_agents", "check_scale",
            "MAX_COORDINATE", "MAX_OFFSET_RATIO", "EXTENT_RANGE"]
@@ -141,8 +142,6 @@ def check_agents(env: Environment, agents) -> None:
             f"agents[{i}]", f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} ({why})")
     # two agents nearer than the cells' coincident radius would share one cell for good
     # (each ignores the other: geometry.local.COINCIDENT)
-    from .local import COINCIDENT, coincident_radius
-
     same = coincident_radius(env.free.bounds)
     pair = _pair_within(pts, same)
     if pair is not None:
