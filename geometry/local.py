@@ -38,7 +38,7 @@ from .visibility import (_DEDUPE, OutsideFreeSpaceError, _dedupe_keep, _segment_
                          _wedges_at, point_segment_distance, visibility_polygon)
 
 __all__ = ["OBSTACLE", "COINCIDENT", "LocalWalls", "coincident_radius", "voronoi_polygon",
-           "local_walls", "convex_ring", "convex_room_ring", "ranged_ring", "swept_ring",
+           "clip_by_neighbors", "local_walls", "convex_ring", "convex_room_ring", "ranged_ring", "swept_ring",
            "local_ring"]
 
 #: Edge label of a visibility (environment or shadow) edge, and of the polygon's box.
@@ -66,11 +66,11 @@ def local_ring(env: Environment, p: np.ndarray, neighbors: np.ndarray,
                sensing_range: float | None):
     """The cell of p (relative ring, labels) from the given neighbours (absolute)."""
     rel = neighbors - p
-    vor, vor_labels, halfplanes = voronoi_polygon(p, rel, env.free_bounds)
     if env.convex_walls is not None:
-        ring, labels = convex_room_ring(env, p, vor, vor_labels)
+        ring, labels = convex_room_ring(env, p, rel)
         if ring is not None:
             return ring, labels
+    vor, vor_labels, halfplanes = voronoi_polygon(p, rel, env.free_bounds)
     if sensing_range is not None:
         ring, labels = ranged_ring(env, p, rel, vor_labels, sensing_range)
         if ring is not None:
@@ -181,9 +181,24 @@ def voronoi_polygon(p, rel, bounds):
     labs = [OBSTACLE] * 4
     box_n = [(0.0, -1.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0)]
     box_c = [-y0, x1, y1, -x0]
-    n = len(rel)
-    if n == 0:
+    if len(rel) == 0:
         return poly, labs, (box_n, box_c)
+    poly, labs, used, sel = clip_by_neighbors(poly, labs, rel, coincident_radius(bounds))
+    nrm = box_n + [(x, y) for x, y in sel]
+    off = box_c + [0.5 * (x * x + y * y) for x, y in sel]
+    return poly, labs, (nrm, off)
+
+
+def clip_by_neighbors(poly, labs, rel, same):
+    """Clip the convex polygon ``poly`` (a list of (x, y) around the origin, p, with
+    edge labels ``labs``) by the bisector half-plane of each neighbour ``rel`` (relative
+    to p), nearest first; one within ``same`` of p is ignored.
+
+    Returns (poly, labs, used, sel): ``used`` the sorted indices of the neighbours whose
+    bisector bounds the result, ``sel`` their relative positions. The loop stops at the
+    first neighbour farther than twice the polygon's reach (its bisector cannot cut it);
+    the nearest ``_NEAREST_FIRST`` are sorted, the rest only when they may still cut."""
+    n = len(rel)
     if n <= _NEAREST_FIRST:
         pts = rel.tolist()
         d2 = [x * x + y * y for x, y in pts]
@@ -197,7 +212,7 @@ def voronoi_polygon(p, rel, bounds):
         rest = float(d2a[part[_NEAREST_FIRST]])  # the nearest of the others
         pts = d2 = None
     rad2 = max(x * x + y * y for x, y in poly)
-    same2 = coincident_radius(bounds) ** 2
+    same2 = same * same
     while True:
         stop = False
         if pts is None:
@@ -216,6 +231,8 @@ def voronoi_polygon(p, rel, bounds):
                 stop = True  # sorted by distance: nobody farther can cut the polygon
                 break
             poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
+            if not poly:  # (a polygon around p never empties: a guard, not a case)
+                return poly, labs, [], []
             stale = stale or cut
         if stale:
             rad2 = max([x * x + y * y for x, y in poly])
@@ -227,9 +244,7 @@ def voronoi_polygon(p, rel, bounds):
         rest = math.inf
     used = sorted({lab for lab in labs if lab >= 0})
     sel = rel[used].tolist() if pts is None else [pts[j] for j in used]
-    nrm = box_n + [(x, y) for x, y in sel]
-    off = box_c + [0.5 * (x * x + y * y) for x, y in sel]
-    return poly, labs, (nrm, off)
+    return poly, labs, used, sel
 
 
 def _clip_convex(poly, labs, nx, ny, c, label):
@@ -459,19 +474,22 @@ def _wedge_clip(poly, labs, wedges):
     return poly, labs
 
 
-def convex_room_ring(env: Environment, p, vor, vor_labels):
-    """The cell in a Q_delta that is one small convex polygon: the Voronoi polygon
-    clipped by every edge's half-plane (p sees all of a convex set), in plain floats.
-    p within tol of an edge is on the boundary: the edges through it are replaced by the
-    sides of its wedge of entering directions, as in the sweep.
+def convex_room_ring(env: Environment, p, rel):
+    """The cell in a Q_delta that is one small convex polygon, in plain floats: p sees
+    all of a convex set, so the cell is Q_delta itself clipped by the neighbours'
+    bisectors (``rel``: relative to p), nearest first, as the Voronoi polygon is.
 
-    Returns (None, None) when the wedge is not convex (it never is, but then the sweep
-    decides). Raises OutsideFreeSpaceError when p is farther than tol behind an edge's
-    line (for a convex polygon, that is farther than tol outside it)."""
+    p within tol of an edge is on the boundary: the edges through it give way to the
+    sides of its wedge of entering directions (as in the sweep), starting from the
+    padded box (:func:`voronoi_polygon`). Returns (None, None) when that wedge is not
+    convex (it never is, but then the sweep decides). Raises OutsideFreeSpaceError when
+    p is farther than tol behind an edge's line (for a convex polygon, that is farther
+    than tol outside it)."""
     px, py = float(p[0]), float(p[1])
     tol = env.tol
     walls = []
     near = []
+    room = []
     for k, (ax, ay, dx, dy, length) in enumerate(env.convex_walls):
         ax, ay = ax - px, ay - py
         # free space on the left of a -> a + d: keep {x : (x - a) x d <= 0}
@@ -484,17 +502,25 @@ def convex_room_ring(env: Environment, p, vor, vor_labels):
             # the brute force's own distance decides
             near.append(k)
         walls.append((dy, -dx, c))
-    poly, labs = vor, vor_labels
+        room.append((ax, ay))
     if near:
         near = np.array(near)
         dist = point_segment_distance(p, env.edge_a[near], env.edge_b[near])
         on = near[dist <= tol]
-        if len(on):
-            poly, labs = _wedge_clip(poly, labs, _wedges_at(env, p, on, tol))
-            if poly is None:
-                return None, None
-            for k in sorted(on.tolist(), reverse=True):
-                del walls[k]
+    else:
+        on = ()
+    if not len(on):
+        # p strictly inside: start from Q_delta itself (its edges run counter-clockwise)
+        poly, labs = room, [OBSTACLE] * len(room)
+        if len(rel):
+            poly, labs, _, _ = clip_by_neighbors(poly, labs, rel, coincident_radius(env.free_bounds))
+        return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
+    poly, labs, _ = voronoi_polygon(p, rel, env.free_bounds)
+    poly, labs = _wedge_clip(poly, labs, _wedges_at(env, p, on, tol))
+    if poly is None:
+        return None, None
+    for k in sorted(on.tolist(), reverse=True):
+        del walls[k]
     for nx, ny, c in walls:
         if not poly:
             break
