@@ -226,6 +226,14 @@ class Environment:
         """Theorem 1's test: clearance >= delta - atol, for the true delta."""
         return self.clearance(points) >= self.delta - atol
 
+    def contains(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies in the polygonal Q_delta (its boundary excluded).
+
+        The point test of every cell: ``shapely.lib.contains_xy`` on the prepared Q_delta,
+        the function ``shapely.contains_xy`` calls after its argument handling (half the
+        cost of one test)."""
+        return bool(shapely.lib.contains_xy(self.free, x, y))
+
     def distance_to_free(self, points) -> np.ndarray:
         """Distance from each point to the polygonal Q_delta (0 inside)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))

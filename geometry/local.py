@@ -283,21 +283,24 @@ class LocalWalls:
     direction (relative to p; ``b`` is ``edge_b - p``, not ``a + d``, which differs by an
     ulp of the coordinates: 1e-9 rad seen from 1e-7 away); ``dist``: distance from p
     (the brute-force view's numbers); ``incident``: within tol of p; ``cross``: a x d
-    (positive where p sees the free side); ``elen``: |d|; ``tol_elen``: tol |d|;
-    ``gap``/``den``: the Liang-Barsky columns against the Voronoi polygon's half-planes
-    (not widened; one row per half-plane); ``reflex_inside``: the start vertex is a reflex vertex of
+    (positive where p sees the free side); ``tol_elen``: tol |d|; ``gap``/``den``: the
+    Liang-Barsky columns against the Voronoi polygon's half-planes (not widened; one
+    row per half-plane); ``reflex_inside``: the start vertex is a reflex vertex of
     Q_delta inside that polygon (∩ the disc); ``wedges``: the directions entering Q_delta
-    when p is on its boundary.
+    when p is on its boundary. What only the sweep reads (``dist`` when no wall came
+    near p, ``gap``, ``den``) is computed on first use: the convex cells never need it.
     """
 
-    __slots__ = ("idx", "a", "b", "d", "dd", "_dist", "incident", "cross", "elen", "tol_elen",
-                 "gap", "den", "reflex_inside", "wedges")
+    __slots__ = ("idx", "a", "b", "d", "dd", "_dist", "incident", "cross", "tol_elen",
+                 "_wide", "_den", "_sel", "_margin", "reflex_inside", "wedges")
 
-    def __init__(self, *, idx, a, b, d, dd, dist, incident, cross, elen, tol_elen, gap, den,
+    def __init__(self, *, idx, rows, rel, dist, incident, cross, wide, den, sel, margin,
                  reflex_inside, wedges):
-        self.idx, self.a, self.b, self.d, self.dd, self._dist = idx, a, b, d, dd, dist
-        self.incident, self.cross, self.elen, self.tol_elen = incident, cross, elen, tol_elen
-        self.gap, self.den, self.reflex_inside, self.wedges = gap, den, reflex_inside, wedges
+        self.idx, self.a, self.b = idx, rel[:, 0:2], rel[:, 2:4]
+        self.d, self.dd, self.tol_elen = rows[:, 4:6], rows[:, 8], rows[:, 10]
+        self._dist, self.incident, self.cross = dist, incident, cross
+        self._wide, self._den, self._sel, self._margin = wide, den, sel, margin
+        self.reflex_inside, self.wedges = reflex_inside, wedges
 
     @property
     def dist(self) -> np.ndarray:
@@ -306,6 +309,16 @@ class LocalWalls:
         if self._dist is None:
             self._dist = _segment_distance(self.a, self.d, self.dd)
         return self._dist
+
+    @property
+    def gap(self) -> np.ndarray:
+        """c - n . a for each (half-plane, wall), not widened."""
+        return self._wide[:, self._sel] - self._margin[:, None]
+
+    @property
+    def den(self) -> np.ndarray:
+        """n . d for each (half-plane, wall)."""
+        return self._den[:, self._sel]
 
 
 def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> LocalWalls:
@@ -348,28 +361,32 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     # coordinates; the rows are half-planes and the columns edges, so the reductions run
     # along the short axis
     nrm, off = halfplanes[0][_BOX_SIDES:], halfplanes[1][_BOX_SIDES:]
-    half = np.array([(nx, ny, c + nx * px + ny * py + m, m) for (nx, ny), c, m in
-                     ((n, c, margin * math.hypot(*n)) for n, c in zip(nrm, off))],
-                    dtype=float).reshape(-1, 4)
-    nxy = half[:, 0:2]
-    wide = half[:, 2:3] - nxy @ cols[0:2]       # (half-planes, edges): c - n . a, widened
+    nxy = np.array(nrm, dtype=float).reshape(-1, 2)
+    cm = np.array(off, dtype=float)
+    m = np.sqrt(cm + cm)  # |n| (c = |n|^2 / 2 for a bisector) ...
+    m *= margin           # ... times the margin
+    cp = nxy @ p
+    cp += cm
+    cp += m
+    prod = nxy @ cols[0:2]
+    np.subtract(cp[:, None], prod, out=prod)     # (half-planes, edges): c - n . a, widened
+    wide = prod
     den = nxy @ cols[4:6]
     t_in, t_out = _liang_barsky(wide, den)
     sel = (t_in <= t_out).nonzero()[0]
     r_sel = env.edge_table[sel if idx is None else idx[sel]]
     rel = r_sel[:, 0:4] - np.concatenate((p, p))
-    a = rel[:, 0:2]
-    cross = a[:, 0] * r_sel[:, 6] + a[:, 1] * r_sel[:, 7]
+    cross = rel[:, 0] * r_sel[:, 6]
+    cross += rel[:, 1] * r_sel[:, 7]
     if sensing_range is not None:
-        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
+        dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
         reach = sensing_range + margin
         near = (dist <= reach).nonzero()[0]
         sel, r_sel, rel, dist, cross = sel[near], r_sel[near], rel[near], dist[near], cross[near]
-        a = rel[:, 0:2]
     elif (np.abs(cross) <= 2.0 * r_sel[:, 10]).any():
         # an edge's line passes within tol of p (with room for rounding): the brute
         # force's own distances decide which are incident
-        dist = _segment_distance(a, r_sel[:, 4:6], r_sel[:, 8])
+        dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
     else:
         dist = None  # no edge within tol: the sweep computes them if it needs them
     idx = sel if idx is None else idx[sel]
@@ -377,23 +394,19 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         incident = dist <= tol
         wedges = _wedges_at(env, p, idx[incident], tol)
     else:
-        import shapely  # local: keeps the hot path free of the import lookup
-
-        if not shapely.contains_xy(env.free, px, py):
+        if not env.contains(px, py):
             gap_out = float(env.distance_to_free(p[None])[0])
             raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap_out:.3g}")
         incident = _NONE_INCIDENT[:len(sel)] if len(sel) <= len(_NONE_INCIDENT) \
             else np.zeros(len(sel), dtype=bool)
         wedges = []
-    wide = wide[:, sel]
     reflex = r_sel[:, 11] > 0.0
     if reflex.any():  # the start vertex in the widened polygon (∩ the disc)
-        reflex &= (wide >= 0).all(axis=0)
+        reflex &= (wide[:, sel] >= 0).all(axis=0)
         if sensing_range is not None:
-            reflex &= (a * a).sum(1) <= reach * reach
-    return LocalWalls(idx=idx, a=a, b=rel[:, 2:4], d=r_sel[:, 4:6], dd=r_sel[:, 8], dist=dist,
-                      incident=incident, cross=cross, elen=r_sel[:, 9], tol_elen=r_sel[:, 10],
-                      gap=wide - half[:, 3:4], den=den[:, sel], reflex_inside=reflex,
+            reflex &= (rel[:, 0:2] ** 2).sum(1) <= reach * reach
+    return LocalWalls(idx=idx, rows=r_sel, rel=rel, dist=dist, incident=incident, cross=cross,
+                      wide=wide, den=den, sel=sel, margin=m, reflex_inside=reflex,
                       wedges=wedges)
 
 

@@ -392,9 +392,7 @@ class _View:
         if incident.any():
             self.wedges = _wedges_at(env, p, idx[incident], tol)
         else:
-            import shapely  # local: keeps the hot path free of the import lookup
-
-            if not shapely.contains_xy(env.free, p[0], p[1]):
+            if not env.contains(float(p[0]), float(p[1])):
                 gap = float(env.distance_to_free(p[None])[0])
                 raise OutsideFreeSpaceError(f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
             self.wedges = []
