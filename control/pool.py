@@ -50,11 +50,32 @@ def _init(key):
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _STATE["context"] = _STATE[("pending", key)]
+    _STATE["claims"] = _STATE[("claims", key)]
 
 
-def _call(args):
-    fn, item = args
-    return fn(_STATE["context"], item)
+#: Claim counters: one per map in flight (a map takes the next slot, round robin).
+_SLOTS = 64
+
+
+def _drain(args):
+    """One worker's share of a map: claim the next unclaimed item of the map's slot,
+    compute it, until none is left; returns [(index, result), ...]."""
+    fn, items, slot = args
+    lock, counters = _STATE["claims"]
+    context = _STATE["context"]
+    n = len(items)
+    out = []
+    while True:
+        with lock:
+            k = counters[slot]
+            if k >= n:
+                break
+            counters[slot] = k + 1
+        out.append((k, fn(context, items[k])))
+    return out
+
+
+_MISSING = object()
 
 
 class Pending:
@@ -94,6 +115,10 @@ class WorkerPool:
             key = (os.getpid(), WorkerPool._count)
             _STATE[("pending", key)] = context
             ctx = multiprocessing.get_context("fork")
+            # the claim counters live in shared memory made before the fork
+            self._claims = (ctx.Lock(), ctx.RawArray("q", _SLOTS))
+            self._slot = 0
+            _STATE[("claims", key)] = self._claims
             # a Ctrl-C while the workers fork waits until they are up: a worker that got
             # it before _init would print a KeyboardInterrupt traceback of its own
             old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
@@ -113,10 +138,27 @@ class WorkerPool:
         if self._pool is None or len(items) < self.min_batch:
             return Pending(lambda: [fn(self.context, it) for it in items])
         # callers cut their work into many items so that a slow one does not leave a
-        # worker idle at the end; chunks of one keep that (a task's trip costs ~0.1 ms)
-        chunk = max(1, len(items) // (self.workers * 16))
-        res = self._pool.map_async(_call, [(fn, it) for it in items], chunksize=chunk)
-        return Pending(res.get)
+        # worker idle at the end. A pool task per item cost the parent ~0.5 ms of CPU
+        # (pickling, two handler threads, pipes) beside the workers: instead each worker
+        # gets one task holding every item (an array they share pickles once) and claims
+        # items one at a time from a counter in shared memory
+        lock, counters = self._claims
+        slot = self._slot
+        self._slot = (slot + 1) % _SLOTS
+        with lock:
+            counters[slot] = 0
+        res = [self._pool.apply_async(_drain, ((fn, items, slot),)) for _ in range(self.workers)]
+
+        def collect():
+            out = [_MISSING] * len(items)
+            for r in res:
+                for k, v in r.get():
+                    out[k] = v
+            # an item no worker reached (its slot reused by a map started _SLOTS maps
+            # later, before this one was collected) is computed here
+            return [fn(self.context, it) if v is _MISSING else v for v, it in zip(out, items)]
+
+        return Pending(collect)
 
     def close(self, *, now: bool = False) -> None:
         """Let the workers finish and exit (``now``: stop them at once)."""
@@ -128,6 +170,7 @@ class WorkerPool:
             self._pool.join()
             self._pool = None
             _STATE.pop(("pending", self._key), None)
+            _STATE.pop(("claims", self._key), None)
 
     def __enter__(self):
         return self

@@ -17,7 +17,7 @@ from .cell import Cell
 from .density import Density, region_moments
 from .environment import Environment
 
-__all__ = ["free_space_mass", "coverage_cost"]
+__all__ = ["free_space_mass", "coverage_cost", "coverage_cost_of"]
 
 
 def free_space_mass(env: Environment, density: Density) -> float:
@@ -31,5 +31,12 @@ def free_space_mass(env: Environment, density: Density) -> float:
 
 def coverage_cost(cells: Sequence[Cell], *, penalty: float, total_mass: float) -> float:
     """H_vis given every agent's cell, the penalty D and the mass of Q_delta."""
-    covered = sum(c.mass for c in cells)
-    return float(sum(c.polar_moment for c in cells) + penalty ** 2 * max(total_mass - covered, 0.0))
+    return coverage_cost_of([c.mass for c in cells], [c.polar_moment for c in cells],
+                            penalty=penalty, total_mass=total_mass)
+
+
+def coverage_cost_of(masses, polar_moments, *, penalty: float, total_mass: float) -> float:
+    """H_vis from the cells' masses and polar moments (sequences of floats, summed in
+    order: the same floats whether they come from cells or from arrays' ``tolist()``)."""
+    covered = sum(masses)
+    return float(sum(polar_moments) + penalty ** 2 * max(total_mass - covered, 0.0))

@@ -192,3 +192,26 @@ def test_pool_map_async_defers_inline_work_and_keeps_the_order():
         items = list(range(50))
         assert pool.map_async(_square, items).get() == [x * x for x in items]
         assert pool.map(_square, items[:3]) == [0, 1, 4]   # few items: inline
+
+
+def _fails_on_seven(_context, x):
+    if x == 7:
+        raise ValueError("seven")
+    return x
+
+
+def test_pool_maps_in_flight_together_each_get_their_own_items():
+    """Workers claim items from a counter per map in shared memory: maps started
+    before the earlier ones are collected keep their own results, in order, even past
+    the number of counters (a reused counter's leftovers are computed at get())."""
+    from viscover.control import pool as pool_mod
+    from viscover.control.pool import WorkerPool
+
+    with WorkerPool(None, workers=2) as pool:
+        maps = [(k, pool.map_async(_square, list(range(k, k + 20))))
+                for k in range(pool_mod._SLOTS + 6)]
+        for k, pending in reversed(maps):
+            assert pending.get() == [x * x for x in range(k, k + 20)], k
+        with pytest.raises(ValueError, match="seven"):
+            pool.map(_fails_on_seven, list(range(12)))
+        assert pool.map(_square, list(range(8))) == [x * x for x in range(8)]  # still works

@@ -15,7 +15,7 @@ import numpy as np
 from viscover.control.law import Command, control
 from viscover.control.pool import Pending
 from viscover.geometry import OutsideFreeSpaceError
-from viscover.geometry.objective import coverage_cost, free_space_mass
+from viscover.geometry.objective import coverage_cost_of, free_space_mass
 from viscover.control.problem import Problem
 
 from .dynamics import count_collisions, integrate
@@ -68,52 +68,60 @@ class SimResult:
 
 
 @dataclass(frozen=True)
-class _SlimCell:
+class _Step:
+    """One step's commands as arrays: what the simulation reads of them at every step
+    (the cells' positions, masses and polar moments, the centroids and velocities; the
+    same floats as the commands'). ``valid[i]`` is False for an agent outside Q_delta
+    (it holds). ``commands`` holds the commands themselves where they were computed in
+    full (in this process, or the pool's last step); pool workers send only the arrays,
+    because the cells' rings and segments cost ~950 KB of pickles a step at 1,024
+    agents, unpickled serially by the parent."""
+
+    valid: np.ndarray
     position: np.ndarray
-    mass: float
-    polar_moment: float
-
-
-@dataclass(frozen=True)
-class _SlimCommand:
-    """What the simulation reads of a command at every step but the last (the same
-    floats): pool workers send this instead of the cell's rings and segments, which cost
-    ~950 KB of pickles a step at 1,024 agents, unpickled serially by the parent."""
-
-    cell: _SlimCell
+    mass: np.ndarray
+    polar: np.ndarray
     centroid: np.ndarray
     velocity: np.ndarray
-    clipped: bool
+    commands: list | None = None
 
-    error = Command.error  # |c - p|, read the same way
+    @property
+    def errors(self) -> np.ndarray:
+        """|c - p| of each valid agent (``Command.error``, elementwise: the same floats)."""
+        d = self.centroid[self.valid] - self.position[self.valid]
+        return np.hypot(d[:, 0], d[:, 1])
 
 
-def _slim_commands_of(problem: Problem, task):
-    """:func:`_commands_of`, packed for the trip back (a pool task): one float array of
-    (cell position, mass, polar moment, centroid, velocity) per agent and two flags. One
-    array pickles in microseconds; 1,024 small objects of three arrays each cost ~18 ms
-    of CPU a step to pickle and unpickle, half of it in the parent."""
-    cmds = _commands_of(problem, task)
-    packed = np.zeros((len(cmds), 8))
-    clipped = np.zeros(len(cmds), dtype=bool)
-    valid = np.zeros(len(cmds), dtype=bool)
+def _packed(cmds) -> np.ndarray:
+    """(n, 9) rows: valid, cell position, mass, polar moment, centroid, velocity."""
+    out = np.zeros((len(cmds), 9))
     for k, c in enumerate(cmds):
         if c is not None:
-            packed[k, 0:2] = c.cell.position
-            packed[k, 2] = c.cell.mass
-            packed[k, 3] = c.cell.polar_moment
-            packed[k, 4:6] = c.centroid
-            packed[k, 6:8] = c.velocity
-            clipped[k], valid[k] = c.clipped, True
-    return packed, clipped, valid
+            out[k, 0] = 1.0
+            out[k, 1:3] = c.cell.position
+            out[k, 3] = c.cell.mass
+            out[k, 4] = c.cell.polar_moment
+            out[k, 5:7] = c.centroid
+            out[k, 7:9] = c.velocity
+    return out
 
 
-def _unpack(part) -> list:
-    """The commands of one :func:`_slim_commands_of` slice (the same floats, bit for bit)."""
-    packed, clipped, valid = part
-    return [_SlimCommand(_SlimCell(row[0:2], float(row[2]), float(row[3])), row[4:6], row[6:8],
-                         bool(cl)) if ok else None
-            for row, cl, ok in zip(packed, clipped, valid)]
+def _step_of(packed: np.ndarray, commands=None) -> _Step:
+    return _Step(valid=packed[:, 0] > 0, position=packed[:, 1:3], mass=packed[:, 3],
+                 polar=packed[:, 4], centroid=packed[:, 5:7], velocity=packed[:, 7:9],
+                 commands=commands)
+
+
+def _step_of_commands(cmds: list) -> _Step:
+    return _step_of(_packed(cmds), list(cmds))
+
+
+def _slim_commands_of(problem: Problem, task) -> np.ndarray:
+    """:func:`_commands_of`, packed for the trip back (a pool task): one float array per
+    slice (:func:`_packed`). One array pickles in microseconds; 1,024 small objects of
+    three arrays each cost ~18 ms of CPU a step to pickle and unpickle, half of it in
+    the parent."""
+    return _packed(_commands_of(problem, task))
 
 
 def _commands_of(problem: Problem, task) -> list:
@@ -142,9 +150,9 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     simulation reports) gets ``None`` instead of raising: it holds still. With ``pool``
     (a ``control.pool.WorkerPool`` over this problem) the agents are split into slices
     computed on its workers; the commands are the same bit for bit (``exact`` and
-    ``lu``, which couple the agents' cells, run here either way). ``slim``: commands
-    from the pool carry only the cell's position, mass and polar moment (what a step
-    of the simulation reads), not its polygon.
+    ``lu``, which couple the agents' cells, run here either way). ``slim``: the pool's
+    workers send back only what a step of the simulation reads, as a ``_Step`` of
+    arrays, not the cells' polygons (without workers the commands come in full).
     """
     return step_all_async(problem, positions, hold_outside=hold_outside, controller=controller,
                           pool=pool, slim=slim).get()
@@ -171,13 +179,14 @@ def step_all_async(problem: Problem, positions: np.ndarray, *, hold_outside: boo
     n = len(positions)
     if pool is None or pool.workers == 1 or n < 2 * pool.workers:
         return Pending(lambda: _commands_of(problem, (positions, 0, n, hold_outside, controller)))
-    # many slices per worker: the slow ones (big cells) do not leave a worker idle at the end
-    cuts = np.linspace(0, n, 16 * pool.workers + 1).astype(int)
+    # many slices per worker: the slow ones (big cells) do not leave a worker idle at the
+    # end (a worker claims the next slice for a few microseconds: slices are cheap)
+    cuts = np.linspace(0, n, 32 * pool.workers + 1).astype(int)
     tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
              if hi > lo]
     if slim:
         parts = pool.map_async(_slim_commands_of, tasks)
-        return Pending(lambda: [c for part in parts.get() for c in _unpack(part)])
+        return Pending(lambda: _step_of(np.concatenate(parts.get())))
     parts = pool.map_async(_commands_of, tasks)
     return Pending(lambda: [c for part in parts.get() for c in part])
 
@@ -230,10 +239,11 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         return est if heading is None else lookahead_points(est, heading, rb.lookahead)
 
     # pipelined: a step's cells are computed on the workers while this process checks
-    # the configuration and books the step before (the same results, in the same order)
+    # the configuration and books the step before (the same results, in the same order).
+    # The last step of a run of fixed length comes in full (its cells are the result)
     ctrl = controlled(pos, heading, 0)
     pending = step_all_async(plan, ctrl, hold_outside=True, controller=controller, pool=pool,
-                             slim=True)
+                             slim=limit > 0)
     for t in range(limit + 1):
         ok = env.in_true_free_space(pos)
         for i in np.flatnonzero(~ok):
@@ -242,16 +252,21 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         if len(pos) > 1:
             res.min_separation.append(min_separation(pos))
             res.contacts += len(contact_pairs(pos, radius))
-        cmds = pending.get()
-        err = max((c.error for c in cmds if c is not None), default=0.0)
+        got = pending.get()
+        step = got if isinstance(got, _Step) else _step_of_commands(got)
+        err = float(step.errors.max(initial=0.0))
         last = err < scn.tolerance or t == limit
-        if last and any(isinstance(c, _SlimCommand) for c in cmds):
-            # the last step's commands with their cells (the same computation, in full)
-            cmds = step_all(plan, ctrl, hold_outside=True, controller=controller, pool=pool)
+        if last and step.commands is None:
+            # converged early: the last step's commands with their cells (the same
+            # computation, in full)
+            step = _step_of_commands(step_all(plan, ctrl, hold_outside=True,
+                                              controller=controller, pool=pool))
         new = None
         if not last:
-            res.projections += sum(bool(getattr(c, "projected", False)) for c in cmds)
-            vel = np.array([c.velocity if c is not None else (0.0, 0.0) for c in cmds])
+            if step.commands is not None:
+                res.projections += sum(bool(getattr(c, "projected", False))
+                                       for c in step.commands)
+            vel = np.where(step.valid[:, None], step.velocity, 0.0)
             if not rb.is_default:
                 true_ctrl = pos if heading is None else lookahead_points(pos, heading,
                                                                          rb.lookahead)
@@ -266,20 +281,21 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
                 new, new_heading = integrate(pos, vel, scn.dt), None
             next_ctrl = controlled(new, new_heading, t + 1)
             pending = step_all_async(plan, next_ctrl, hold_outside=True, controller=controller,
-                                     pool=pool, slim=True)
+                                     pool=pool, slim=t + 1 < limit)
         # the book of step t (while the workers compute step t + 1)
-        cells = [c.cell for c in cmds if c is not None]
         res.positions.append(pos.copy())
         if heading is not None:
             res.headings.append(heading.copy())
         if ctrl is not pos:
             res.controlled.append(ctrl.copy())
-        res.centroids.append(np.array([c.centroid if c else ctrl[i] for i, c in enumerate(cmds)]))
-        res.masses.append(np.array([c.cell.mass if c else 0.0 for c in cmds]))
-        res.H_vis.append(coverage_cost(cells, penalty=plan.penalty, total_mass=total))
+        res.centroids.append(np.where(step.valid[:, None], step.centroid, ctrl))
+        res.masses.append(np.where(step.valid, step.mass, 0.0))
+        res.H_vis.append(coverage_cost_of(step.mass[step.valid].tolist(),
+                                          step.polar[step.valid].tolist(),
+                                          penalty=plan.penalty, total_mass=total))
         res.errors.append(err)
         res.steps = t
-        res.final_commands = cmds
+        res.final_commands = step.commands or []
         if progress:
             progress(t, err)
         if last:
