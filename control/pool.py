@@ -57,6 +57,11 @@ def _init(key):
 _SLOTS = 64
 
 
+def _call(args):
+    fn, item = args
+    return fn(_STATE["context"], item)
+
+
 def _drain(args):
     """One worker's share of a map: claim the next unclaimed item of the map's slot,
     compute it, until none is left; returns [(index, result), ...]."""
@@ -131,17 +136,25 @@ class WorkerPool:
     def map(self, fn: Callable, items: Sequence) -> list:
         return self.map_async(fn, items).get()
 
-    def map_async(self, fn: Callable, items: Sequence) -> "Pending":
+    def map_async(self, fn: Callable, items: Sequence, *, shared: bool = False) -> "Pending":
         """:meth:`map` started now, its result at ``.get()``: the caller works meanwhile.
-        Inline (``workers=1`` or few items) the work is done at ``.get()``."""
+        Inline (``workers=1`` or few items) the work is done at ``.get()``.
+
+        ``shared``: the items are light views of data they share (slices of one array):
+        every worker gets all of them in one task and claims them one at a time from a
+        counter in shared memory. Otherwise each item travels once, in chunks."""
         items = list(items)
         if self._pool is None or len(items) < self.min_batch:
             return Pending(lambda: [fn(self.context, it) for it in items])
+        if not shared:
+            chunk = max(1, len(items) // (self.workers * 16))
+            res = self._pool.map_async(_call, [(fn, it) for it in items], chunksize=chunk)
+            return Pending(res.get)
         # callers cut their work into many items so that a slow one does not leave a
-        # worker idle at the end. A pool task per item cost the parent ~0.5 ms of CPU
-        # (pickling, two handler threads, pipes) beside the workers: instead each worker
-        # gets one task holding every item (an array they share pickles once) and claims
-        # items one at a time from a counter in shared memory
+        # worker idle at the end. A pool task costs the parent ~0.5 ms of CPU (pickling,
+        # two handler threads, pipes) beside the workers, and each carried its own copy
+        # of the shared array: instead each worker gets one task holding every item (the
+        # array they share pickles once) and claims items from a counter
         lock, counters = self._claims
         slot = self._slot
         self._slot = (slot + 1) % _SLOTS

@@ -208,10 +208,11 @@ def test_pool_maps_in_flight_together_each_get_their_own_items():
     from viscover.control.pool import WorkerPool
 
     with WorkerPool(None, workers=2) as pool:
-        maps = [(k, pool.map_async(_square, list(range(k, k + 20))))
+        maps = [(k, pool.map_async(_square, list(range(k, k + 20)), shared=True))
                 for k in range(pool_mod._SLOTS + 6)]
         for k, pending in reversed(maps):
             assert pending.get() == [x * x for x in range(k, k + 20)], k
         with pytest.raises(ValueError, match="seven"):
-            pool.map(_fails_on_seven, list(range(12)))
-        assert pool.map(_square, list(range(8))) == [x * x for x in range(8)]  # still works
+            pool.map_async(_fails_on_seven, list(range(12)), shared=True).get()
+        assert pool.map_async(_square, list(range(8)), shared=True).get() == \
+            [x * x for x in range(8)]  # still works

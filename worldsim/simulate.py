@@ -185,9 +185,9 @@ def step_all_async(problem: Problem, positions: np.ndarray, *, hold_outside: boo
     tasks = [(positions, lo, hi, hold_outside, controller) for lo, hi in zip(cuts[:-1], cuts[1:])
              if hi > lo]
     if slim:
-        parts = pool.map_async(_slim_commands_of, tasks)
+        parts = pool.map_async(_slim_commands_of, tasks, shared=True)
         return Pending(lambda: _step_of(np.concatenate(parts.get())))
-    parts = pool.map_async(_commands_of, tasks)
+    parts = pool.map_async(_commands_of, tasks, shared=True)
     return Pending(lambda: [c for part in parts.get() for c in part])
 
 
