@@ -363,8 +363,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     nrm, off = halfplanes[0][_BOX_SIDES:], halfplanes[1][_BOX_SIDES:]
     nxy = np.array(nrm, dtype=float).reshape(-1, 2)
     cm = np.array(off, dtype=float)
-    m = np.sqrt(cm + cm)  # |n| (c = |n|^2 / 2 for a bisector) ...
-    m *= margin           # ... times the margin
+    m = np.hypot(nxy[:, 0], nxy[:, 1])  # margin |n|
+    m *= margin
     cp = nxy @ p
     cp += cm
     cp += m
@@ -496,8 +496,8 @@ def convex_room_ring(env: Environment, p, rel):
     sides of its wedge of entering directions (as in the sweep), starting from the
     padded box (:func:`voronoi_polygon`). Returns (None, None) when that wedge is not
     convex (it never is, but then the sweep decides). Raises OutsideFreeSpaceError when
-    p is farther than tol behind an edge's line (for a convex polygon, that is farther
-    than tol outside it)."""
+    p is farther than tol outside Q_delta: farther than tol behind an edge's line, or
+    behind one by less, near a sharp corner, and farther than tol from every edge."""
     px, py = float(p[0]), float(p[1])
     tol = env.tol
     walls = []
@@ -520,6 +520,14 @@ def convex_room_ring(env: Environment, p, rel):
         near = np.array(near)
         dist = point_segment_distance(p, env.edge_a[near], env.edge_b[near])
         on = near[dist <= tol]
+        if not len(on) and any(walls[k][2] < 0.0 for k in near.tolist()):
+            # behind an edge's line by at most tol, yet farther than tol from every edge:
+            # past a sharp corner, up to tol / sin(angle / 2) outside; the brute force's
+            # containment test decides, as it does there
+            gap = float(env.distance_to_free(p[None])[0])
+            if gap > tol:
+                raise OutsideFreeSpaceError(
+                    f"point {p.tolist()} is outside Q_delta by {gap:.3g}")
     else:
         on = ()
     if not len(on):

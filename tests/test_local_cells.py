@@ -381,3 +381,34 @@ def test_convex_rooms_are_clipped_directly(seed, r):
         compute_cell(env, out, [])
     with pytest.raises(OutsideFreeSpaceError):
         compute_cell(env, out, [], cull=False)
+
+
+@pytest.mark.parametrize("beyond", [0.5, 1.5, 5.0, 15.0])
+def test_a_point_just_past_a_sharp_corner_of_a_convex_room_is_refused_like_the_brute_force(
+        beyond):
+    """Past the apex of a 5.7-degree corner a point can be within tol of both walls'
+    lines and still tol / sin(2.9 deg) outside: both constructions decide alike (a cell
+    within tol of Q_delta, OutsideFreeSpaceError beyond)."""
+    from viscover.geometry import OutsideFreeSpaceError
+
+    env = build_environment([(0, 0), (10, 0), (10, 1)], delta=0.01, arc_segments=2)
+    assert env.convex_walls is not None
+    ring = np.asarray(env.free.exterior.coords)[:-1]
+    # the sharpest vertex and its inner bisector
+    prev, nxt = np.roll(ring, 1, 0) - ring, np.roll(ring, -1, 0) - ring
+    u = prev / np.hypot(*prev.T)[:, None]
+    w = nxt / np.hypot(*nxt.T)[:, None]
+    k = int(np.argmax((u * w).sum(1)))
+    inward = (u[k] + w[k]) / np.hypot(*(u[k] + w[k]))
+    p = ring[k] - beyond * env.tol * inward
+    outside = float(env.distance_to_free(p[None])[0])
+    assert outside == pytest.approx(beyond * env.tol, rel=1e-3)
+    results = []
+    for cull in (True, False):
+        try:
+            results.append(compute_cell(env, p, [[8.0, 0.3]], cull=cull).area)
+        except OutsideFreeSpaceError:
+            results.append("outside")
+    assert results[0] == pytest.approx(results[1], abs=1e-9) if "outside" not in results \
+        else results == ["outside", "outside"], results
+    assert (results[0] == "outside") == (outside > env.tol)

@@ -150,9 +150,10 @@ def step_all(problem: Problem, positions: np.ndarray, *, hold_outside: bool = Fa
     simulation reports) gets ``None`` instead of raising: it holds still. With ``pool``
     (a ``control.pool.WorkerPool`` over this problem) the agents are split into slices
     computed on its workers; the commands are the same bit for bit (``exact`` and
-    ``lu``, which couple the agents' cells, run here either way). ``slim``: the pool's
-    workers send back only what a step of the simulation reads, as a ``_Step`` of
-    arrays, not the cells' polygons (without workers the commands come in full).
+    ``lu``, which couple the agents' cells, run here either way). ``slim``: the result
+    is a ``_Step`` of arrays (what a step of the simulation reads); the pool's workers
+    send back only those, not the cells' polygons (without workers its ``commands``
+    hold the commands in full, as they are computed here anyway).
     """
     return step_all_async(problem, positions, hold_outside=hold_outside, controller=controller,
                           pool=pool, slim=slim).get()
@@ -166,19 +167,20 @@ def step_all_async(problem: Problem, positions: np.ndarray, *, hold_outside: boo
     if controller == "exact":
         from viscover.control.exact import exact_commands
 
-        return Pending(lambda: exact_commands(
+        return _here(slim, lambda: exact_commands(
             problem.env, positions, density=problem.density, penalty=problem.penalty,
             gain=scn.gain, dt=scn.dt, sensing_range=scn.sensing_range,
             hold_outside=hold_outside))
     if controller == "lu":
         from viscover.control.lu import lu_commands
 
-        return Pending(lambda: lu_commands(
+        return _here(slim, lambda: lu_commands(
             problem.env, positions, density=problem.density, gain=scn.gain, dt=scn.dt,
             sensing_range=scn.sensing_range, hold_outside=hold_outside))
     n = len(positions)
     if pool is None or pool.workers == 1 or n < 2 * pool.workers:
-        return Pending(lambda: _commands_of(problem, (positions, 0, n, hold_outside, controller)))
+        task = (positions, 0, n, hold_outside, controller)
+        return _here(slim, lambda: _commands_of(problem, task))
     # many slices per worker: the slow ones (big cells) do not leave a worker idle at the
     # end (a worker claims the next slice for a few microseconds: slices are cheap)
     cuts = np.linspace(0, n, 32 * pool.workers + 1).astype(int)
@@ -189,6 +191,14 @@ def step_all_async(problem: Problem, positions: np.ndarray, *, hold_outside: boo
         return Pending(lambda: _step_of(np.concatenate(parts.get())))
     parts = pool.map_async(_commands_of, tasks, shared=True)
     return Pending(lambda: [c for part in parts.get() for c in part])
+
+
+def _here(slim: bool, commands: Callable[[], list]) -> Pending:
+    """Commands computed in this process at ``get()``: in full, and with ``slim`` as the
+    ``_Step`` of them (its ``commands`` kept)."""
+    if slim:
+        return Pending(lambda: _step_of_commands(commands()))
+    return Pending(commands)
 
 
 def simulate(problem: Problem, *, steps: int | None = None, positions=None,
@@ -252,7 +262,7 @@ def _simulate(problem: Problem, plan: Problem, rb, *, steps, positions, progress
         if len(pos) > 1:
             res.min_separation.append(min_separation(pos))
             res.contacts += len(contact_pairs(pos, radius))
-        got = pending.get()
+        got = pending.get()  # a _Step, but for a run of no steps (one full step)
         step = got if isinstance(got, _Step) else _step_of_commands(got)
         err = float(step.errors.max(initial=0.0))
         last = err < scn.tolerance or t == limit
