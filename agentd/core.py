@@ -43,7 +43,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import shapely
 
 from viscover.bus import outage
 from viscover.bus.events import (Compute, Computed, Exit, Finalize, Get, Liveliness,
@@ -354,7 +353,7 @@ class AgentCore:
         if not (minx <= x <= maxx and miny <= y <= maxy):
             return False
         if self.cfg.controller is Controller.VLVC and self.cfg.map_mode is MapMode.KNOWN:
-            return bool(shapely.intersects_xy(self.pb.env.region, x, y))
+            return self.pb.env.in_region(float(x), float(y))
         return True
 
     def _member(self, k) -> bool:

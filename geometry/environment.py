@@ -234,6 +234,12 @@ class Environment:
         cost of one test)."""
         return bool(shapely.lib.contains_xy(self.free, x, y))
 
+    def in_region(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies in Q (its boundary included): ``shapely.lib.intersects_xy``
+        on the prepared Q, without ``shapely.intersects_xy``'s argument handling (an
+        agent asks it of every position it receives)."""
+        return bool(shapely.lib.intersects_xy(self.region, x, y))
+
     def distance_to_free(self, points) -> np.ndarray:
         """Distance from each point to the polygonal Q_delta (0 inside)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
