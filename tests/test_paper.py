@@ -201,6 +201,13 @@ def test_report_has_every_section_with_numbers(tmp_path):
         by_tick.setdefault(d["tick"], []).append(d["position"])
     least = min(float(np.min(pdist(np.array(ps)))) for ps in by_tick.values() if len(ps) > 1)
     assert float(vlvc.split("|")[7]) == pytest.approx(least, rel=1e-3)
+    # contacts: pair-ticks closer than 2R, R = delta for point robots (a radius of None)
+    delta = json.loads((ROOT / "scenarios" / "scene_b.json").read_text())["delta"]
+    contacts, radius = vlvc.split("|")[8].split(" (R = ")
+    assert float(radius.rstrip(") ")) == pytest.approx(delta)
+    close = sum(int((pdist(np.array(ps)) < 2 * delta).sum())
+                for ps in by_tick.values() if len(ps) > 1)
+    assert int(contacts) == close
     table, _ = _table(text, "## Table I, measured")
     assert set(table) == {"vlvc", "lu", "exact", "lloyd", "projected"}
     for ctl in ("vlvc", "lloyd"):

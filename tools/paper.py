@@ -170,8 +170,17 @@ def measure_run(mcap: Path, worldsim_summary: dict, controller: str, png: Path |
         # robot-robot clearance, as worldsim measured it every tick (robots issue)
         "min_separation": worldsim_summary.get("min_separation"),
         "contacts": int(worldsim_summary.get("contacts") or 0),
-        "robot_radius": (worldsim_summary.get("robot") or {}).get("radius", pb.scenario.delta),
+        # a radius of None is the point robot's body: delta (control.robot.RobotModel)
+        "robot_radius": _robot_radius(worldsim_summary, pb.scenario.delta),
     }
+
+
+def _robot_radius(worldsim_summary: dict, delta: float) -> float:
+    """R of the contact count (pair-ticks closer than 2R), as worldsim used it."""
+    from viscover.control.robot import RobotModel
+
+    robot = worldsim_summary.get("robot") or {}
+    return RobotModel(radius=robot.get("radius")).body_radius(delta)
 
 
 def _distributed(out: Path, st: PaperSettings, say) -> list[dict]:
