@@ -183,7 +183,7 @@ def voronoi_polygon(p, rel, bounds):
     box_c = [-y0, x1, y1, -x0]
     if len(rel) == 0:
         return poly, labs, (box_n, box_c)
-    poly, labs, used, sel = clip_by_neighbors(poly, labs, rel, coincident_radius(bounds))
+    poly, labs, sel = clip_by_neighbors(poly, labs, rel, coincident_radius(bounds))
     nrm = box_n + [(x, y) for x, y in sel]
     off = box_c + [0.5 * (x * x + y * y) for x, y in sel]
     return poly, labs, (nrm, off)
@@ -194,8 +194,8 @@ def clip_by_neighbors(poly, labs, rel, same):
     edge labels ``labs``) by the bisector half-plane of each neighbour ``rel`` (relative
     to p), nearest first; one within ``same`` of p is ignored.
 
-    Returns (poly, labs, used, sel): ``used`` the sorted indices of the neighbours whose
-    bisector bounds the result, ``sel`` their relative positions. The loop stops at the
+    Returns (poly, labs, sel): ``sel`` the relative positions of the neighbours whose
+    bisector bounds the result (in the order of their indices). The loop stops at the
     first neighbour farther than twice the polygon's reach (its bisector cannot cut it);
     the nearest ``_NEAREST_FIRST`` are sorted, the rest only when they may still cut."""
     n = len(rel)
@@ -232,7 +232,7 @@ def clip_by_neighbors(poly, labs, rel, same):
                 break
             poly, labs, cut = _clip_convex(poly, labs, nx, ny, 0.5 * dj, j)
             if not poly:  # (a polygon around p never empties: a guard, not a case)
-                return poly, labs, [], []
+                return poly, labs, []
             stale = stale or cut
         if stale:
             rad2 = max([x * x + y * y for x, y in poly])
@@ -244,7 +244,7 @@ def clip_by_neighbors(poly, labs, rel, same):
         rest = math.inf
     used = sorted({lab for lab in labs if lab >= 0})
     sel = rel[used].tolist() if pts is None else [pts[j] for j in used]
-    return poly, labs, used, sel
+    return poly, labs, sel
 
 
 def _clip_convex(poly, labs, nx, ny, c, label):
@@ -534,7 +534,7 @@ def convex_room_ring(env: Environment, p, rel):
         # p strictly inside: start from Q_delta itself (its edges run counter-clockwise)
         poly, labs = room, [OBSTACLE] * len(room)
         if len(rel):
-            poly, labs, _, _ = clip_by_neighbors(poly, labs, rel, coincident_radius(env.free_bounds))
+            poly, labs, _ = clip_by_neighbors(poly, labs, rel, coincident_radius(env.free_bounds))
         return np.array(poly, dtype=float).reshape(-1, 2), np.array(labs, dtype=int)
     poly, labs, _ = voronoi_polygon(p, rel, env.free_bounds)
     poly, labs = _wedge_clip(poly, labs, _wedges_at(env, p, on, tol))

@@ -113,7 +113,7 @@ def _step_of(packed: np.ndarray, commands=None) -> _Step:
 
 
 def _step_of_commands(cmds: list) -> _Step:
-    return _step_of(_packed(cmds), list(cmds))
+    return _step_of(_packed(cmds), cmds)
 
 
 def _slim_commands_of(problem: Problem, task) -> np.ndarray:
