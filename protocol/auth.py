@@ -319,6 +319,7 @@ class AuthCodec(Codec):
         self._disc = self.keys.discovery()
         self._me = keyring.me.encode()
         self._routes: dict[str, tuple] = {}
+        self._macs: dict[bytes, object] = {}
         #: payloads refused because of their tag (missing, malformed, wrong)
         self.rejected = 0
         #: messages sealed and opened (for the benchmark's per-message costs)
@@ -364,6 +365,23 @@ class AuthCodec(Codec):
             return WORLD, None
         return None, None
 
+    def _mac(self, secret: bytes, message: bytes) -> bytes:
+        """HMAC-SHA256 of ``message`` under ``secret``, from a keyed state made once per
+        key and copied per message.
+
+        ``hmac.digest`` looks the algorithm up in OpenSSL 3's provider store on every
+        call; in a running agent (other libraries' calls in between) that cost a median
+        of 25-70 us and a mean of ~100 us a message, against 5 us for a copy of a state
+        keyed once (measured in a 16-agent in-memory run: 20,421 tags). The keys are the
+        run key or this principal's pair keys, so the cache is bounded by the roster.
+        """
+        state = self._macs.get(secret)
+        if state is None:
+            state = self._macs[secret] = hmac.new(secret, digestmod=hashlib.sha256)
+        h = state.copy()
+        h.update(message)
+        return h.digest()
+
     def _context(self, scheme: bytes, key: str, author: bytes, to: bytes, body: bytes) -> bytes:
         return b"".join((_DOMAIN, scheme, b"\0", key.encode(), b"\0", author, b"\0", to, b"\0",
                          body))
@@ -379,13 +397,12 @@ class AuthCodec(Codec):
             recipient = _principal(to)
         if ring.scheme == "run":
             scheme, rec = b"r", b"*"
-            tag = hmac.digest(ring.run_key, self._context(scheme, key, self._me, rec, body), "sha256")
+            tag = self._mac(ring.run_key, self._context(scheme, key, self._me, rec, body))
         else:
             k = ring.pair_key(me, recipient) if recipient is not None else None
             if k is not None:
                 scheme = b"p"
-                tag = hmac.digest(k, self._context(scheme, key, self._me, recipient.encode(), body),
-                                  "sha256")
+                tag = self._mac(k, self._context(scheme, key, self._me, recipient.encode(), body))
             else:
                 if ring.signing is None:
                     raise ValueError(f"{me!r} holds no signing key")
@@ -431,14 +448,14 @@ class AuthCodec(Codec):
             raise self._fail(f"{author!r} may not write on {key}")
         a = author.encode()
         if ring.scheme == "run":
-            ok = scheme == b"r" and hmac.compare_digest(text, _b64(hmac.digest(
-                ring.run_key, self._context(b"r", key, a, b"*", body), "sha256")))
+            ok = scheme == b"r" and hmac.compare_digest(text, _b64(self._mac(
+                ring.run_key, self._context(b"r", key, a, b"*", body))))
         elif scheme == b"p":
             if recipient is None:  # a discovery reply: for the querier, us
                 recipient = ring.me
             k = ring.pair_key(author, recipient)
-            ok = k is not None and hmac.compare_digest(text, _b64(hmac.digest(
-                k, self._context(b"p", key, a, recipient.encode(), body), "sha256")))
+            ok = k is not None and hmac.compare_digest(text, _b64(self._mac(
+                k, self._context(b"p", key, a, recipient.encode(), body))))
         elif scheme == b"s":
             pub = ring.public.get(author)
             ok = False

@@ -55,6 +55,26 @@ def test_a_sealed_message_opens_for_its_recipient_and_observers(secrets_):
     assert strip(data) == m.encode(_pos())                         # the body, byte for byte
 
 
+def test_the_tag_is_hmac_sha256_of_the_documented_context(secrets_):
+    # computed here with hmac.digest, independently of the codec's cached keyed states,
+    # for several messages under the same key (a stale state would show on the second)
+    import base64
+    import hmac
+
+    c = _codecs(secrets_)
+    ring = secrets_.keyring(1)
+    key = KEYS.pos(2, 1)
+    for tick in (3, 4, 5):
+        data = c[1].encode(_pos(tick=tick), key=key)
+        body = m.encode(_pos(tick=tick))
+        scheme, to = (b"r", b"*") if ring.scheme == "run" else (b"p", b"2")
+        secret = ring.run_key if ring.scheme == "run" else ring.pair_key("1", "2")
+        context = b"viscover auth/1\0" + scheme + b"\0" + key.encode() + b"\0" + b"1\0" + \
+            to + b"\0" + body
+        tag = base64.urlsafe_b64encode(hmac.digest(secret, context, "sha256")).rstrip(b"=")
+        assert json.loads(data)["auth"] == (scheme + b"1:" + tag).decode()
+
+
 @pytest.mark.parametrize("at", [0, 10, 40, 80, -30, -3])
 def test_a_tampered_byte_is_refused(secrets_, at):
     c = _codecs(secrets_)
