@@ -180,7 +180,9 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
     each end it touches (a position: its sender, its recipient and the recorder; any
     other: two), beside the in-process step's own time, spread over ``cores``. No
     runtime that sends these messages over this bus can be faster than that here (the
-    router's own CPU is left out, so it is a lower bound)."""
+    router's own CPU is left out, so it is a lower bound). Measured bound: the agents'
+    zenoh threads (their messaging, as it costs in a running swarm, not in a ping-pong)
+    and their cells, spread over ``cores``, against the in-process step."""
     per_end = (floor["cpu_us_per_roundtrip_ping"] + floor["cpu_us_per_roundtrip_pong"]) / 4.0
     other = row["msgs_per_tick"] - row["pos_msgs_per_tick"]
     bus_us = (3 * row["pos_msgs_per_tick"] + 2 * other) * per_end
@@ -189,8 +191,13 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
     c = row.get("agent_cpu_us_per_tick") or {}
     agents = c.get("cpu", 0.0) * row["agents"]
     world = row.get("world_cpu_us_per_tick")  # None: worldsim left no profile
+    # measured in this run: what the agents' zenoh threads and their cells cost, with
+    # nothing of the core, of worldsim or of the router
+    bound_us = (c.get("messaging", 0.0) + c.get("cell", 0.0)) * row["agents"]
     return {"per_end_us": per_end, "bus_floor_us_per_tick": bus_us, "in_process_step_us": step_us,
-            "floor_ratio": floor_ratio, "agents_us_per_tick": agents, "world_us_per_tick": world,
+            "floor_ratio": floor_ratio, "bus_and_cells_us_per_tick": bound_us,
+            "bus_and_cells_ratio": bound_us / cores / step_us,
+            "agents_us_per_tick": agents, "world_us_per_tick": world,
             "launcher_us_per_tick": row["launcher_cpu_us_per_tick"],
             "tick_us": 1e6 / row["distributed_steps_per_s"], "cores": cores}
 
@@ -208,7 +215,11 @@ def describe_budget(row: dict, b: dict) -> list[str]:
             f"({row['pos_msgs_per_tick']:.0f} positions: 3 ends each, the rest 2) x "
             f"{b['per_end_us']:.0f} us = {b['bus_floor_us_per_tick'] / 1e3:.1f} ms of CPU beside the "
             f"in-process step's {b['in_process_step_us'] / 1e3:.1f} ms: no runtime sending these "
-            f"messages runs faster than {b['floor_ratio']:.2f}x in-process here"]
+            f"messages runs faster than {b['floor_ratio']:.2f}x in-process here",
+            f"       measured bound: the agents' zenoh threads and cells alone, {row['agents']} x "
+            f"(messaging + cell) = {b['bus_and_cells_us_per_tick'] / 1e3:.1f} ms of CPU per tick, "
+            f"are {b['bus_and_cells_ratio']:.2f}x the in-process step on {b['cores']} cores, before "
+            f"any decoding or deciding, worldsim or the router"]
 
 
 def _auth_cost(rows: list[dict]) -> list[str]:

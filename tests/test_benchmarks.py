@@ -21,15 +21,19 @@ def test_the_floor_estimate_counts_every_end_a_message_touches():
     # an in-process step of 4 ms, on 2 cores: (4 + (30 + 12) * 0.05) / 2 / 4 = 0.7625
     row = {"agents": 2, "msgs_per_tick": 16.0, "pos_msgs_per_tick": 10.0,
            "in_process_steps_per_s": 250.0, "distributed_steps_per_s": 50.0,
-           "agent_cpu_us_per_tick": {"cpu": 3000.0}, "world_cpu_us_per_tick": 2000.0,
+           "agent_cpu_us_per_tick": {"cpu": 3000.0, "messaging": 900.0, "cell": 700.0},
+           "world_cpu_us_per_tick": 2000.0,
            "launcher_cpu_us_per_tick": 1000.0}
     b = budget(row, {"cpu_us_per_roundtrip_ping": 100.0, "cpu_us_per_roundtrip_pong": 100.0}, 2)
     assert b["per_end_us"] == 50.0 and b["bus_floor_us_per_tick"] == pytest.approx(2100.0)
     assert b["floor_ratio"] == pytest.approx((4000.0 + 2100.0) / 2 / 4000.0)
     assert b["agents_us_per_tick"] == 6000.0 and b["tick_us"] == pytest.approx(20000.0)
-    measured, floor = describe_budget(row, b)
+    measured, floor, bound = describe_budget(row, b)
     assert "= 9.0 ms on 2 cores" in measured and "20.0 ms of wall time" in measured
     assert "faster than 0.76x" in floor
+    # the agents' zenoh threads and cells: 2 x (0.9 + 0.7) ms on 2 cores against 4 ms
+    assert b["bus_and_cells_ratio"] == pytest.approx(2 * 1600.0 / 2 / 4000.0)
+    assert "= 3.2 ms of CPU per tick" in bound and "are 0.40x the in-process step" in bound
 
 
 @pytest.mark.integration
