@@ -20,7 +20,9 @@ speeds; ``--auth agent|run|off`` runs one.
 from __future__ import annotations
 
 import json
+import os
 import statistics
+import threading
 import tempfile
 import time
 from pathlib import Path
@@ -46,8 +48,25 @@ def _proc_kb(pid: int, path: str, field: str) -> int:
     return 0
 
 
+def _threads_cpu_s(exclude: int) -> float:
+    """CPU seconds of this process's threads other than ``exclude`` (a native thread id):
+    here the embedded router's (zenoh's runtime threads), from /proc."""
+    total = 0
+    for tid in os.listdir("/proc/self/task"):
+        if int(tid) == exclude:
+            continue
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / os.sysconf("SC_CLK_TCK")
+
+
 def _rss_kb(pid: int) -> int:
-    return _proc_kb(pid, "status", "VmRSS:")
+    """The process's peak resident set so far (VmHWM)."""
+    return _proc_kb(pid, "status", "VmHWM:")
 
 
 def _pss_kb(pid: int) -> int:
@@ -102,7 +121,8 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
     path = tmp / f"swarm{n}.json"
     path.write_text(json.dumps(d))
     pb = parse_scenario(d)
-    inproc_runs, dist_runs, rss, pss, cpu, world, launcher = [], [], [], [], [], [], []
+    inproc_runs, dist_runs, rss, pss, cpu, world, world_bus, launcher, router = \
+        [], [], [], [], [], [], [], [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
         simulate(pb, steps=steps)
@@ -115,12 +135,21 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
                                    world_args=["--profile-out", str(wprof)],
                                    insecure=insecure, key_scheme=key_scheme), n)
         c0 = time.process_time()  # this process hosts the router
+        main_tid = threading.main_thread().native_id
+        r0 = _threads_cpu_s(main_tid)
         with launch:
+            # the peak RSS is the kernel's (VmHWM): read every half second; PSS walks
+            # every mapping (1 ms a read for an agent, 16 ms a pass at N = 16) so it is
+            # sampled every 2 s, to keep this loop out of the run it measures
+            polls = 0
             while launch.world.poll() is None:
                 rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
-                pss.append(max(_pss_kb(p.pid) for p in launch.agents.values()))
-                time.sleep(0.25)
+                if polls % 4 == 0:
+                    pss.append(max(_pss_kb(p.pid) for p in launch.agents.values()))
+                polls += 1
+                time.sleep(0.5)
             launcher_s = time.process_time() - c0
+            router_s = _threads_cpu_s(main_tid) - r0
             summary = launch.summary()
             if summary is None:
                 raise RuntimeError(f"the distributed run of {n} agents left no summary "
@@ -129,6 +158,7 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
         launch.cleanup()
         dist_runs.append((summary["ticks"] + 1) / summary["wall_time_s"])
         launcher.append(launcher_s / (summary["ticks"] + 1) * 1e6)
+        router.append(router_s / (summary["ticks"] + 1) * 1e6)
         for f in prof.values():
             try:
                 cpu.append(json.loads(f.read_text()))
@@ -137,6 +167,7 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
         try:
             w = json.loads(wprof.read_text())
             world.append(w["cpu_s"] / max(w["ticks"], 1) * 1e6)
+            world_bus.append((w["cpu_s"] - w["main_s"]) / max(w["ticks"], 1) * 1e6)
         except (OSError, ValueError, KeyError):
             pass
     inproc, dist = statistics.median(inproc_runs), statistics.median(dist_runs)
@@ -146,7 +177,9 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
     return {"agents": n, "ticks": ticks, "distributed_steps_per_s": dist,
             "msgs_per_tick": len(log.records) / ticks, "pos_msgs_per_tick": len(pos) / ticks,
             "world_cpu_us_per_tick": statistics.median(world) if world else None,
+            "world_threads_cpu_us_per_tick": statistics.median(world_bus) if world_bus else None,
             "launcher_cpu_us_per_tick": statistics.median(launcher),
+            "router_cpu_us_per_tick": statistics.median(router),
             "in_process_steps_per_s": inproc, "slowdown": inproc / dist,
             "pos_msgs_per_agent_tick": len(pos) / n / ticks,
             "pos_bytes_per_agent_tick": sum(len(r.data) for r in pos) / n / ticks,
@@ -180,9 +213,10 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
     each end it touches (a position: its sender, its recipient and the recorder; any
     other: two), beside the in-process step's own time, spread over ``cores``. No
     runtime that sends these messages over this bus can be faster than that here (the
-    router's own CPU is left out, so it is a lower bound). Measured bound: the agents'
-    zenoh threads (their messaging, as it costs in a running swarm, not in a ping-pong)
-    and their cells, spread over ``cores``, against the in-process step."""
+    router's own CPU is left out, so it is a lower bound). Measured bound: the bus as it
+    costs in the running swarm, not in a ping-pong (the agents' zenoh threads,
+    worldsim's threads but its main one, the router's threads) and the agents' cells,
+    spread over ``cores``, against the in-process step."""
     per_end = (floor["cpu_us_per_roundtrip_ping"] + floor["cpu_us_per_roundtrip_pong"]) / 4.0
     other = row["msgs_per_tick"] - row["pos_msgs_per_tick"]
     bus_us = (3 * row["pos_msgs_per_tick"] + 2 * other) * per_end
@@ -191,9 +225,11 @@ def budget(row: dict, floor: dict, cores: int) -> dict:
     c = row.get("agent_cpu_us_per_tick") or {}
     agents = c.get("cpu", 0.0) * row["agents"]
     world = row.get("world_cpu_us_per_tick")  # None: worldsim left no profile
-    # measured in this run: what the agents' zenoh threads and their cells cost, with
-    # nothing of the core, of worldsim or of the router
-    bound_us = (c.get("messaging", 0.0) + c.get("cell", 0.0)) * row["agents"]
+    # measured in this run: what the bus (the agents' zenoh threads, worldsim's threads
+    # other than its main one: zenoh's and the recorder's writer, the router's threads)
+    # and the agents' cells cost, with nothing of the cores' decoding and deciding
+    bound_us = (c.get("messaging", 0.0) + c.get("cell", 0.0)) * row["agents"] + \
+        (row.get("world_threads_cpu_us_per_tick") or 0.0) + (row.get("router_cpu_us_per_tick") or 0.0)
     return {"per_end_us": per_end, "bus_floor_us_per_tick": bus_us, "in_process_step_us": step_us,
             "floor_ratio": floor_ratio, "bus_and_cells_us_per_tick": bound_us,
             "bus_and_cells_ratio": bound_us / cores / step_us,
@@ -216,10 +252,14 @@ def describe_budget(row: dict, b: dict) -> list[str]:
             f"{b['per_end_us']:.0f} us = {b['bus_floor_us_per_tick'] / 1e3:.1f} ms of CPU beside the "
             f"in-process step's {b['in_process_step_us'] / 1e3:.1f} ms: no runtime sending these "
             f"messages runs faster than {b['floor_ratio']:.2f}x in-process here",
-            f"       measured bound: the agents' zenoh threads and cells alone, {row['agents']} x "
-            f"(messaging + cell) = {b['bus_and_cells_us_per_tick'] / 1e3:.1f} ms of CPU per tick, "
-            f"are {b['bus_and_cells_ratio']:.2f}x the in-process step on {b['cores']} cores, before "
-            f"any decoding or deciding, worldsim or the router"]
+            f"       measured bound: the agents' zenoh threads and cells, {row['agents']} x "
+            f"(messaging + cell), + worldsim's other threads (zenoh's, the recorder's callbacks "
+            f"and writer) "
+            f"{(row.get('world_threads_cpu_us_per_tick') or 0.0) / 1e3:.1f} ms + the router's threads "
+            f"{(row.get('router_cpu_us_per_tick') or 0.0) / 1e3:.1f} ms = "
+            f"{b['bus_and_cells_us_per_tick'] / 1e3:.1f} ms of CPU per tick, are "
+            f"{b['bus_and_cells_ratio']:.2f}x the in-process step on {b['cores']} cores, before "
+            f"any of the cores' decoding and deciding"]
 
 
 def _auth_cost(rows: list[dict]) -> list[str]:

@@ -22,7 +22,8 @@ def test_the_floor_estimate_counts_every_end_a_message_touches():
     row = {"agents": 2, "msgs_per_tick": 16.0, "pos_msgs_per_tick": 10.0,
            "in_process_steps_per_s": 250.0, "distributed_steps_per_s": 50.0,
            "agent_cpu_us_per_tick": {"cpu": 3000.0, "messaging": 900.0, "cell": 700.0},
-           "world_cpu_us_per_tick": 2000.0,
+           "world_cpu_us_per_tick": 2000.0, "world_threads_cpu_us_per_tick": 500.0,
+           "router_cpu_us_per_tick": 300.0,
            "launcher_cpu_us_per_tick": 1000.0}
     b = budget(row, {"cpu_us_per_roundtrip_ping": 100.0, "cpu_us_per_roundtrip_pong": 100.0}, 2)
     assert b["per_end_us"] == 50.0 and b["bus_floor_us_per_tick"] == pytest.approx(2100.0)
@@ -31,9 +32,10 @@ def test_the_floor_estimate_counts_every_end_a_message_touches():
     measured, floor, bound = describe_budget(row, b)
     assert "= 9.0 ms on 2 cores" in measured and "20.0 ms of wall time" in measured
     assert "faster than 0.76x" in floor
-    # the agents' zenoh threads and cells: 2 x (0.9 + 0.7) ms on 2 cores against 4 ms
-    assert b["bus_and_cells_ratio"] == pytest.approx(2 * 1600.0 / 2 / 4000.0)
-    assert "= 3.2 ms of CPU per tick" in bound and "are 0.40x the in-process step" in bound
+    # the agents' zenoh threads and cells, 2 x (0.9 + 0.7) ms, worldsim's other threads
+    # 0.5 ms, the router's 0.3 ms: 4.0 ms on 2 cores against 4 ms
+    assert b["bus_and_cells_ratio"] == pytest.approx((2 * 1600.0 + 800.0) / 2 / 4000.0)
+    assert "= 4.0 ms of CPU per tick" in bound and "are 0.50x the in-process step" in bound
 
 
 @pytest.mark.integration
@@ -51,5 +53,9 @@ def test_a_small_distributed_benchmark_counts_what_the_mcap_holds(tmp_path):
     assert r["pos_msgs_per_tick"] == pytest.approx(4 * r["pos_msgs_per_agent_tick"])
     # the CPU of the steady state (after tick 0 for agents, tick 1 for worldsim)
     assert r["world_cpu_us_per_tick"] > 0 and r["launcher_cpu_us_per_tick"] > 0
+    assert 0 < r["world_threads_cpu_us_per_tick"] < r["world_cpu_us_per_tick"]
+    # the router's threads are part of the launcher's process (read from /proc in clock
+    # ticks of 10 ms: a run this short may show none)
+    assert 0 <= r["router_cpu_us_per_tick"] <= r["launcher_cpu_us_per_tick"]
     c = r["agent_cpu_us_per_tick"]
     assert c["agents"] == 8 and c["cpu"] >= c["cell"] > 0
