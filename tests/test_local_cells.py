@@ -267,6 +267,25 @@ def test_edges_in_box_finds_every_edge_geos_finds():
         assert set(ref.tolist()) <= set(env.edges_in_box(x0, y0, x0 + w, y0 + h).tolist())
 
 
+def test_the_box_filter_and_the_strtree_find_the_same_edges(monkeypatch):
+    import viscover.geometry.environment as environment
+
+    env = parse_scenario(swarm_scenario(256, layout="square", seed=2)).env
+    assert environment.INDEX_MIN_EDGES < env.n_edges <= environment.TREE_MIN_EDGES
+    rng = np.random.default_rng(3)
+    minx, miny, maxx, maxy = env.free.bounds
+    boxes = [(x0, y0, x0 + w, y0 + h) for (x0, y0), (w, h) in
+             zip(rng.uniform([minx, miny], [maxx, maxy], (60, 2)), rng.uniform(0.0, 6.0, (60, 2)))]
+    # boxes that touch an edge's box at exactly a vertex are found by both
+    boxes += [(float(x), float(y), float(x) + 1.0, float(y) + 1.0) for x, y in env.edge_a[:20]]
+    by_filter = [env.edges_in_box(*b).tolist() for b in boxes]
+    assert "tree" not in env._cache
+    monkeypatch.setattr(environment, "TREE_MIN_EDGES", 0)
+    assert [env.edges_in_box(*b).tolist() for b in boxes] == by_filter
+    assert "tree" in env._cache
+    assert sum(map(len, by_filter)) > 0
+
+
 def test_small_maps_build_no_index():
     env = build_environment([(0, 0), (4, 0), (4, 4), (0, 4)], [[(1, 1), (2, 1), (2, 2)]], delta=0.1)
     assert env.n_edges <= 128
