@@ -286,8 +286,11 @@ def _targets(rows: list[dict]) -> list[str]:
     at16 = [r for r in rows if r["agents"] == 16]
     if at16:
         x = at16[0]["slowdown"]
+        bound = (at16[0].get("budget") or {}).get("bus_and_cells_ratio")
+        why = "" if bound is None else \
+            f" (the measured bound alone, bus and cells: {bound:.2f}x)"
         out.append(f"target: N=16 distributed <= 2.0x in-process: {x:.2f}x, "
-                   f"{'met' if x <= 2.0 else 'MISSED'}")
+                   f"{'met' if x <= 2.0 else 'MISSED'}{why}")
     if rows:
         mb = max(r["agent_rss_mb_peak"] for r in rows)
         out.append(f"target: agent RSS <= 60 MB: {mb:.0f} MB, {'met' if mb <= 60 else 'MISSED'}")

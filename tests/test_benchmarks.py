@@ -13,6 +13,8 @@ def test_targets_say_met_or_missed_from_the_measured_numbers():
     assert lines[1].endswith("61 MB, MISSED")
     assert _targets([{"agents": 8, "slowdown": 2.0, "agent_rss_mb_peak": 59.0}]) == [
         "target: agent RSS <= 60 MB: 59 MB, met"]
+    rows[1]["budget"] = {"bus_and_cells_ratio": 2.5}
+    assert _targets(rows)[0].endswith("1.40x, met (the measured bound alone, bus and cells: 2.50x)")
 
 
 def test_the_floor_estimate_counts_every_end_a_message_touches():
