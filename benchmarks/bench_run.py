@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 import statistics
-import threading
 import tempfile
 import time
 from pathlib import Path
@@ -48,20 +47,54 @@ def _proc_kb(pid: int, path: str, field: str) -> int:
     return 0
 
 
-def _threads_cpu_s(exclude: int) -> float:
-    """CPU seconds of this process's threads other than ``exclude`` (a native thread id):
-    here the embedded router's (zenoh's runtime threads), from /proc."""
-    total = 0
+#: Name prefixes of zenoh's runtime threads (tokio pools: app, net, acceptor, tx, rx).
+ZENOH_THREADS = ("app-", "net-", "acc-", "tx-", "rx-")
+
+
+def zenoh_threads_cpu_ns(prefixes=ZENOH_THREADS) -> dict[int, int]:
+    """{thread id: CPU nanoseconds} of this process's threads whose name starts with one
+    of ``prefixes`` (here: the embedded router's), from /proc (``schedstat``: ns;
+    ``stat``'s clock ticks of 10 ms where the kernel keeps no schedstat)."""
+    out = {}
     for tid in os.listdir("/proc/self/task"):
-        if int(tid) == exclude:
-            continue
+        base = f"/proc/self/task/{tid}/"
         try:
-            with open(f"/proc/self/task/{tid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
+            with open(base + "comm") as f:
+                if not f.read().startswith(prefixes):
+                    continue
+            try:
+                with open(base + "schedstat") as f:
+                    out[int(tid)] = int(f.read().split()[0])
+            except OSError:
+                with open(base + "stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                ticks = int(fields[11]) + int(fields[12])  # utime, stime
+                out[int(tid)] = ticks * 10**9 // os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
             continue  # gone meanwhile
-        total += int(fields[11]) + int(fields[12])  # utime, stime
-    return total / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def cpu_delta_s(before: dict[int, int], after: dict[int, int]) -> float:
+    """CPU seconds the threads of ``after`` spent since ``before`` (a thread new since
+    then counts whole, as does one whose id was reused; one gone since is left out: a
+    lower bound)."""
+    total = 0
+    for tid, ns in after.items():
+        was = before.get(tid, 0)
+        total += ns - was if ns >= was else ns  # less than before: a new thread, same id
+    return total / 1e9
+
+
+def steady_router_s(samples: list[tuple[float, dict[int, int]]]) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) of the router's threads over the second half of the
+    polled samples (time, {tid: ns}): the start-up (17 sessions connecting, their
+    declarations and tokens) left out, as the agents' and worldsim's own marks leave it."""
+    if len(samples) < 2:
+        return 0.0, 0.0
+    end_t, end = samples[-1]
+    mid_t, mid = min(samples[:-1], key=lambda s: abs(s[0] - 0.5 * (samples[0][0] + end_t)))
+    return cpu_delta_s(mid, end), end_t - mid_t
 
 
 def _rss_kb(pid: int) -> int:
@@ -135,21 +168,21 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
                                    world_args=["--profile-out", str(wprof)],
                                    insecure=insecure, key_scheme=key_scheme), n)
         c0 = time.process_time()  # this process hosts the router
-        main_tid = threading.main_thread().native_id
-        r0 = _threads_cpu_s(main_tid)
         with launch:
             # the peak RSS is the kernel's (VmHWM): read every half second; PSS walks
             # every mapping (1 ms a read for an agent, 16 ms a pass at N = 16) so it is
-            # sampled every 2 s, to keep this loop out of the run it measures
-            polls = 0
+            # read every second (not at once: the agents are still starting), to keep
+            # this loop out of the run it measures
+            polls, router_samples = 0, []
             while launch.world.poll() is None:
                 rss.append(max(_rss_kb(p.pid) for p in launch.agents.values()))
-                if polls % 4 == 0:
+                if polls % 2 == 1:
                     pss.append(max(_pss_kb(p.pid) for p in launch.agents.values()))
+                router_samples.append((time.monotonic(), zenoh_threads_cpu_ns()))
                 polls += 1
                 time.sleep(0.5)
             launcher_s = time.process_time() - c0
-            router_s = _threads_cpu_s(main_tid) - r0
+            router_s, router_wall = steady_router_s(router_samples)
             summary = launch.summary()
             if summary is None:
                 raise RuntimeError(f"the distributed run of {n} agents left no summary "
@@ -158,7 +191,9 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
         launch.cleanup()
         dist_runs.append((summary["ticks"] + 1) / summary["wall_time_s"])
         launcher.append(launcher_s / (summary["ticks"] + 1) * 1e6)
-        router.append(router_s / (summary["ticks"] + 1) * 1e6)
+        tick_rate = (summary["ticks"] + 1) / summary["wall_time_s"]
+        if router_wall > 0:
+            router.append(router_s / (router_wall * tick_rate) * 1e6)
         for f in prof.values():
             try:
                 cpu.append(json.loads(f.read_text()))
@@ -179,7 +214,7 @@ def bench_n(n: int, steps: int, tmp: Path, repeat: int = 1, *, insecure: bool = 
             "world_cpu_us_per_tick": statistics.median(world) if world else None,
             "world_threads_cpu_us_per_tick": statistics.median(world_bus) if world_bus else None,
             "launcher_cpu_us_per_tick": statistics.median(launcher),
-            "router_cpu_us_per_tick": statistics.median(router),
+            "router_cpu_us_per_tick": statistics.median(router) if router else None,
             "in_process_steps_per_s": inproc, "slowdown": inproc / dist,
             "pos_msgs_per_agent_tick": len(pos) / n / ticks,
             "pos_bytes_per_agent_tick": sum(len(r.data) for r in pos) / n / ticks,

@@ -214,6 +214,10 @@ class Environment:
         if n <= INDEX_MIN_EDGES:
             return np.arange(n)
         if n <= TREE_MIN_EDGES:
+            if x0 > x1:  # a box given corner to corner either way, as shapely.box takes it
+                x0, x1 = x1, x0
+            if y0 > y1:
+                y0, y1 = y1, y0
             bx0, by0, bx1, by1 = self._edge_boxes()
             hit = bx0 <= x1
             hit &= bx1 >= x0

@@ -76,6 +76,9 @@ _MARK = b',"auth":"'
 MAX_SEALED = m.MAX_PAYLOAD + 256
 #: ... except a view (lu's second exchange), which may carry a large visibility polygon.
 MAX_SEALED_VIEW = m.VIEW_PAYLOAD + 256
+#: Keyed HMAC states an AuthCodec keeps (~1 KB each; a run's agent uses a handful, the
+#: recorder one per pair that talks).
+MAC_CACHE = 16384
 _DOMAIN = b"viscover auth/1\0"
 
 
@@ -373,14 +376,38 @@ class AuthCodec(Codec):
         call; in a running agent (other libraries' calls in between) that cost a median
         of 25-70 us and a mean of ~100 us a message, against 5 us for a copy of a state
         keyed once (measured in a 16-agent in-memory run: 20,421 tags). The keys are the
-        run key or this principal's pair keys, so the cache is bounded by the roster.
+        run key or the pair keys of tags that verified (see :meth:`_verifies`), at most
+        ``MAC_CACHE`` of them.
         """
         state = self._macs.get(secret)
         if state is None:
-            state = self._macs[secret] = hmac.new(secret, digestmod=hashlib.sha256)
+            state = self._keyed(secret)
         h = state.copy()
         h.update(message)
         return h.digest()
+
+    def _keyed(self, secret: bytes, *, keep: bool = True):
+        state = hmac.new(secret, digestmod=hashlib.sha256)
+        if keep:
+            if len(self._macs) >= MAC_CACHE:
+                self._macs.clear()  # a bound, not a policy: a run's pairs fit many times
+            self._macs[secret] = state
+        return state
+
+    def _verifies(self, secret: bytes, message: bytes, text: bytes) -> bool:
+        """Whether ``text`` is the base64 tag of ``message`` under ``secret``. A key's
+        state is cached only once a tag verified under it: forged tags on made-up
+        pairs must not grow the cache."""
+        state = self._macs.get(secret)
+        fresh = state is None
+        if fresh:
+            state = self._keyed(secret, keep=False)
+        h = state.copy()
+        h.update(message)
+        ok = hmac.compare_digest(text, _b64(h.digest()))
+        if ok and fresh:
+            self._keyed(secret)
+        return ok
 
     def _context(self, scheme: bytes, key: str, author: bytes, to: bytes, body: bytes) -> bytes:
         return b"".join((_DOMAIN, scheme, b"\0", key.encode(), b"\0", author, b"\0", to, b"\0",
@@ -448,14 +475,14 @@ class AuthCodec(Codec):
             raise self._fail(f"{author!r} may not write on {key}")
         a = author.encode()
         if ring.scheme == "run":
-            ok = scheme == b"r" and hmac.compare_digest(text, _b64(self._mac(
-                ring.run_key, self._context(b"r", key, a, b"*", body))))
+            ok = scheme == b"r" and self._verifies(
+                ring.run_key, self._context(b"r", key, a, b"*", body), text)
         elif scheme == b"p":
             if recipient is None:  # a discovery reply: for the querier, us
                 recipient = ring.me
-            k = ring.pair_key(author, recipient)
-            ok = k is not None and hmac.compare_digest(text, _b64(self._mac(
-                k, self._context(b"p", key, a, recipient.encode(), body))))
+            k = ring.pair_key(author, recipient) if ring.known(recipient) else None
+            ok = k is not None and self._verifies(
+                k, self._context(b"p", key, a, recipient.encode(), body), text)
         elif scheme == b"s":
             pub = ring.public.get(author)
             ok = False

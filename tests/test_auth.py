@@ -75,6 +75,20 @@ def test_the_tag_is_hmac_sha256_of_the_documented_context(secrets_):
         assert json.loads(data)["auth"] == (scheme + b"1:" + tag).decode()
 
 
+def test_forged_tags_leave_no_keyed_state_behind(secrets_):
+    # the observer holds every pair key: a tag for the wrong pair, or for a recipient
+    # outside the roster, is refused and caches nothing
+    c = _codecs(secrets_)
+    obs = c["o"]
+    good = c[1].encode(_pos(), key=KEYS.pos(2, 1))
+    obs.open(good, key=KEYS.pos(2, 1))
+    kept = len(obs._macs)
+    for to in [0, 3, 4, 99, 1000]:
+        with pytest.raises(AuthError):
+            obs.open(good, key=KEYS.pos(to, 1))
+    assert len(obs._macs) == kept
+
+
 @pytest.mark.parametrize("at", [0, 10, 40, 80, -30, -3])
 def test_a_tampered_byte_is_refused(secrets_, at):
     c = _codecs(secrets_)

@@ -1,8 +1,14 @@
 """The distributed benchmark's bookkeeping (its speeds are printed, never asserted)."""
 
+import ctypes
+import threading
+import time
+
 import pytest
 
-from viscover.benchmarks.bench_run import _targets, bench_n, budget, describe_budget
+from viscover.benchmarks.bench_run import (_targets, bench_n, budget, cpu_delta_s,
+                                           describe_budget, steady_router_s,
+                                           zenoh_threads_cpu_ns)
 
 
 def test_targets_say_met_or_missed_from_the_measured_numbers():
@@ -40,6 +46,52 @@ def test_the_floor_estimate_counts_every_end_a_message_touches():
     assert "= 4.0 ms of CPU per tick" in bound and "are 0.50x the in-process step" in bound
 
 
+def _burn(seconds: float) -> None:
+    t = time.thread_time()
+    while time.thread_time() - t < seconds:
+        pass
+
+
+def test_the_router_threads_are_told_apart_by_name_and_counted_by_their_own_clock():
+    # a side thread named like one of zenoh's burns 0.3 s of CPU while the main thread
+    # burns as much: only the side thread's shows
+    libc = ctypes.CDLL(None, use_errno=True)
+    ready, go, done, release = (threading.Event() for _ in range(4))
+
+    def side():
+        libc.prctl(15, b"tx-bench-test", 0, 0, 0)  # PR_SET_NAME: this thread's comm
+        ready.set()
+        go.wait(5)
+        _burn(0.3)
+        done.set()
+        release.wait(10)  # alive until it has been read
+
+    th = threading.Thread(target=side, daemon=True)
+    th.start()
+    assert ready.wait(5)
+    before = zenoh_threads_cpu_ns(("tx-bench-test",))
+    go.set()
+    _burn(0.3)
+    assert done.wait(10)
+    after = zenoh_threads_cpu_ns(("tx-bench-test",))
+    release.set()
+    th.join(5)
+    assert len(after) == 1
+    assert 0.2 <= cpu_delta_s(before, after) <= 0.45
+
+
+def test_cpu_deltas_count_new_threads_whole_and_never_go_negative():
+    # thread 1 ran 1 s more, 2 is new (1 s), 3 is gone; a tid reused by a fresh thread
+    # (4: less than before) counts from 0
+    before = {1: 5 * 10**9, 3: 7 * 10**9, 4: 9 * 10**9}
+    after = {1: 6 * 10**9, 2: 10**9, 4: 2 * 10**9}
+    assert cpu_delta_s(before, after) == pytest.approx(1.0 + 1.0 + 2.0)
+    # the steady window: from the sample nearest the middle (t = 2) to the last (t = 4)
+    samples = [(t, {1: int(c * 1e9)}) for t, c in [(0, 0.0), (1, 3.0), (2, 3.5), (3, 4.0), (4, 4.5)]]
+    assert steady_router_s(samples) == (pytest.approx(1.0), 2)
+    assert steady_router_s(samples[:1]) == (0.0, 0.0)
+
+
 @pytest.mark.integration
 def test_a_small_distributed_benchmark_counts_what_the_mcap_holds(tmp_path):
     r = bench_n(4, 5, tmp_path, repeat=2)
@@ -56,8 +108,11 @@ def test_a_small_distributed_benchmark_counts_what_the_mcap_holds(tmp_path):
     # the CPU of the steady state (after tick 0 for agents, tick 1 for worldsim)
     assert r["world_cpu_us_per_tick"] > 0 and r["launcher_cpu_us_per_tick"] > 0
     assert 0 < r["world_threads_cpu_us_per_tick"] < r["world_cpu_us_per_tick"]
-    # the router's threads are part of the launcher's process (read from /proc in clock
-    # ticks of 10 ms: a run this short may show none)
-    assert 0 <= r["router_cpu_us_per_tick"] <= r["launcher_cpu_us_per_tick"]
+    # the router's threads are part of the launcher's process (its steady half: a run
+    # this short may have none)
+    assert r["router_cpu_us_per_tick"] is None or \
+        0 <= r["router_cpu_us_per_tick"] <= r["launcher_cpu_us_per_tick"]
+    # PSS counts an agent's shared libraries in part: well above a bare start-up's
+    assert r["agent_pss_mb_peak"] >= 0.3 * r["agent_rss_mb_peak"]
     c = r["agent_cpu_us_per_tick"]
     assert c["agents"] == 8 and c["cpu"] >= c["cell"] > 0

@@ -276,8 +276,11 @@ def test_the_box_filter_and_the_strtree_find_the_same_edges(monkeypatch):
     minx, miny, maxx, maxy = env.free.bounds
     boxes = [(x0, y0, x0 + w, y0 + h) for (x0, y0), (w, h) in
              zip(rng.uniform([minx, miny], [maxx, maxy], (60, 2)), rng.uniform(0.0, 6.0, (60, 2)))]
-    # boxes that touch an edge's box at exactly a vertex are found by both
+    # boxes that touch an edge's box at exactly a vertex are found by both, and boxes
+    # given from their other corners
     boxes += [(float(x), float(y), float(x) + 1.0, float(y) + 1.0) for x, y in env.edge_a[:20]]
+    boxes += [(x1, y1, x0, y0) for x0, y0, x1, y1 in boxes[:10]] + \
+        [(x0, y1, x1, y0) for x0, y0, x1, y1 in boxes[10:20]]
     by_filter = [env.edges_in_box(*b).tolist() for b in boxes]
     assert "tree" not in env._cache
     monkeypatch.setattr(environment, "TREE_MIN_EDGES", 0)

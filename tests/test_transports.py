@@ -118,13 +118,16 @@ def test_the_summaries_agree(both):
     # tile's queryable an agent has just left may still be matched at the router when a
     # query comes (zenoh undeclares asynchronously; the querier keeps one answer per
     # agent), so those counts may be a few above the memory bus's, never below
-    traffic = ("sent_msgs", "sent_bytes", "recv_msgs", "recv_bytes", "queries", "query_replies")
+    traffic = ("sent_msgs", "sent_bytes", "recv_msgs", "recv_bytes")
+    asked = ("queries", "query_replies")
     assert zs["agents"].keys() == ms["agents"].keys()
     for i, za in zs["agents"].items():
         ma = ms["agents"][i]
-        assert {k: v for k, v in za.items() if k not in traffic + ("per_peer",)} == \
-            {k: v for k, v in ma.items() if k not in traffic + ("per_peer",)}, i
+        assert {k: v for k, v in za.items() if k not in traffic + asked + ("per_peer",)} == \
+            {k: v for k, v in ma.items() if k not in traffic + asked + ("per_peer",)}, i
         for k in traffic:
-            assert ma[k] <= za[k] <= max(1.01 * ma[k], ma[k] + 2), (i, k, za[k], ma[k])
+            assert ma[k] <= za[k] <= 1.01 * ma[k], (i, k, za[k], ma[k])
+        for k in asked:
+            assert ma[k] <= za[k] <= ma[k] + max(2, 0.01 * ma[k]), (i, k, za[k], ma[k])
     # the transport, and the memory bus's virtual clock, exist on one side only
     assert set(zs) - {"transport"} == set(ms) - {"transport", "virtual_time_s"}
