@@ -116,16 +116,38 @@ def parse_retires(items) -> list[Retire]:
     return [parse_retire(s) for s in items or []]
 
 
-def check_spawns(env, spawns: list[Spawn]) -> None:
-    """Every spawn position inside Q_delta (named, with its distance)."""
+def check_spawns(env, spawns: list[Spawn], *, agents=(), steps: int | None = None) -> None:
+    """Every spawn position inside Q_delta (named, with its distance); with ``agents``
+    (the scenario's starts), none at tick 0 on a start or on another spawn of tick 0
+    (two agents on one point would share one cell for good, as the scenario refuses);
+    with ``steps``, no spawn after the run's last tick (it would never join)."""
+    import numpy as np
+
     from viscover.geometry.checks import InputError, check_agents
+    from viscover.geometry.local import coincident_radius
+
+    def spec(s):
+        return f"--spawn {s.tick}:{s.position[0]!r},{s.position[1]!r}"
 
     for s in spawns:
         try:
             check_agents(env, [s.position])
         except InputError as exc:
-            raise OptionError(f"--spawn {s.tick}:{s.position[0]!r},{s.position[1]!r}: "
-                              f"{exc.reason}") from None
+            raise OptionError(f"{spec(s)}: {exc.reason.replace('agent 0 at ', 'the point ', 1)}") \
+                from None
+        if steps is not None and s.tick > steps:
+            raise OptionError(f"{spec(s)}: tick {s.tick} is after the run's last tick ({steps}): "
+                              "the agent would never join")
+    same = coincident_radius(env.free.bounds)
+    taken = [(f"agent {i}'s start", np.asarray(p, float)) for i, p in enumerate(agents)]
+    for s in spawns:
+        if s.tick != 0:
+            continue
+        p = np.asarray(s.position, float)
+        for what, q in taken:
+            if float(np.hypot(*(p - q))) <= same:
+                raise OptionError(f"{spec(s)}: on {what}: the two would share one cell")
+        taken.append((f"another spawn of tick 0", p))
 
 
 def check_retires(retires: list[Retire], n_agents: int, *,

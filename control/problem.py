@@ -18,7 +18,7 @@ from viscover.geometry import Density, Environment, build_environment
 
 from .cliargs import UsageError, read_json
 from .options import density_of, weighs_nothing
-from viscover.geometry.checks import InputError, check_agents, check_region
+from viscover.geometry.checks import InputError, check_agents, check_delta, check_region
 from viscover.protocol.scenario import Scenario
 
 __all__ = ["ScenarioError", "Problem", "load_scenario", "parse_scenario", "prepare"]
@@ -93,6 +93,7 @@ def parse_scenario(data, *, source: str = "scenario") -> Problem:
 def prepare(scn: Scenario, *, source: str = "scenario") -> Problem:
     try:
         region = check_region(scn.boundary, scn.obstacles)
+        check_delta(scn.delta, region)
         env = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
                                 delta=scn.delta, arc_segments=scn.arc_segments)
         check_agents(env, scn.agents)

@@ -14,7 +14,7 @@ from shapely.validation import explain_validity
 from .environment import Environment
 from .local import COINCIDENT, coincident_radius
 
-__all__ = ["InputError", "check_ring", "check_region", "check_agents", "check_scale",
+__all__ = ["InputError", "check_ring", "check_region", "check_delta", "check_agents", "check_scale",
            "MAX_COORDINATE", "MAX_OFFSET_RATIO", "EXTENT_RANGE"]
 
 #: |x| and |y| of any vertex at most this (a georeferenced map, UTM say, is ~1e7)
@@ -29,6 +29,8 @@ MAX_OFFSET_RATIO = 1e6
 #: overflowed the moments, by 1e160 GEOS refused its own coordinates, by 1e-200 the
 #: area underflowed to zero)
 EXTENT_RANGE = (1e-6, 1e9)
+#: delta at least this fraction of the map's size (the geometry works to ~1e-9 of it)
+MIN_DELTA_RATIO = 1e-9
 
 
 class InputError(ValueError):
@@ -90,6 +92,18 @@ def check_scale(boundary, obstacles) -> None:
                                     f"{MAX_OFFSET_RATIO:g} times the map's size ({extent:.3g}): "
                                     "floats that far from 0 lose the precision the geometry "
                                     "needs; move the map's origin nearer")
+
+
+def check_delta(delta: float, region: Polygon) -> None:
+    """delta at least :data:`MIN_DELTA_RATIO` of the map's size: below it the contraction
+    is within float noise of Q itself and its clearance cannot be measured (measured: a
+    6 x 4 room with delta 1e-40 made the contraction fail after its 8 tries)."""
+    minx, miny, maxx, maxy = region.bounds
+    size = max(maxx - minx, maxy - miny)
+    if delta < MIN_DELTA_RATIO * size:
+        raise InputError("delta", f"{delta:g} is below {MIN_DELTA_RATIO:g} of the map's size "
+                                  f"({size:.3g}), finer than its coordinates resolve: give "
+                                  "delta in the map's units")
 
 
 def check_region(boundary, obstacles) -> Polygon:

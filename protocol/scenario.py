@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, field_validator, model_validator
 
 __all__ = [
     "Scenario", "DensityChange", "DensitySchedule", "UniformDensity", "GaussianMixtureDensity", "GaussianComponent",
@@ -42,6 +42,33 @@ Count = Annotated[int, Strict()]
 Point = tuple[Real, Real]
 
 
+#: The largest density value a scenario may ask for: phi times a cell's area and its
+#: squared extent must stay finite (coordinates are at most 1e12).
+MAX_DENSITY = 1e100
+
+
+#: Bidirectional overrides and isolates: printed, they reorder the text around them.
+_BIDI = frozenset("\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
+
+
+def _printable(v: str) -> str:
+    """No control characters (a newline or an escape sequence in a name printed by every
+    command could forge a line or recolour the terminal) and no bidi overrides."""
+    import unicodedata
+
+    for k, ch in enumerate(v):
+        if unicodedata.category(ch) == "Cc" or ch in _BIDI:
+            raise ValueError(f"character {k} ({ch!r}) is a control or bidi-override character; names are "
+                             "printed as they are")
+    return v
+
+
+def _not_huge(v: float) -> float:
+    if v > MAX_DENSITY:
+        raise ValueError(f"must be at most 1e100 ({v:g} would overflow the cell's moments)")
+    return v
+
+
 class UniformDensity(BaseModel):
     """phi(q) = 1 everywhere."""
 
@@ -55,7 +82,9 @@ class GaussianComponent(BaseModel):
     model_config = _STRICT
     mean: Point
     variance: tuple[Annotated[Real, Field(gt=0)], Annotated[Real, Field(gt=0)]]
-    peak: Annotated[Real, Field(ge=0, description="height; negative would allow phi < 0")]
+    peak: Annotated[Real, Field(ge=0, description="height; negative would allow phi < 0, and "
+                                                   "one above 1e100 would overflow the cell's "
+                                                   "moments"), AfterValidator(_not_huge)]
 
 
 class GaussianMixtureDensity(BaseModel):
@@ -63,7 +92,7 @@ class GaussianMixtureDensity(BaseModel):
 
     model_config = _STRICT
     kind: Literal["gaussian_mixture"]
-    base: Annotated[Real, Field(ge=0)] = 0.0
+    base: Annotated[Real, Field(ge=0), AfterValidator(_not_huge)] = 0.0
     components: list[GaussianComponent] = Field(default_factory=list)
 
     @model_validator(mode="after")
@@ -82,7 +111,7 @@ class Scenario(BaseModel):
 
     model_config = _STRICT
 
-    name: Annotated[str, Field(min_length=1, max_length=200)]
+    name: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_printable)]
     boundary: Annotated[list[Point], Field(min_length=3)]
     obstacles: list[Annotated[list[Point], Field(min_length=3)]] = Field(default_factory=list)
     delta: Annotated[Real, Field(gt=0, description="clearance delta of Q_delta")]

@@ -50,6 +50,19 @@ CASES = [
     ("infinite", '{"name":"x","boundary":[[0,0],[1e999,0],[1,1]],"delta":0.1,"agents":[[0.5,0.2]]}',
      "boundary[1][0]", "finite"),
     ("bad density kind", _with(density={"kind": "lognormal"}), "density", "kind"),
+    # a peak whose moments overflow (an agent crashed on NaN before): refused up front
+    ("huge peak", _with(density={"kind": "gaussian_mixture", "base": 0, "components": [
+        {"mean": [5, 5], "variance": [1, 1], "peak": 1e308}]}), "density.components[0].peak",
+     "at most 1e100"),
+    ("huge base", _with(density={"kind": "gaussian_mixture", "base": 1e200, "components": []}),
+     "density.base", "at most 1e100"),
+    # a clearance finer than the map's coordinates resolve (the contraction failed, exit 1)
+    ("delta below resolution", _with(delta=1e-40), "delta", "below 1e-09 of the map's size"),
+    ("delta denormal", _with(delta=1e-320), "delta", "below 1e-09 of the map's size"),
+    # names are printed by every command: no forged lines, escapes or reordering
+    ("newline in name", _with(name="a\nviscover: error: fake"), "name", "control"),
+    ("escape in name", _with(name="a\u001b[31mred"), "name", "control"),
+    ("bidi override in name", _with(name="abc\u202edef"), "name", "bidi-override"),
 ]
 
 
@@ -291,3 +304,8 @@ def test_a_density_schedule_follows_the_scenario_rules(tmp_path):
     with pytest.raises(OptionError, match="tick"):
         load_density_schedule(_schedule_file(tmp_path, '{"changes": [{"tick": "3", '
                                                        '"density": {"kind": "uniform"}}]}'))
+
+
+def test_a_small_delta_the_map_resolves_and_a_unicode_name_are_accepted(write_scenario, capsys):
+    path = write_scenario(_with(delta=1e-6, name="salle \u00e9t\u00e9 \u2014 \u65e5\u672c"))
+    assert main(["validate", str(path)]) == 0

@@ -290,7 +290,7 @@ def test_summary_gap_is_paired_per_start():
     (["--starts", "-3"], "--starts: must be an integer >= 1"),
     (["--steps", "0"], "--steps: must be an integer >= 1"),
     (["--workers", "0"], "--workers: must be an integer >= 1"),
-    (["--starts", "two"], "--starts: must be an integer >= 1, got 'two'"),
+    (["--starts", "two"], "--starts: must be an integer >= 1 and <= 100000, got 'two'"),
     (["--exact-step", "sometimes"], "--exact-step: invalid choice: 'sometimes'"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, says, capsys):

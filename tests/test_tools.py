@@ -225,3 +225,16 @@ def test_mcap_warnings_say_what_was_found_and_where(recorded, tmp_path, capsys):
     assert main(["replay", str(tmp_path / "cut.mcap")]) == 0
     err = capsys.readouterr().err
     assert "truncated at offset" in err and "Traceback" not in err
+
+
+def test_a_run_whose_agent_failed_exits_1_and_names_it(capsys):
+    # an agent that stopped on an internal error (1) or bad arguments (2) fails the run;
+    # one killed (negative status) or left after worldsim (3) is what the swarm survives
+    from viscover.tools.run_cli import _agents_failed
+
+    assert _agents_failed({"agent_exits": {"0": 0, "1": -9, "2": 3}}) == 0
+    assert capsys.readouterr().err == ""
+    assert _agents_failed({"agent_exits": {"0": 0, "2": 1, "10": 2}}) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "agents 2 (status 1), 10 (status 2) failed" in err
+    assert _agents_failed({}) == 0

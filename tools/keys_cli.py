@@ -43,7 +43,7 @@ def cmd_keys(args) -> int:
         raise CliError(f"--run must match [A-Za-z0-9_-]{{1,64}}, got {args.run!r}")
     try:
         spawns = parse_spawns(args.spawn or [])
-        check_spawns(pb.env, spawns)
+        check_spawns(pb.env, spawns, agents=pb.scenario.agents)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)

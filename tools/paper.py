@@ -1247,7 +1247,7 @@ def add_commands(sub) -> None:
                    help="distributed runs: comma-separated subset of " + ",".join(CONTROLLERS))
     p.add_argument("--steps", type=ca.positive_int, metavar="N",
                    help="tick limit of the distributed runs (default: the scenario's)")
-    p.add_argument("--starts", type=ca.positive_int, metavar="K",
+    p.add_argument("--starts", type=ca.Number(integer=True, minimum=1, maximum=100000), metavar="K",
                    help="Table I: random starts per scene (default 20)")
     p.add_argument("--seed", type=ca.nonnegative_int, metavar="S",
                    help="seed of the random starts (default 0)")

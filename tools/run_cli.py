@@ -53,13 +53,13 @@ def _path(p):
     return str(Path(p).resolve())
 
 
-def _spawns(items, pb):
+def _spawns(items, pb, steps=None):
     from viscover.control.options import OptionError, check_spawns, parse_spawns
     from viscover.tools.fileio import CliError
 
     try:
         spawns = parse_spawns(items)
-        check_spawns(pb.env, spawns)
+        check_spawns(pb.env, spawns, agents=pb.scenario.agents, steps=steps)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     return [(s.tick, *s.position) for s in spawns]
@@ -151,7 +151,7 @@ def cmd_run(args) -> int:
                        "integrals over Q_delta's walls)")
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
-    spawns = _spawns(args.spawn, pb)
+    spawns = _spawns(args.spawn, pb, args.steps)
     from viscover.control.options import OptionError
     from viscover.control.robot import faults_from_args, robot_model_from_args
     from viscover.scenarios import resolve
@@ -217,7 +217,22 @@ def cmd_run(args) -> int:
              if faults.active else ""))
     if args.record:
         print(f"recorded {args.record}")
-    return 0
+    return _agents_failed(summary)
+
+
+def _agents_failed(summary) -> int:
+    """1 when an agent process stopped on an internal error (its status 1) or on bad
+    arguments (2), as the memory transport's run fails; 0 otherwise. An agent killed
+    (a negative status) or gone after worldsim (3) is what the swarm is built to
+    survive, and the summary says so."""
+    bad = sorted((int(i), code) for i, code in (summary.get("agent_exits") or {}).items()
+                 if code in (1, 2))
+    if not bad:
+        return 0
+    who = ", ".join(f"{i} (status {code})" for i, code in bad)
+    print(f"viscover: error: agent{'s' if len(bad) > 1 else ''} {who} failed; see "
+          "its log lines above", file=sys.stderr)
+    return 1
 
 
 def _fmt_sep(x) -> str:
@@ -280,12 +295,31 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _compose_path(scenario: str) -> str:
+    """The scenario as the services see it: a path under scenarios/, relative to where
+    compose runs (the services mount ./scenarios at /app/scenarios). A shipped
+    scenario's name maps to its file; any other path must lie under scenarios/."""
+    import posixpath
+
+    from viscover.scenarios import resolve
+    from viscover.tools.fileio import CliError
+
+    if "/" not in scenario and not scenario.endswith(".json"):
+        return f"scenarios/{resolve(scenario).name}"
+    rel = posixpath.normpath(scenario)
+    if Path(scenario).is_absolute() or not rel.startswith("scenarios/"):
+        raise CliError(f"{scenario}: the services read scenarios from ./scenarios (mounted at "
+                       "/app/scenarios): give a path under scenarios/, relative to where "
+                       "compose runs")
+    return rel
+
+
 def cmd_compose(args) -> int:
     from viscover.tools.compose import compose_yaml
     from viscover.control.problem import load_scenario
 
     pb = load_scenario(args.scenario)
-    print(compose_yaml(args.scenario, len(pb.scenario.agents), run_id=args.run,
+    print(compose_yaml(_compose_path(args.scenario), len(pb.scenario.agents), run_id=args.run,
                        steps=args.steps, secure=args.secure))
     return 0
 
@@ -333,7 +367,8 @@ def add_commands(sub) -> None:
                        description="Print a docker-compose.yml: zenoh router, worldsim and one "
                                    "agent service per agent (image built from the Dockerfile).")
     c.add_argument("scenario", type=ca.ScenarioFile(),
-                   help="scenario path relative to the repo root")
+                   help="a shipped scenario's name, or a path under scenarios/ relative to "
+                        "where compose runs (the services mount ./scenarios)")
     c.add_argument("--run", default="compose", type=ca.RunId(), help="run id")
     c.add_argument("--steps", type=ca.positive_int, help="tick limit, >= 1")
     c.add_argument("--secure", action="store_true",

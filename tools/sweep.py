@@ -825,7 +825,8 @@ def add_commands(sub) -> None:
 
     p.add_argument("scenario", type=ca.ScenarioFile(),
                    help="scenario JSON file (or a shipped scenario's name)")
-    p.add_argument("--starts", default=20, metavar="K", type=ca.positive_int,
+    p.add_argument("--starts", default=20, metavar="K",
+                   type=ca.Number(integer=True, minimum=1, maximum=100000),
                    help="number of random starts (default 20)")
     p.add_argument("--seed", default=0, metavar="S", type=ca.nonnegative_int,
                    help="seed of the starts (default 0)")
