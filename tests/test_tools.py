@@ -117,6 +117,22 @@ def test_truncated_log_is_read_with_a_warning(recorded, tmp_path, capsys):
     assert rep["truncated"] and 0 < rep["ticks"] < 40
 
 
+def test_a_log_cut_in_its_last_chunk_counts_what_the_recorder_wrote(recorded, tmp_path, capsys):
+    # the recorder's counts are written when it closes, before its last chunk: a cut
+    # inside that chunk keeps them, and the messages it took are counted as missing
+    path, _, log = recorded
+    raw = path.read_bytes()
+    at = raw.rfind(b'"recorded"') if b'"recorded"' in raw else raw.rfind(b"recorded")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(raw[: at + 400])
+    assert main(["replay", str(cut), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    wrote = int(log.metadata["recorder"]["recorded"])
+    assert rep["truncated"] and wrote == len(log.records)
+    read = len(read_run(cut).records)
+    assert 0 < read < wrote and rep["missing_messages"] == wrote - read
+
+
 def test_bad_files_one_line_exit_2(tmp_path, capsys):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap")

@@ -332,3 +332,12 @@ def _scan(raw: bytes, log: RunLog) -> None:
         log.missing_messages = max(log.missing_messages, expected - got)
         if expected > got:
             log.problems.append(f"{expected - got} of {expected} messages unreadable")
+    else:
+        # no statistics (cut short): the recorder's own count, written when it closed
+        # (before its last chunk, which a cut may take), says how many bus messages it wrote
+        wrote = log.metadata.get("recorder", {}).get("recorded", "")
+        if wrote.isdigit() and int(wrote) > len(log.records):
+            lost = int(wrote) - len(log.records)
+            log.missing_messages = max(log.missing_messages, lost)
+            log.problems.append(f"{lost} of the {wrote} messages the recorder wrote are not "
+                                "in the file")
