@@ -250,7 +250,7 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
                    help="single: dp/dt = u; unicycle: differential drive, the agent controls "
                         "the point --lookahead ahead of the axle (near-identity diffeomorphism)")
     g.add_argument("--lookahead", type=_float("--lookahead", minimum=0, strict=True),
-                   default=DEFAULT_LOOKAHEAD, metavar="L",
+                   default=None, metavar="L",
                    help=f"unicycle: distance l of the controlled point ahead of the axle "
                         f"(default {DEFAULT_LOOKAHEAD}); the agents plan in Q_(delta+l)")
     g.add_argument("--delta-margin", type=_float("--delta-margin", minimum=0), default=0.0,
@@ -268,13 +268,13 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
                        help="barrier: worldsim corrects commands (least change) so that no "
                             "two robots come closer than 2R, keeping each in Q_delta")
         g.add_argument("--barrier-gain", type=_float("--barrier-gain", minimum=0, strict=True),
-                       default=0.5, metavar="G", help="barrier: h may shrink by at most this "
-                                                       "fraction per step, in (0, 1]")
+                       default=None, metavar="G", help="barrier: h may shrink by at most this "
+                                                        "fraction per step, in (0, 1] (default 0.5)")
         g.add_argument("--position-noise", type=_float("--position-noise", minimum=0),
                        default=0.0, metavar="SIGMA",
                        help="each robot localizes itself with N(0, SIGMA^2) per axis per tick")
-        g.add_argument("--noise-seed", type=nonnegative_int, default=0,
-                       help="seed of the position noise, >= 0")
+        g.add_argument("--noise-seed", type=nonnegative_int, default=None,
+                       help="seed of the position noise, >= 0 (default 0)")
     if role in ("agent", "all"):
         n = ap.add_argument_group("a lossy, late network (position messages between agents)")
         n.add_argument("--loss", type=_float("--loss", minimum=0), default=0.0, metavar="P",
@@ -294,14 +294,28 @@ def add_robot_arguments(ap, *, role: str = "all") -> None:
 
 
 def robot_model_from_args(args) -> RobotModel:
-    """The RobotModel of parsed options (OptionError on a bad combination)."""
+    """The RobotModel of parsed options (OptionError on a bad combination, and on an
+    option given where it does nothing: --lookahead without the unicycle, --barrier-gain
+    without the barrier, --noise-seed without noise)."""
+    safety = getattr(args, "safety", "none")
+    noise = getattr(args, "position_noise", 0.0)
+    given = {"--lookahead": (args.lookahead, args.dynamics == "unicycle", "--dynamics unicycle"),
+             "--barrier-gain": (getattr(args, "barrier_gain", None), safety == "barrier",
+                                "--safety barrier"),
+             "--noise-seed": (getattr(args, "noise_seed", None), bool(noise),
+                              "--position-noise")}
+    for flag, (value, used, needs) in given.items():
+        if value is not None and not used:
+            raise OptionError(f"{flag} needs {needs} (without it the option does nothing)")
+    lookahead = DEFAULT_LOOKAHEAD if args.lookahead is None else args.lookahead
+    gain = getattr(args, "barrier_gain", None)
+    seed = getattr(args, "noise_seed", None)
     return check_robot_model(RobotModel(
         dynamics=args.dynamics, vmax=getattr(args, "vmax", None),
-        wmax=getattr(args, "wmax", None), lookahead=args.lookahead,
-        radius=getattr(args, "robot_radius", None), safety=getattr(args, "safety", "none"),
-        barrier_gain=getattr(args, "barrier_gain", 0.5),
-        position_noise=getattr(args, "position_noise", 0.0),
-        noise_seed=getattr(args, "noise_seed", 0), delta_margin=args.delta_margin))
+        wmax=getattr(args, "wmax", None), lookahead=lookahead,
+        radius=getattr(args, "robot_radius", None), safety=safety,
+        barrier_gain=0.5 if gain is None else gain, position_noise=noise,
+        noise_seed=0 if seed is None else seed, delta_margin=args.delta_margin))
 
 
 def faults_from_args(args, *, dt: float) -> NetFaults:

@@ -117,20 +117,40 @@ def test_truncated_log_is_read_with_a_warning(recorded, tmp_path, capsys):
     assert rep["truncated"] and 0 < rep["ticks"] < 40
 
 
-def test_a_log_cut_in_its_last_chunk_counts_what_the_recorder_wrote(recorded, tmp_path, capsys):
+def test_a_log_cut_in_its_last_chunk_counts_what_the_recorder_wrote(tmp_path):
     # the recorder's counts are written when it closes, before its last chunk: a cut
     # inside that chunk keeps them, and the messages it took are counted as missing
-    path, _, log = recorded
+    from viscover.protocol import messages as m
+    from viscover.protocol.keys import RunKeys
+    from viscover.worldsim.recorder import Recorder
+
+    keys = RunKeys("cut")
+    path = tmp_path / "whole.mcap"
+    rec = Recorder(path, keys, chunk_size=2048)
+    for t in range(60):
+        msg = m.Position(sender=1, tick=t, position=(1.0 + 0.01 * t, 2.0), listen=[1.0] * 16)
+        rec.put(keys.pos(0, 1), m.encode(msg))
+    rec.close()
     raw = path.read_bytes()
-    at = raw.rfind(b'"recorded"') if b'"recorded"' in raw else raw.rfind(b"recorded")
+    whole = read_run(path)
+    assert len(whole.records) == 60 and whole.missing_messages == 0
+    at = raw.rfind(b"recorded")
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(raw[: at + 400])
-    assert main(["replay", str(cut), "--json"]) == 0
-    rep = json.loads(capsys.readouterr().out)
-    wrote = int(log.metadata["recorder"]["recorded"])
-    assert rep["truncated"] and wrote == len(log.records)
-    read = len(read_run(cut).records)
-    assert 0 < read < wrote and rep["missing_messages"] == wrote - read
+    cut.write_bytes(raw[: at + 120])
+    log = read_run(cut)
+    assert log.truncated and log.metadata["recorder"]["recorded"] == "60"
+    assert 0 < len(log.records) < 60 and log.missing_messages == 60 - len(log.records)
+    assert any("messages the recorder wrote are not in the file" in p for p in log.problems)
+
+
+@pytest.mark.parametrize("argv,says", [(["--speed", "2"], "--speed needs --publish or --foxglove"),
+                                       (["--wait", "1"], "--wait needs --publish"),
+                                       (["--connect", "tcp/127.0.0.1:7447"], "--connect needs --publish")])
+def test_replay_options_that_need_publish_are_refused_without_it(recorded, argv, says, capsys):
+    path, _, _ = recorded
+    assert main(["replay", str(path), *argv]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and says in err
 
 
 def test_bad_files_one_line_exit_2(tmp_path, capsys):

@@ -40,11 +40,19 @@ def cmd_replay(args) -> int:
     from viscover.tools import analysis
     from viscover.tools.fileio import atomic_output
 
-    run = _load(args.mcap)
-    if args.publish and args.foxglove:
-        from viscover.tools.fileio import CliError
+    from viscover.tools.fileio import CliError
 
+    if args.publish and args.foxglove:
         raise CliError("--publish and --foxglove: choose one")
+    for flag, value, used, need in (
+            ("--speed", args.speed, args.publish or args.foxglove, "--publish or --foxglove"),
+            ("--wait", args.wait, args.publish, "--publish"),
+            ("--connect", args.connect, args.publish, "--publish")):
+        if value is not None and not used:
+            raise CliError(f"{flag} needs {need} (without it the option does nothing)")
+    args.speed = 1.0 if args.speed is None else args.speed
+    args.wait = 0.0 if args.wait is None else args.wait
+    run = _load(args.mcap)
     if args.publish:
         return _publish(run, args)
     if args.foxglove:
@@ -303,11 +311,11 @@ def add_commands(sub) -> None:
                    help="serve the run to Foxglove over WebSocket (foxglove-sdk) on HOST:PORT "
                         "(default host 127.0.0.1; 0.0.0.0 exposes it to the network): waits "
                         "for a client, plays, then holds the last tick until Ctrl-C")
-    r.add_argument("--speed", type=ca.positive_float, default=1.0,
+    r.add_argument("--speed", type=ca.positive_float, default=None,
                    help="--publish, --foxglove: time scale, > 0 (2 = twice as fast)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT", type=ca.Endpoint(),
                    help="--publish: router to publish to (default: an embedded one)")
-    r.add_argument("--wait", type=ca.Number(minimum=0, maximum=86400), default=0.0,
+    r.add_argument("--wait", type=ca.Number(minimum=0, maximum=86400), default=None,
                    help="--publish with the embedded router: seconds to wait for viewers "
                         "(0..86400)")
     r.set_defaults(func=cmd_replay)

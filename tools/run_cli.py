@@ -131,6 +131,26 @@ def _recording(path, before) -> str:
             "written; viscover replay reads what it holds)")
 
 
+def _options_that_do_nothing(args) -> None:
+    """An option given where it has no effect is refused (one line, exit 2), not ignored:
+    then fill in the defaults (the parser leaves them None to tell given from not)."""
+    from viscover.tools.fileio import CliError
+
+    needs = [("--hz", args.hz, args.mode == "realtime", "--mode realtime"),
+             ("--time-scale", args.time_scale, args.mode == "realtime", "--mode realtime"),
+             ("--beams", args.beams, args.sensor == "lidar", "--sensor lidar"),
+             ("--workers", args.workers, args.transport == "memory", "--transport memory")]
+    for flag, value, used, need in needs:
+        if value is not None and not used:
+            raise CliError(f"{flag} needs {need} (without it the option does nothing)")
+    if args.insecure and args.keys is not None:
+        raise CliError("--insecure and --keys: choose one (--insecure sends no keys)")
+    args.hz = 20.0 if args.hz is None else args.hz
+    args.time_scale = 1.0 if args.time_scale is None else args.time_scale
+    args.beams = 360 if args.beams is None else args.beams
+    args.keys = "agent" if args.keys is None else args.keys
+
+
 def cmd_run(args) -> int:
     from viscover.tools.fileio import CliError, atomic_write_json
     from viscover.tools.launcher import LaunchError, RunOptions, run_distributed
@@ -151,6 +171,7 @@ def cmd_run(args) -> int:
                        "integrals over Q_delta's walls)")
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
+    _options_that_do_nothing(args)
     spawns = _spawns(args.spawn, pb, args.steps)
     from viscover.control.options import OptionError
     from viscover.control.robot import faults_from_args, robot_model_from_args
@@ -417,9 +438,9 @@ def add_commands(sub) -> None:
                    help="config of the embedded router: auth dictionary, TLS keys, ACL")
     r.add_argument("--listen", choices=["tcp", "tls"], default="tcp",
                    help="the embedded router's transport (tls needs --router-config with keys)")
-    r.add_argument("--hz", type=ca.positive_float, default=20.0,
+    r.add_argument("--hz", type=ca.positive_float, default=None,
                    help="realtime: agents' control rate, > 0 (default 20)")
-    r.add_argument("--time-scale", type=ca.positive_float, default=1.0,
+    r.add_argument("--time-scale", type=ca.positive_float, default=None,
                    help="realtime: simulated seconds per wall-clock second, > 0 (default 1)")
     r.add_argument("--trajectory", action="store_true", help="include the trajectory in --json-out")
     r.add_argument("--controller", choices=["vlvc", "lloyd", "projected", "exact", "lu"],
@@ -430,7 +451,7 @@ def add_commands(sub) -> None:
     r.add_argument("--sensor", choices=["exact", "lidar"], default="exact",
                    help="sensed mode: exact visibility polygon of Q, or a lidar approximation")
     r.add_argument("--beams", type=ca.Number(integer=True, minimum=3, maximum=ca.MAX_BEAMS),
-                   default=360, help=f"lidar beams, 3..{ca.MAX_BEAMS} (default 360)")
+                   default=None, help=f"--sensor lidar: beams, 3..{ca.MAX_BEAMS} (default 360)")
     r.add_argument("--sensor-range", type=ca.positive_float,
                    help="sensor range, > 0 (default unlimited)")
     r.add_argument("--spawn", action="append", metavar="TICK:X,Y", type=ca.SpawnSpec(),
@@ -439,7 +460,7 @@ def add_commands(sub) -> None:
                    help="stop agent ID cleanly at TICK (repeatable)")
     r.add_argument("--density-schedule", metavar="FILE", type=ca.InputFile(text=True),
                    help='change phi during the run: {"changes": [{"tick": T, "density": {...}}]}')
-    r.add_argument("--keys", choices=["agent", "run"], default="agent",
+    r.add_argument("--keys", choices=["agent", "run"], default=None,
                    help="message authentication: agent = per-agent keys, each agent can speak "
                         "only for itself (default); run = one shared run key, which stops "
                         "outsiders only (see README, Threat model)")
