@@ -206,7 +206,8 @@ def agent_problem(problem, margin: float):
     new = build_environment(region.exterior.coords, [h.coords for h in region.interiors],
                             delta=env.delta + float(margin), arc_segments=env.arc_segments)
     if new.free.is_empty:
-        raise OptionError(f"Q contracted by delta + {margin:g} = {env.delta + margin:g} is empty")
+        raise OptionError(f"--delta-margin / --lookahead: the agents would plan in Q contracted "
+                          f"by delta + {margin:g} = {env.delta + margin:g}, which is empty")
     return Problem(scenario=problem.scenario, env=new, density=problem.density)
 
 

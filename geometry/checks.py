@@ -112,9 +112,15 @@ def check_region(boundary, obstacles) -> Polygon:
     outer = check_ring("boundary", boundary)
     holes = [check_ring(f"obstacles[{k}]", o) for k, o in enumerate(obstacles)]
     for k, h in enumerate(holes):
-        if not outer.contains(h):
+        if not outer.contains_properly(h):
             outside = h.difference(outer).area
-            what = f"{outside:.4g} of its area is outside" if outside > 0 else "it touches it"
+            if outside > 0:
+                what = f"{outside:.4g} of its area is outside"
+            else:
+                at = shapely.get_coordinates(h.boundary.intersection(outer.boundary))
+                where = f" at {[round(float(c), 12) + 0.0 for c in at[0]]}" if len(at) else ""
+                what = f"it touches the boundary{where}; an obstacle on a wall is a notch " \
+                       "in the boundary"
             raise InputError(f"obstacles[{k}]", f"obstacle not inside the boundary ({what})")
     if holes:
         tree = shapely.STRtree(holes)
@@ -133,6 +139,12 @@ def check_region(boundary, obstacles) -> Polygon:
 def check_agents(env: Environment, agents) -> None:
     """Every agent inside the polygonal Q_delta (which lies inside the true Q_delta)."""
     pts = np.asarray(agents, dtype=float).reshape(-1, 2)
+    if len(pts):
+        big = np.abs(pts).max(axis=1)
+        if not float(big.max()) <= MAX_COORDINATE:
+            i = int(np.argmax(~(big <= MAX_COORDINATE)))
+            raise InputError(f"agents[{i}]", f"agent {i} at {pts[i].tolist()} has a coordinate "
+                                             f"beyond {MAX_COORDINATE:g}, far outside the map")
     if env.free.is_empty:
         raise InputError("delta", f"Q_delta is empty: delta={env.delta} is larger than "
                                   "the environment's inradius")

@@ -259,7 +259,9 @@ def keyring_from_dict(doc: dict, *, run: str | None = None, me=None) -> Keyring:
     """A keyring from a key file's contents; ``run``/``me``: what it must be for."""
     try:
         if doc.get("format") != _FORMAT:
-            raise KeyFileError(f"not a viscover key file (format {doc.get('format')!r})")
+            fmt = doc.get("format")
+            raise KeyFileError("not a viscover key file (" + ("no \"format\" field" if fmt is None
+                                                               else f"format {fmt!r}") + ")")
         scheme, krun, kme, ids = doc["scheme"], doc["run"], doc["self"], int(doc["ids"])
         if scheme not in SCHEMES:
             raise KeyFileError(f"unknown key scheme {scheme!r}")

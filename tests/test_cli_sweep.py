@@ -347,6 +347,8 @@ SEMANTIC = [
     ("--beams without the lidar", ["run", SCEN, "--beams", "90"], "--sensor lidar"),
     ("--workers over zenoh", ["run", SCEN, "--workers", "2"], "--transport memory"),
     ("--insecure with --keys", ["run", SCEN, "--insecure", "--keys", "run"], "choose one"),
+    ("--listen tls without the router's keys", ["run", SCEN, "--listen", "tls"],
+     "--router-config"),
     ("--record onto the scenario", ["run", "{scen_copy}", "--record", "{scen_copy}"], "--record"),
     ("--json-out onto the scenario", ["run", "{scen_copy}", "--json-out", "{scen_copy}"],
      "never overwritten"),

@@ -63,6 +63,14 @@ CASES = [
     ("newline in name", _with(name="a\nviscover: error: fake"), "name", "control"),
     ("escape in name", _with(name="a\u001b[31mred"), "name", "control"),
     ("bidi override in name", _with(name="abc\u202edef"), "name", "bidi-override"),
+    # an obstacle on a wall: GEOS's "Self-intersection" named no obstacle before
+    ("obstacle on a wall", _with(obstacles=[[[3, 0], [5, 0], [5, 2], [3, 2]]]), "obstacles[0]",
+     "touches the boundary at"),
+    ("obstacle across the room", _with(obstacles=[[[3, 0], [4, 0], [4, 10], [3, 10]]]),
+     "obstacles[0]", "touches the boundary"),
+    # far outside: said as such, without an overflow warning on the way
+    ("agent at 1e300", _with(agents=[[1, 1], [1e300, 3], [6, 4], [14, 1]]), "agents[1]",
+     "beyond 1e+12"),
 ]
 
 

@@ -274,3 +274,10 @@ def test_a_run_whose_agent_failed_exits_1_and_names_it(capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "agents 2 (status 1), 10 (status 2) failed" in err
     assert _agents_failed({}) == 0
+
+
+def test_a_margin_that_empties_q_delta_names_the_option(capsys):
+    assert main(["simulate", str(ROOT / "scenarios" / "scene_b.json"), "--delta-margin", "100",
+                 "--steps", "1"]) == 2
+    out, err = capsys.readouterr()
+    assert err.count("\n") == 1 and "--delta-margin" in err and "empty" in err

@@ -8,9 +8,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import warnings
+
 import matplotlib
 
 matplotlib.use("Agg")
+# a scenario name in a script the font lacks draws as boxes; matplotlib's warning about it
+# (one per glyph, with its source path) is noise on the user's terminal
+warnings.filterwarnings("ignore", message=r"Glyph \d+ .* missing from", category=UserWarning)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import PathPatch  # noqa: E402

@@ -172,6 +172,9 @@ def cmd_run(args) -> int:
     if args.transport == "memory" and (args.connect or args.zenoh_config or args.router_config):
         raise CliError("--connect, --zenoh-config and --router-config need --transport zenoh")
     _options_that_do_nothing(args)
+    if args.listen == "tls" and not args.router_config:
+        raise CliError("--listen tls needs --router-config with the router's TLS keys "
+                       "(see README, Security)")
     spawns = _spawns(args.spawn, pb, args.steps)
     from viscover.control.options import OptionError
     from viscover.control.robot import faults_from_args, robot_model_from_args
