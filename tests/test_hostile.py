@@ -64,7 +64,9 @@ def _check_held(ref, att, rogue, mcap):
     fp, rp = np.array(att["final_positions"]), np.array(ref["final_positions"])
     assert np.abs(fp - rp).max() <= 1e-9
     assert np.abs(np.array(att["trajectory"]) - np.array(ref["trajectory"])).max() <= 1e-9
-    assert att["wall_time_s"] < 2 * ref["wall_time_s"], (att["wall_time_s"], ref["wall_time_s"])
+    # the attack may cost the receivers CPU, never a wait: no agent ran into a tick
+    # timeout (a wall-clock bound against the undisturbed run failed under CI's load)
+    assert all(a["tick_timeouts"] == 0 for a in att["agents"].values() if a), att["agents"]
     assert att["violations"] == 0 and att["unsafe_commands"] == 0
     # dropped and counted: worldsim, the agents, the recorder
     agents = [a for a in att["agents"].values() if a]
@@ -155,7 +157,7 @@ def test_with_the_zenoh_acl_too(tmp_path):
     assert att["ticks"] == STEPS and not att["converged"]
     assert np.abs(np.array(att["final_positions"]) -
                   np.array(ref["final_positions"])).max() <= 1e-9
-    assert att["wall_time_s"] < 2 * ref["wall_time_s"]
+    assert all(a["tick_timeouts"] == 0 for a in att["agents"].values() if a), att["agents"]
     # the ACL stopped its puts; its queries got through to the agents and were refused
     assert sum(a["unauthenticated"] for a in att["agents"].values() if a) > 0
     assert att["recorder"]["junk"] == 0 and att["recorder"]["unauthenticated"] == 0

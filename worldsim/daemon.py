@@ -119,7 +119,8 @@ def _main(argv) -> int:
         pb = load_scenario(args.scenario)
         keys = RunKeys(args.run)
         spawn_list = parse_spawns(args.spawn)
-        check_spawns(pb.env, spawn_list, agents=pb.scenario.agents, steps=args.steps)
+        # (a spawn after --steps is allowed here: it puts its id on the run's roster)
+        check_spawns(pb.env, spawn_list, agents=pb.scenario.agents)
         spawns = {len(pb.scenario.agents) + k: s.position for k, s in enumerate(spawn_list)}
         schedule = (load_density_schedule(args.density_schedule, env=pb.env)
                     if args.density_schedule else None)
