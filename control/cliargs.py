@@ -35,7 +35,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["UsageError", "ArgumentParser", "one_line", "Number", "positive_int",
+__all__ = ["UsageError", "ArgumentParser", "one_line", "needless", "Number", "positive_int",
            "nonnegative_int", "positive_float", "nonnegative_float", "finite_float",
            "IntList", "ChoiceList", "OutputFile", "OutputDir", "InputFile", "ScenarioFile",
            "Json5File", "Endpoint", "RunId", "HostPort", "SpawnSpec", "RetireSpec",
@@ -83,6 +83,16 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def _fail(message: str):
     raise argparse.ArgumentTypeError(one_line(message))
+
+
+def needless(checks) -> str | None:
+    """The one-line complaint about the first option given where it does nothing, or
+    None. ``checks``: (flag, value, used, needs) with ``value`` None for an option not
+    given (its parser default is None, filled in after the check)."""
+    for flag, value, used, needs in checks:
+        if value is not None and not used:
+            return f"{flag} needs {needs} (without it the option does nothing)"
+    return None
 
 
 # -- numbers -----------------------------------------------------------------------------

@@ -131,10 +131,9 @@ def check_spawns(env, spawns: list[Spawn], *, agents=(), steps: int | None = Non
 
     for s in spawns:
         try:
-            check_agents(env, [s.position])
+            check_agents(env, [s.position], name="the point")
         except InputError as exc:
-            raise OptionError(f"{spec(s)}: {exc.reason.replace('agent 0 at ', 'the point ', 1)}") \
-                from None
+            raise OptionError(f"{spec(s)}: {exc.reason}") from None
         if steps is not None and s.tick > steps:
             raise OptionError(f"{spec(s)}: tick {s.tick} is after the run's last tick ({steps}): "
                               "the agent would never join")
@@ -147,7 +146,7 @@ def check_spawns(env, spawns: list[Spawn], *, agents=(), steps: int | None = Non
         for what, q in taken:
             if float(np.hypot(*(p - q))) <= same:
                 raise OptionError(f"{spec(s)}: on {what}: the two would share one cell")
-        taken.append((f"another spawn of tick 0", p))
+        taken.append(("another spawn of tick 0", p))
 
 
 def check_retires(retires: list[Retire], n_agents: int, *,

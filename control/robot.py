@@ -31,6 +31,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from .cliargs import needless
 from .options import OptionError
 
 __all__ = ["RobotModel", "NetFaults", "DYNAMICS", "SAFETY", "DEFAULT_LOOKAHEAD",
@@ -300,17 +301,15 @@ def robot_model_from_args(args) -> RobotModel:
     without the barrier, --noise-seed without noise)."""
     safety = getattr(args, "safety", "none")
     noise = getattr(args, "position_noise", 0.0)
-    given = {"--lookahead": (args.lookahead, args.dynamics == "unicycle", "--dynamics unicycle"),
-             "--barrier-gain": (getattr(args, "barrier_gain", None), safety == "barrier",
-                                "--safety barrier"),
-             "--noise-seed": (getattr(args, "noise_seed", None), bool(noise),
-                              "--position-noise")}
-    for flag, (value, used, needs) in given.items():
-        if value is not None and not used:
-            raise OptionError(f"{flag} needs {needs} (without it the option does nothing)")
-    lookahead = DEFAULT_LOOKAHEAD if args.lookahead is None else args.lookahead
     gain = getattr(args, "barrier_gain", None)
     seed = getattr(args, "noise_seed", None)
+    why = needless([("--lookahead", args.lookahead, args.dynamics == "unicycle",
+                     "--dynamics unicycle"),
+                    ("--barrier-gain", gain, safety == "barrier", "--safety barrier"),
+                    ("--noise-seed", seed, bool(noise), "--position-noise")])
+    if why:
+        raise OptionError(why)
+    lookahead = DEFAULT_LOOKAHEAD if args.lookahead is None else args.lookahead
     return check_robot_model(RobotModel(
         dynamics=args.dynamics, vmax=getattr(args, "vmax", None),
         wmax=getattr(args, "wmax", None), lookahead=lookahead,

@@ -136,15 +136,17 @@ def check_region(boundary, obstacles) -> Polygon:
     return region
 
 
-def check_agents(env: Environment, agents) -> None:
-    """Every agent inside the polygonal Q_delta (which lies inside the true Q_delta)."""
+def check_agents(env: Environment, agents, *, name: str = "agent {i}") -> None:
+    """Every agent inside the polygonal Q_delta (which lies inside the true Q_delta).
+    ``name``: how a message names point i (``"the point"`` for a lone spawn point)."""
     pts = np.asarray(agents, dtype=float).reshape(-1, 2)
     if len(pts):
         big = np.abs(pts).max(axis=1)
         if not float(big.max()) <= MAX_COORDINATE:
             i = int(np.argmax(~(big <= MAX_COORDINATE)))
-            raise InputError(f"agents[{i}]", f"agent {i} at {pts[i].tolist()} has a coordinate "
-                                             f"beyond {MAX_COORDINATE:g}, far outside the map")
+            raise InputError(f"agents[{i}]", f"{name.format(i=i)} at {pts[i].tolist()} has a "
+                                             f"coordinate beyond {MAX_COORDINATE:g}, far outside "
+                                             "the map")
     if env.free.is_empty:
         raise InputError("delta", f"Q_delta is empty: delta={env.delta} is larger than "
                                   "the environment's inradius")
@@ -165,7 +167,8 @@ def check_agents(env: Environment, agents) -> None:
         else:
             why = f"clearance to the walls {clearance:.6g} < delta = {env.delta}"
         raise InputError(
-            f"agents[{i}]", f"agent {i} at {pts[i].tolist()} is outside Q_delta by {d[i]:.4g} ({why})")
+            f"agents[{i}]", f"{name.format(i=i)} at {pts[i].tolist()} is outside Q_delta by "
+                            f"{d[i]:.4g} ({why})")
     # two agents nearer than the cells' coincident radius would share one cell for good
     # (each ignores the other: geometry.local.COINCIDENT)
     same = coincident_radius(env.free.bounds)

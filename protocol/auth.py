@@ -370,9 +370,9 @@ class AuthCodec(Codec):
             return WORLD, None
         return None, None
 
-    def _mac(self, secret: bytes, message: bytes) -> bytes:
+    def _mac(self, secret: bytes, message: bytes, *, keep: bool = True) -> bytes:
         """HMAC-SHA256 of ``message`` under ``secret``, from a keyed state made once per
-        key and copied per message.
+        key and copied per message (``keep`` False: a new key's state is not cached).
 
         ``hmac.digest`` looks the algorithm up in OpenSSL 3's provider store on every
         call; in a running agent (other libraries' calls in between) that cost a median
@@ -383,32 +383,22 @@ class AuthCodec(Codec):
         """
         state = self._macs.get(secret)
         if state is None:
-            state = self._keyed(secret)
+            state = hmac.new(secret, digestmod=hashlib.sha256)
+            if keep:
+                if len(self._macs) >= MAC_CACHE:
+                    self._macs.clear()  # a bound, not a policy: a run's pairs fit many times
+                self._macs[secret] = state
         h = state.copy()
         h.update(message)
         return h.digest()
-
-    def _keyed(self, secret: bytes, *, keep: bool = True):
-        state = hmac.new(secret, digestmod=hashlib.sha256)
-        if keep:
-            if len(self._macs) >= MAC_CACHE:
-                self._macs.clear()  # a bound, not a policy: a run's pairs fit many times
-            self._macs[secret] = state
-        return state
 
     def _verifies(self, secret: bytes, message: bytes, text: bytes) -> bool:
         """Whether ``text`` is the base64 tag of ``message`` under ``secret``. A key's
         state is cached only once a tag verified under it: forged tags on made-up
         pairs must not grow the cache."""
-        state = self._macs.get(secret)
-        fresh = state is None
-        if fresh:
-            state = self._keyed(secret, keep=False)
-        h = state.copy()
-        h.update(message)
-        ok = hmac.compare_digest(text, _b64(h.digest()))
-        if ok and fresh:
-            self._keyed(secret)
+        ok = hmac.compare_digest(text, _b64(self._mac(secret, message, keep=False)))
+        if ok and secret not in self._macs:
+            self._mac(secret, b"")  # keeps its state
         return ok
 
     def _context(self, scheme: bytes, key: str, author: bytes, to: bytes, body: bytes) -> bytes:

@@ -44,12 +44,14 @@ def cmd_replay(args) -> int:
 
     if args.publish and args.foxglove:
         raise CliError("--publish and --foxglove: choose one")
-    for flag, value, used, need in (
-            ("--speed", args.speed, args.publish or args.foxglove, "--publish or --foxglove"),
-            ("--wait", args.wait, args.publish, "--publish"),
-            ("--connect", args.connect, args.publish, "--publish")):
-        if value is not None and not used:
-            raise CliError(f"{flag} needs {need} (without it the option does nothing)")
+    from viscover.control.cliargs import needless
+
+    why = needless([("--speed", args.speed, args.publish or args.foxglove,
+                     "--publish or --foxglove"),
+                    ("--wait", args.wait, args.publish, "--publish"),
+                    ("--connect", args.connect, args.publish, "--publish")])
+    if why:
+        raise CliError(why)
     args.speed = 1.0 if args.speed is None else args.speed
     args.wait = 0.0 if args.wait is None else args.wait
     run = _load(args.mcap)

@@ -134,15 +134,16 @@ def _recording(path, before) -> str:
 def _options_that_do_nothing(args) -> None:
     """An option given where it has no effect is refused (one line, exit 2), not ignored:
     then fill in the defaults (the parser leaves them None to tell given from not)."""
+    from viscover.control.cliargs import needless
     from viscover.tools.fileio import CliError
 
-    needs = [("--hz", args.hz, args.mode == "realtime", "--mode realtime"),
-             ("--time-scale", args.time_scale, args.mode == "realtime", "--mode realtime"),
-             ("--beams", args.beams, args.sensor == "lidar", "--sensor lidar"),
-             ("--workers", args.workers, args.transport == "memory", "--transport memory")]
-    for flag, value, used, need in needs:
-        if value is not None and not used:
-            raise CliError(f"{flag} needs {need} (without it the option does nothing)")
+    why = needless([("--hz", args.hz, args.mode == "realtime", "--mode realtime"),
+                    ("--time-scale", args.time_scale, args.mode == "realtime", "--mode realtime"),
+                    ("--beams", args.beams, args.sensor == "lidar", "--sensor lidar"),
+                    ("--workers", args.workers, args.transport == "memory",
+                     "--transport memory")])
+    if why:
+        raise CliError(why)
     if args.insecure and args.keys is not None:
         raise CliError("--insecure and --keys: choose one (--insecure sends no keys)")
     args.hz = 20.0 if args.hz is None else args.hz
