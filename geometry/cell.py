@@ -14,6 +14,7 @@ agentd calls it with what it received, never with the whole swarm.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -31,7 +32,7 @@ __all__ = ["Cell", "compute_cell", "compute_voronoi_cell", "radial_extent", "sec
 ARC = -2
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class Cell:
     """One agent's VLVC.
 
@@ -54,6 +55,16 @@ class Cell:
     moments: Moments
     rho: float
     neighbor_index: tuple[int, ...]
+
+    def __init__(self, *, position, ring, labels, sensing_range, seg_a, seg_b, seg_labels,
+                 arc_theta1, arc_theta2, moments, rho, neighbor_index):
+        # one update of the instance dict: a frozen dataclass's generated __init__ calls
+        # object.__setattr__ once per field, 5 us of a 150 us cell (frozen all the same:
+        # the dataclass's __setattr__ still refuses any later assignment)
+        vars(self).update(position=position, ring=ring, labels=labels,
+                          sensing_range=sensing_range, seg_a=seg_a, seg_b=seg_b,
+                          seg_labels=seg_labels, arc_theta1=arc_theta1, arc_theta2=arc_theta2,
+                          moments=moments, rho=rho, neighbor_index=neighbor_index)
 
     @property
     def mass(self) -> float:
@@ -89,7 +100,7 @@ class Cell:
 def _clip_disc(ring: np.ndarray, labels: np.ndarray, r: float):
     """Split ring edges (relative to the centre) at |x| = r: inner segments, outer arcs."""
     aa = np.einsum("ij,ij->i", ring, ring)
-    b = np.concatenate([ring[1:], ring[:1]])
+    b = _following(ring)
     if float(aa.max()) <= r * r:  # all inside: the disc is convex
         return ring, b, labels, _EMPTY, _EMPTY
     a = ring
@@ -197,8 +208,9 @@ def _brute_force_ring(env, p, nb, r):
 
 
 #: Rings of up to this many vertices with a uniform density and no range are finished
-#: in plain floats (~20 numpy calls of ~1 us each cost more; a longer loop costs more).
-_PLAIN_MAX = 32
+#: in plain floats: the ~40 numpy calls of the array path cost as much as the loop over
+#: about 100 vertices (measured: 46 vs 63 us at 64 vertices, 71 vs 79 us at 128).
+_PLAIN_MAX = 96
 
 
 def _finish(env, p, ring, labels, density, r) -> Cell:
@@ -208,7 +220,7 @@ def _finish(env, p, ring, labels, density, r) -> Cell:
     if len(ring) and r is not None:
         seg_a, seg_b, seg_lab, th1, th2 = _clip_disc(ring, labels, r)
     else:
-        seg_a, seg_b, seg_lab = ring, np.concatenate([ring[1:], ring[:1]]), labels
+        seg_a, seg_b, seg_lab = ring, _following(ring), labels
         th1 = th2 = _EMPTY
     mom = region_moments(density, p, seg_a, seg_b, radius=r or 0.0,
                          arc_theta1=th1, arc_theta2=th2)
@@ -258,9 +270,24 @@ def _finish_plain(env, p, ring, labels, base) -> Cell:
     mom = Moments(mass=base * area, first=np.array([base * mx6 / 6.0, base * my6 / 6.0]),
                   polar=base * pol12 / 12.0, area=area)
     return Cell(position=p, ring=ring + p, labels=labels, sensing_range=None, seg_a=ring,
-                seg_b=np.concatenate([ring[1:], ring[:1]]), seg_labels=labels,
+                seg_b=_following(ring), seg_labels=labels,
                 arc_theta1=_EMPTY, arc_theta2=_EMPTY, moments=mom, rho=math.sqrt(rho2),
                 neighbor_index=tuple(sorted(nbr)))
+
+
+def _following(ring: np.ndarray) -> np.ndarray:
+    """Each vertex's successor, ring[k + 1] (the last one's is ring[0]): a take with a
+    cached index, a third of a concatenation's cost on a cell's few vertices."""
+    return ring.take(_successor_index(len(ring)), axis=0)
+
+
+@functools.lru_cache(maxsize=1024)
+def _successor_index(n: int) -> np.ndarray:
+    idx = np.arange(1, n + 1)
+    if n:
+        idx[-1] = 0
+    idx.flags.writeable = False
+    return idx
 
 
 _UNIFORM = Density.uniform()

@@ -25,6 +25,11 @@ cell along the same rays.
 All return (ring, labels) relative to p, counter-clockwise, with ``labels[k]`` naming
 the source of edge ``ring[k] -> ring[k+1]``: a neighbour index, or OBSTACLE. No I/O;
 inputs are never modified.
+
+A cell is a few hundred numpy calls on arrays of tens of elements, so what a call costs
+is what a cell costs: truth tests use ``np.count_nonzero`` (a third of ``ndarray.any``'s
+cost at this size, here and in :mod:`geometry.visibility`), and loops over a handful of
+items stay in plain floats.
 """
 
 from __future__ import annotations
@@ -175,8 +180,10 @@ def voronoi_polygon(p, rel, bounds):
     """
     minx, miny, maxx, maxy = bounds
     pad = 0.01 * max(min(maxx - minx, maxy - miny), 1e-300)
-    x0, y0 = minx - pad - p[0], miny - pad - p[1]
-    x1, y1 = maxx + pad - p[0], maxy + pad - p[1]
+    # plain floats (p[0] is a numpy scalar: every clip's arithmetic on it cost 3x)
+    px, py = float(p[0]), float(p[1])
+    x0, y0 = minx - pad - px, miny - pad - py
+    x1, y1 = maxx + pad - px, maxy + pad - py
     poly = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
     labs = [OBSTACLE] * 4
     box_n = [(0.0, -1.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0)]
@@ -359,15 +366,13 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
     # the bisectors only: the box sides lie outside Q_delta's bounds (padded), so no edge
     # is ever cut by them. n . (x - p) <= c + margin |n|, written for x in map
     # coordinates; the rows are half-planes and the columns edges, so the reductions run
-    # along the short axis
+    # along the short axis. A handful of half-planes: their offsets in plain floats
     nrm, off = halfplanes[0][_BOX_SIDES:], halfplanes[1][_BOX_SIDES:]
+    m_list = [margin * math.hypot(nx, ny) for nx, ny in nrm]  # margin |n|
     nxy = np.array(nrm, dtype=float).reshape(-1, 2)
-    cm = np.array(off, dtype=float)
-    m = np.hypot(nxy[:, 0], nxy[:, 1])  # margin |n|
-    m *= margin
-    cp = nxy @ p
-    cp += cm
-    cp += m
+    m = np.array(m_list, dtype=float)
+    cp = np.array([nx * px + ny * py + c + mm for (nx, ny), c, mm in zip(nrm, off, m_list)],
+                  dtype=float)
     prod = nxy @ cols[0:2]
     np.subtract(cp[:, None], prod, out=prod)     # (half-planes, edges): c - n . a, widened
     wide = prod
@@ -383,7 +388,7 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
         reach = sensing_range + margin
         near = (dist <= reach).nonzero()[0]
         sel, r_sel, rel, dist, cross = sel[near], r_sel[near], rel[near], dist[near], cross[near]
-    elif (np.abs(cross) <= 2.0 * r_sel[:, 10]).any():
+    elif np.count_nonzero(np.abs(cross) <= r_sel[:, 10] * 2.0):
         # an edge's line passes within tol of p (with room for rounding): the brute
         # force's own distances decide which are incident
         dist = _segment_distance(rel[:, 0:2], r_sel[:, 4:6], r_sel[:, 8])
@@ -401,7 +406,7 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
             else np.zeros(len(sel), dtype=bool)
         wedges = []
     reflex = r_sel[:, 11] > 0.0
-    if reflex.any():  # the start vertex in the widened polygon (∩ the disc)
+    if np.count_nonzero(reflex):  # the start vertex in the widened polygon (∩ the disc)
         reflex &= (wide[:, sel] >= 0).all(axis=0)
         if sensing_range is not None:
             reflex &= (rel[:, 0:2] ** 2).sum(1) <= reach * reach
@@ -412,6 +417,8 @@ def local_walls(env: Environment, p, vor, halfplanes, sensing_range=None) -> Loc
 
 _NONE_INCIDENT = np.zeros(4096, dtype=bool)
 _NONE_INCIDENT.flags.writeable = False
+_ZEROS = np.zeros(4096)
+_ZEROS.flags.writeable = False
 
 
 def _liang_barsky(gap, den):
@@ -420,12 +427,16 @@ def _liang_barsky(gap, den):
     half-plane, one column per segment); t_in > t_out where a segment misses the polygon.
 
     A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
-    empty when gap < 0: its ratio is set to +inf or -inf instead of divided."""
-    ratio = np.where(gap >= 0.0, np.inf, -np.inf)  # kept by den = 0 (no warning raised)
-    np.divide(gap, den, out=ratio, where=den != 0.0)
-    entering = den < 0
-    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=0, initial=0.0)
-    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=0, initial=1.0)
+    empty when gap < 0: gap / +0.0 is +inf or -inf (nan for gap = 0, which fmin
+    skips), so it needs no case of its own once -0.0 is made +0.0 (-0.0 would flip the
+    sign). Four array operations and two masked reductions: the where-based version
+    cost a quarter more on a local cell's few half-planes."""
+    den = den + 0.0  # -0.0 -> +0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = gap / den
+    entering = den < 0.0
+    t_in = np.fmax.reduce(ratio, axis=0, initial=0.0, where=entering)
+    t_out = np.fmin.reduce(ratio, axis=0, initial=1.0, where=~entering)
     return t_in, t_out
 
 
@@ -445,7 +456,7 @@ def convex_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     (:func:`_wedge_clip`), so both give the same cell.
     """
     back = walls.cross < walls.tol_elen
-    if walls.reflex_inside.any() or (back.any() and (back & ~walls.incident).any()):
+    if np.count_nonzero(walls.reflex_inside) or np.count_nonzero(back & ~walls.incident):
         return None, None
     on = walls.idx[walls.incident]
     prev = env.edge_prev
@@ -577,7 +588,8 @@ def swept_ring(env: Environment, vor, vor_labels, walls: LocalWalls):
     b = np.concatenate([inner_b, v[1:], v[:1]])
     # the sweep's lower clamp of a hit: a whole wall's distance bounds its piece's; p is
     # strictly inside the polygon, so its edges are never seen edge-on and need none
-    t_min = np.concatenate([walls.dist[cand], _NONE_INCIDENT[:len(v)]])  # zeros
+    zeros = _ZEROS[:len(v)] if len(v) <= len(_ZEROS) else np.zeros(len(v))
+    t_min = np.concatenate([walls.dist[cand], zeros])
     pts, hit = _sweep(None, a, b, walls.wedges, 0.0, t_min, n_walls)
     # what each interval saw (the last entry, for hit = -1: nothing)
     edge_label = np.array([OBSTACLE] * n_walls + list(vor_labels) + [OBSTACLE])

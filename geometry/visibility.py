@@ -54,6 +54,8 @@ _DENSE_PAIRS = 4096
 _NORMAL = np.array([[0.0, -1.0], [1.0, 0.0]])
 #: Event angles every sweep has, so that no interval is wider than pi / 3.
 _FIXED = (-math.pi, -2 * math.pi / 3, -math.pi / 3, 0.0, math.pi / 3, 2 * math.pi / 3)
+_FIXED_ANGLES = np.array(_FIXED)
+_FIXED_ANGLES.flags.writeable = False
 
 
 class OutsideFreeSpaceError(ValueError):
@@ -213,27 +215,29 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     rel = ab if origin else ab - p
     th = np.arctan2(rel[:, 1], rel[:, 0])
     th_a, th_b = th[:n_all], th[n_all:]
-    fixed = list(_FIXED)
-    for start, sweep in wedges:
-        fixed += [_wrap(start), _wrap(start + sweep)]
+    fixed = _FIXED_ANGLES
+    if wedges:
+        fixed = np.concatenate((fixed, [_wrap(x) for start, sweep in wedges
+                                        for x in (start, start + sweep)]))
     if n_walls == n_all:
         ang = wall_ang = _merge_angles(np.concatenate((th, fixed)))
     else:
         wall_ang = _merge_angles(np.concatenate((th_a[:n_walls], th_b[:n_walls], fixed)))
         ang = _merge_angles(np.concatenate((wall_ang, th_a[n_walls:])))
     n_int = len(ang)
-    hi = np.concatenate((ang[1:], (ang[0] + _TWO_PI,)))
-    mid = 0.5 * (ang + hi)
+    hi = np.empty(n_int)
+    hi[:-1] = ang[1:]
+    hi[-1] = ang[0] + _TWO_PI
+    mid = (ang + hi) * 0.5
     lm = np.concatenate((ang, mid))
     trig = np.empty((2 * n_int, 2))  # rows (cos, sin): starts, then midpoints
     np.cos(lm, out=trig[:, 0])
     np.sin(lm, out=trig[:, 1])
-    cs, sn = trig[:, 0], trig[:, 1]
-    cos_lo, sin_lo, cos_mid, sin_mid = cs[:n_int], sn[:n_int], cs[n_int:], sn[n_int:]
+    cos_mid, sin_mid = trig[n_int:, 0], trig[n_int:, 1]
     # an interval's end ray is the next one's start ray (the same direction, not
     # cos(a + 2 pi)): [start rays | end rays]
-    cos2 = np.concatenate((cos_lo, cos_lo[1:], cos_lo[:1]))
-    sin2 = np.concatenate((sin_lo, sin_lo[1:], sin_lo[:1]))
+    trig2 = np.concatenate((trig[:n_int], trig[1:n_int], trig[:1]))
+    cos2, sin2 = trig2[:, 0], trig2[:, 1]
     wall_seen = None
     if n_all:
         rel_a, rel_b = rel[:n_all], rel[n_all:]
@@ -292,7 +296,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
         # convex corner and 1.6e-8 outside Q_delta
         at_end = np.abs(np.mod(np.concatenate((ang, hi)) - np.concatenate((th_a[best], th_b[best]))
                                + math.pi, _TWO_PI) - math.pi) <= _ANGLE_MERGE
-        if at_end.any():
+        if np.count_nonzero(at_end):
             tt = np.where(at_end, np.concatenate((r_a[best], r_b[best])), tt)
         tt = np.where(np.concatenate((seen, seen)), tt, far)
     else:
@@ -304,8 +308,8 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     if n_walls == n_all:
         narrow = (hi - ang) < _SLIVER
     else:
-        gaps = np.concatenate((wall_ang[1:], (wall_ang[0] + _TWO_PI,))) - wall_ang
-        if (gaps < _SLIVER).any():
+        if (np.count_nonzero(wall_ang[1:] - wall_ang[:-1] < _SLIVER)
+                or wall_ang[0] + _TWO_PI - wall_ang[-1] < _SLIVER):
             k = np.searchsorted(wall_ang, mid, side="right")
             w_all = np.concatenate(((wall_ang[-1] - _TWO_PI,), wall_ang,
                                     (wall_ang[0] + _TWO_PI,)))
@@ -313,7 +317,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
         else:
             narrow = None
     blind = None
-    if narrow is not None and narrow.any():
+    if narrow is not None and np.count_nonzero(narrow):
         if n_walls == n_all:
             wall_seen = seen
         elif n_int * n_all <= _DENSE_PAIRS:
@@ -325,7 +329,7 @@ def _sweep(p, a, b, wedges, far: float, seg_dist: np.ndarray, n_walls: int | Non
     if wedges:
         out = ~_in_wedges(mid, wedges)
         blind = out if blind is None else blind | out
-    if blind is not None and blind.any():
+    if blind is not None and np.count_nonzero(blind):
         tt[np.concatenate((blind, blind))] = 0.0
         hit[blind] = -1
     pts = np.empty((n_int, 2, 2))
@@ -346,7 +350,10 @@ def _merge_angles(ang: np.ndarray) -> np.ndarray:
     ang = np.sort(ang)
     if ang[-1] >= math.pi:  # pi itself is -pi
         ang = np.concatenate((ang[ang >= math.pi] - _TWO_PI, ang[ang < math.pi]))
-    ang = ang[np.concatenate(((True,), ang[1:] - ang[:-1] > _ANGLE_MERGE))]
+    keep = np.empty(len(ang), dtype=bool)
+    keep[0] = True
+    np.greater(ang[1:] - ang[:-1], _ANGLE_MERGE, out=keep[1:])
+    ang = ang[keep]
     if len(ang) > 1 and ang[-1] - ang[0] > _TWO_PI - _ANGLE_MERGE:
         ang = ang[:-1]
     return ang
@@ -362,7 +369,7 @@ def _dedupe_keep(pts: np.ndarray, tol: float) -> np.ndarray:
     least)."""
     step = pts - np.concatenate((pts[-1:], pts[:-1]))
     keep = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] > tol * tol
-    if not keep.any():
+    if not np.count_nonzero(keep):
         keep[0] = True
     return keep
 

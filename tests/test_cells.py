@@ -406,3 +406,49 @@ def test_small_scenes_use_a_relative_tolerance():
                    [-0.0006260452425124263, -0.0012036793826610925]])
     cell = compute_cell(env, p, nb)
     assert cell.area == pytest.approx(_dense_cell_area(env, p, nb), rel=0.03)
+
+
+def test_a_cell_stays_frozen_and_replaceable():
+    """Cell's own __init__ (one dict update) keeps the dataclass contract: every field
+    set, assignment refused, dataclasses.replace rebuilds with the change."""
+    import dataclasses
+
+    pb = _problem("scene_a")
+    pos = np.asarray(pb.scenario.agents, float)
+    cell = compute_cell(pb.env, pos[0], pos[1:])
+    assert {f.name for f in dataclasses.fields(cell)} == set(vars(cell))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cell.rho = 1.0
+    other = dataclasses.replace(cell, rho=123.0)
+    assert other.rho == 123.0 and other.ring is cell.ring and cell.rho != 123.0
+
+
+@pytest.mark.parametrize("n", [3, 31, 32, 33, 95, 96, 97, 200])
+def test_uniform_moments_in_plain_floats_and_in_arrays_agree_with_geos(n):
+    """A star-shaped ring of n vertices: the plain-float finish (up to _PLAIN_MAX
+    vertices) and the array one give GEOS's area and centroid, and the same polar
+    moment, whichever side of the threshold n falls."""
+    from viscover.geometry import cell as cell_mod
+
+    pb = _problem("scene_b")
+    rng = np.random.default_rng(n)
+    th = np.sort(rng.uniform(-np.pi, np.pi, n))
+    ring = np.stack([np.cos(th), np.sin(th)], 1) * rng.uniform(0.2, 0.4, (n, 1))
+    labels = np.where(np.arange(n) % 3 == 0, 1, -1)
+    p = np.array([2.0, 3.0])
+    ref = Polygon(ring + p)
+    got = {}
+    for plain_max in (10**6, 0):  # every ring in plain floats, then none
+        old = cell_mod._PLAIN_MAX
+        cell_mod._PLAIN_MAX = plain_max
+        try:
+            got[plain_max] = cell_mod._finish(pb.env, p, ring, labels, Density.uniform(), None)
+        finally:
+            cell_mod._PLAIN_MAX = old
+    for c in got.values():
+        assert c.area == pytest.approx(ref.area, rel=1e-12)
+        assert np.allclose(c.centroid, np.asarray(ref.centroid.coords[0]), rtol=0, atol=1e-12)
+        assert c.neighbor_index == (1,)
+        assert np.array_equal(c.seg_b, np.roll(ring, -1, axis=0))
+    assert got[0].polar_moment == pytest.approx(got[10**6].polar_moment, rel=1e-12)
+    assert got[0].rho == got[10**6].rho

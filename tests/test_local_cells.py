@@ -4,6 +4,7 @@ the brute-force sweep over every edge, GEOS (Voronoi polygons, intersections, di
 and closed-form Gaussian integrals."""
 
 import contextlib
+import math
 import json
 from pathlib import Path
 
@@ -434,3 +435,67 @@ def test_a_point_just_past_a_sharp_corner_of_a_convex_room_is_refused_like_the_b
     assert results[0] == pytest.approx(results[1], abs=1e-9) if "outside" not in results \
         else results == ["outside", "outside"], results
     assert (results[0] == "outside") == (outside > env.tol)
+
+
+# -- Liang-Barsky against GEOS -----------------------------------------------------------
+
+def _halfplane_polygon(rng):
+    """A convex polygon as half-planes n . x <= c around the origin (3-7 of them)."""
+    k = int(rng.integers(3, 8))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+    nrm = np.stack([np.cos(ang), np.sin(ang)], 1) * rng.uniform(0.5, 2.0, (k, 1))
+    off = rng.uniform(0.5, 2.0, k)
+    return nrm, off
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_liang_barsky_agrees_with_geos(seed):
+    """The segment parameters inside a convex polygon, against shapely's intersection of
+    the segment with the polygon (built by clipping a big box by the half-planes), for
+    random segments and for segments exactly parallel to a side, inside and outside it."""
+    rng = np.random.default_rng(seed)
+    nrm, off = _halfplane_polygon(rng)
+    poly = box(-50, -50, 50, 50)
+    for (nx, ny), c in zip(nrm, off):  # {x : n . x <= c} as a big polygon
+        t = np.array([-ny, nx]) / math.hypot(nx, ny)
+        foot = np.array([nx, ny]) * c / (nx * nx + ny * ny)
+        back = -np.array([nx, ny]) / math.hypot(nx, ny) * 100
+        poly = poly.intersection(shapely.Polygon([foot - 100 * t, foot + 100 * t,
+                                                  foot + 100 * t + back, foot - 100 * t + back]))
+    a = rng.uniform(-3, 3, (300, 2))
+    d = rng.uniform(-3, 3, (300, 2))
+    # segments along a side's direction, shifted in or out of it: den is 0 (or -0.0)
+    j = rng.integers(len(nrm), size=60)
+    side = np.stack([-nrm[j, 1], nrm[j, 0]], 1)
+    d[:60] = side * rng.choice([-1.0, 1.0], (60, 1))
+    a[:60] = nrm[j] * (off[j] / (nrm[j] ** 2).sum(1) * rng.choice([0.5, 1.3], 60))[:, None]
+    gap = off[:, None] - nrm @ a.T
+    den = nrm @ d.T
+    den[np.abs(den) < 1e-12] = rng.choice([0.0, -0.0], int((np.abs(den) < 1e-12).sum()))
+    t_in, t_out = local._liang_barsky(gap, den)
+    for k in range(len(a)):
+        seg = shapely.LineString([a[k], a[k] + d[k]])
+        part = seg.intersection(poly)
+        length = math.hypot(*d[k])
+        if part.length < 1e-9 * length:
+            if part.is_empty or part.length == 0:
+                assert t_in[k] >= t_out[k] - 1e-12, k
+            continue
+        assert t_out[k] - t_in[k] == pytest.approx(part.length / length, abs=1e-9), k
+        lo = np.asarray(part.coords)[np.argmin([np.dot(np.asarray(q) - a[k], d[k]) for q in part.coords])]
+        assert np.hypot(*(a[k] + t_in[k] * d[k] - lo)) <= 1e-9 * max(1.0, length), k
+
+
+def test_liang_barsky_keeps_a_parallel_segment_inside_whatever_the_sign_of_zero():
+    """den = -0.0 (n = (0, -2) against a leftward horizontal edge, written out: 0 * -3 +
+    -2 * 0) with the segment inside that half-plane keeps it whole; outside, it is
+    dropped. (gap / -0.0 is -inf for gap > 0: taken as is, it would drop the segment.)"""
+    den = np.array([[0.0 * -3.0 + -2.0 * 0.0]])
+    assert den[0, 0] == 0 and math.copysign(1.0, den[0, 0]) == -1.0  # the case itself
+    for gap, inside in ((np.array([[1.0]]), True), (np.array([[-1.0]]), False),
+                        (np.array([[0.0]]), True)):
+        t_in, t_out = local._liang_barsky(gap, den.copy())
+        if inside:
+            assert (t_in[0], t_out[0]) == (0.0, 1.0)
+        else:
+            assert t_in[0] > t_out[0]
