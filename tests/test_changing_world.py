@@ -104,3 +104,17 @@ def test_swarm_tracks_a_moving_density_peak(tmp_path):
     for i, c in cmds[t].items():
         central = compute_cell(pb.env, allp[i], np.delete(allp, i, 0), density=dens)
         assert c["mass"] == pytest.approx(central.mass, rel=1e-9)
+
+
+def test_an_agent_spawned_as_the_run_ends_is_stopped_not_left_waiting(tmp_path):
+    """Spawned two ticks before the last one, the agent's process starts after
+    worldsim's "done" (a process takes a second to start) and never hears it: the
+    launcher stops it once worldsim has exited (status 0 from SIGTERM, or the signal if
+    it came before the agent's handler), where it used to wait out its world timeout
+    and exit 3 (4 s here: shorter than the launcher's own 10 s wait, so the old way shows
+    as status 3, not as a kill at the end)."""
+    d = json.loads((ROOT / "scenarios" / "scene_a.json").read_text())
+    s, _ = _run(tmp_path, d, steps=40, spawn=[(38, 1.0, 1.0)],
+                agent_args={5: ["--world-timeout", "4"]})
+    assert s["agent_exits"]["5"] in (0, -15), s["agent_exits"]
+    assert all(s["agent_exits"][str(i)] == 0 for i in range(5)), s["agent_exits"]

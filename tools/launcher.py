@@ -307,8 +307,25 @@ class Launch:
     def wait_world(self, timeout: float | None = None) -> int:
         return self.world.wait(timeout=timeout)
 
-    def wait_agents(self, timeout: float = 15.0) -> None:
+    def wait_agents(self, timeout: float = 15.0, *, stop_after: float | None = None) -> None:
+        """Wait for the agents to exit, at most ``timeout`` seconds in all.
+
+        With ``stop_after`` (worldsim has exited, so the run is over), agents still up
+        after that many seconds are sent SIGTERM, which stops one cleanly (status 0):
+        one spawned near the end of a run started after worldsim's "done", never heard
+        it, and waited out its world timeout (10 s, then status 3)."""
         deadline = time.monotonic() + timeout
+        if stop_after is not None:
+            soon = time.monotonic() + min(stop_after, timeout)
+            for p in self.agents.values():
+                try:
+                    p.wait(timeout=max(0.0, soon - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            for i, p in self.agents.items():
+                if p.poll() is None:
+                    log.info("agent %d still up after the run: stopping it", i)
+                    p.send_signal(signal.SIGTERM)
         for p in self.agents.values():
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
@@ -462,7 +479,7 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
                 sub.undeclare()
                 if view is not None:
                     view.undeclare()
-            launch.wait_agents(timeout=10.0)
+            launch.wait_agents(timeout=10.0, stop_after=2.0 if code is not None else None)
         summary = launch.summary() or {}
         summary["worldsim_exit"] = code
         summary["agent_exits"] = {str(i): p.returncode for i, p in launch.agents.items()}
