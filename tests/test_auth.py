@@ -425,14 +425,15 @@ def _state_ticks(out, i):
 
 def test_a_token_nobody_answers_for_stalls_the_barrier_one_grace_at_most(pb):
     """Liveliness tokens carry no tag: one forged for an absent agent of the roster (here
-    the spawned id 4) is waited for at most ``join_grace``; then it is only challenged
-    with states, and a token declared again is not waited for at all. The real agent gets
-    in with its first tagged command for one of those states."""
+    the spawned id 4, its spawn point clear of every robot) is waited for at most
+    ``join_grace``; then it is only challenged with states, and a token declared again
+    is not waited for at all. The real agent gets in with its first tagged command for
+    one of those states."""
     from viscover.control.options import Mode  # noqa: F401 - lockstep is the default
 
     sec = RunSecrets(RUN, 5)
     w = WorldCore(pb, KEYS, config=WorldConfig(join_grace=10.0), codec=_world_codec(sec),
-                  routerless=True, spawns={4: (6.0, 4.0)})
+                  routerless=True, spawns={4: (6.0, 5.0)})
     w.start(0.0)
     agents = pb.scenario.agents
     codecs = {k: AuthCodec(sec.keyring(k)) for k in range(5)}
@@ -441,7 +442,7 @@ def test_a_token_nobody_answers_for_stalls_the_barrier_one_grace_at_most(pb):
         return w.handle(ev, at)
 
     def cmd(k, t, at):
-        pos = tuple(agents[k]) if k < 4 else (6.0, 4.0)
+        pos = tuple(agents[k]) if k < 4 else (6.0, 5.0)
         c = m.Command(sender=k, tick=t, velocity=(0.0, 0.0), centroid=(0.0, 0.0), position=pos,
                       mass=1, rho=1, certified=True)
         return feed(Message(KEYS.cmd(k), codecs[k].encode(c, key=KEYS.cmd(k))), at)
@@ -471,7 +472,7 @@ def test_a_token_nobody_answers_for_stalls_the_barrier_one_grace_at_most(pb):
     cmd(4, 2, 12.3)                                       # older than its challenges: nothing
     assert 4 not in w.alive
     cmd(4, 4, 12.4)                                       # the real agent 4 answers
-    assert 4 in w.alive and w.joins == epoch + 1 and np.allclose(w.pos[4], (6.0, 4.0))
+    assert 4 in w.alive and w.joins == epoch + 1 and np.allclose(w.pos[4], (6.0, 5.0))
     for k in range(4):
         cmd(k, 4, 12.5)
     assert w.t == 5 and 4 in w.barrier

@@ -304,9 +304,10 @@ def test_broadcast_mode_sends_to_everyone_of_the_scenario(pb):
 
 # -- the world core -----------------------------------------------------------------------
 class World:
-    def __init__(self, pb, *, zid="R", **cfg):
+    def __init__(self, pb, *, zid="R", spawns=None, **cfg):
         self.now = 0.0
-        self.core = WorldCore(pb, KEYS, config=WorldConfig(**cfg), now=0.0, router_zid=zid)
+        self.core = WorldCore(pb, KEYS, config=WorldConfig(**cfg), now=0.0, router_zid=zid,
+                              spawns=spawns)
         self.actions = list(self.core.start(0.0))
 
     def feed(self, event, at=None):
@@ -398,3 +399,39 @@ def test_the_world_ends_the_run_when_converged_and_collects_counters(pb):
     assert w.core.phase is WorldPhase.FINISHING
     w.feed(Timer(), at=1.5)
     assert w.core.done and w.core.exit_code == 0
+
+
+def test_a_spawn_onto_a_robot_waits_until_its_spot_is_clear(pb):
+    """Agent 4 is spawned 0.1 from agent 0 (robots of radius delta = 0.15 touch closer
+    than 0.3): its token makes it no member while agent 0 stands there; it is placed,
+    and gets its state, at the first tick that finds the spot clear. A spawn on a free
+    spot joins at once."""
+    agents = pb.scenario.agents
+    spot = (agents[0][0] + 0.1, agents[0][1])
+    w = World(pb, spawns={4: spot, 5: (7.5, 5.0)})
+    for k in range(4):
+        w.feed(Liveliness(KEYS.alive_agent(k), True))
+    w.feed(Liveliness(KEYS.alive_agent(4), True))
+    assert 4 not in w.core.alive and w.core.spawn_waiting == {4}
+    w.feed(Liveliness(KEYS.alive_agent(5), True))
+    assert 5 in w.core.alive  # nobody near (7.5, 5)
+    pos = [tuple(a) for a in agents] + [None, (7.5, 5.0)]
+    tick = 0
+    placed_at = None
+    while placed_at is None and tick < 40:
+        out = []
+        for k in sorted(w.core.alive):
+            # agent 0 walks up, away from the spawn point; the others stand still
+            vel = (0.0, 0.5) if k == 0 else (0.0, 0.0)
+            out += w.cmd(k, tick, pos[k], vel=vel)
+        pos[0] = tuple(w.core.pos[0])
+        tick += 1
+        if (4, tick) in _states(out):
+            placed_at = tick
+        else:
+            assert 4 not in w.core.alive and 4 not in w.core.barrier
+    assert placed_at is not None and 4 in w.core.alive
+    gap = np.hypot(*(w.core.pos[0] - np.asarray(spot)))
+    assert gap >= 0.3  # clear when placed
+    assert w.core.spawn_waits == placed_at - 1  # the ticks it waited, counted
+    assert w.core.summary()["spawn_waits"] == w.core.spawn_waits
