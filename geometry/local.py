@@ -429,14 +429,15 @@ def _liang_barsky(gap, den):
     A half-plane parallel to a segment (den = 0) leaves it whole when gap >= 0 and
     empty when gap < 0: gap / +0.0 is +inf or -inf (nan for gap = 0, which fmin
     skips), so it needs no case of its own once -0.0 is made +0.0 (-0.0 would flip the
-    sign). Four array operations and two masked reductions: the where-based version
-    cost a quarter more on a local cell's few half-planes."""
+    sign). (Instructions a call, callgrind: 66k / 74k / 122k at 3 x 24 / 3 x 107 /
+    6 x 300 against 78k / 91k / 166k for a masked division; reductions with ``where=``
+    grow twice as fast with the size, 323k at 6 x 300.)"""
     den = den + 0.0  # -0.0 -> +0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = gap / den
     entering = den < 0.0
-    t_in = np.fmax.reduce(ratio, axis=0, initial=0.0, where=entering)
-    t_out = np.fmin.reduce(ratio, axis=0, initial=1.0, where=~entering)
+    t_in = np.fmax.reduce(np.where(entering, ratio, 0.0), axis=0, initial=0.0)
+    t_out = np.fmin.reduce(np.where(entering, 1.0, ratio), axis=0, initial=1.0)
     return t_in, t_out
 
 
