@@ -25,7 +25,7 @@ imported is reported in one line. Medians of wall-clock time; prints, asserts no
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import glob
 import os
 import sys
@@ -35,6 +35,7 @@ import types
 
 import numpy as np
 
+from viscover.control import cliargs as ca
 from viscover.control.problem import load_scenario, parse_scenario
 from viscover.geometry import compute_cell
 
@@ -121,6 +122,21 @@ def _viscover_pass(pb) -> list[float]:
     return ts
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """File descriptor 2 to /dev/null for the duration: CoverageControl's C++ prints
+    "CUDA error ... No CUDA device found" on a machine without a GPU, then uses the CPU."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def coveragecontrol_rows(sizes=(16, 32, 64), *, steps: int = 10) -> list[dict]:
     """Per robot-step (CoverageControl) and per agent-cell (viscover) medians, in ms.
 
@@ -131,7 +147,8 @@ def coveragecontrol_rows(sizes=(16, 32, 64), *, steps: int = 10) -> list[dict]:
     for n in sizes:
         params = core.Parameters()
         params.pNumRobots = n
-        system = core.CoverageSystem(params, params.pNumGaussianFeatures, 0, n)
+        with _quiet_stderr():  # its world generator probes for CUDA and complains
+            system = core.CoverageSystem(params, params.pNumGaussianFeatures, 0, n)
         pb = parse_scenario(_world_of(core, system, n))
         runs = {}
         for name in ("DecentralizedCVT", "CentralizedCVT"):
@@ -224,12 +241,19 @@ def pipeline_rows(paths=None, *, repeat: int = 7, clock=time.perf_counter) -> li
     return rows
 
 
+def _sizes(text: str) -> str:
+    """--sizes: robot counts, or '' (no CoverageControl)."""
+    return "" if text == "" else ca.IntList(minimum=2, maximum=1024)(text)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="16,32,64",
-                    help="CoverageControl robot counts ('' skips CoverageControl)")
-    ap.add_argument("--steps", type=int, default=10, help="CoverageControl steps timed")
-    ap.add_argument("--repeat", type=int, default=7, help="pipeline passes over the agents")
+    ap = ca.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="16,32,64", type=_sizes,
+                    help="CoverageControl robot counts, 2 to 1024 ('' skips CoverageControl)")
+    ap.add_argument("--steps", type=ca.positive_int, default=10,
+                    help="CoverageControl steps timed")
+    ap.add_argument("--repeat", type=ca.positive_int, default=7,
+                    help="pipeline passes over the agents")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time the pipeline comparison in this thread's CPU time, not wall-clock")
     args = ap.parse_args(argv)

@@ -34,3 +34,13 @@ def test_the_peer_benchmark_reads_coveragecontrols_world():
     assert len(world["density"]["components"]) == 5 and len(world["agents"]) == 4
     sigma2 = world["density"]["components"][0]["variance"][0]
     assert params.pMinSigma ** 2 <= sigma2 <= params.pMaxSigma ** 2
+
+
+@pytest.mark.parametrize("argv", [["--sizes", "abc"], ["--sizes", "1"], ["--sizes", "16,x"],
+                                  ["--steps", "0"], ["--repeat", "-3"]])
+def test_the_peer_benchmark_refuses_a_bad_option_in_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench_peer.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and argv[0] in err
