@@ -401,37 +401,58 @@ def test_the_world_ends_the_run_when_converged_and_collects_counters(pb):
     assert w.core.done and w.core.exit_code == 0
 
 
-def test_a_spawn_onto_a_robot_waits_until_its_spot_is_clear(pb):
+def test_a_spawn_onto_a_robot_is_placed_at_the_nearest_clear_point(pb):
     """Agent 4 is spawned 0.1 from agent 0 (robots of radius delta = 0.15 touch closer
-    than 0.3): its token makes it no member while agent 0 stands there; it is placed,
-    and gets its state, at the first tick that finds the spot clear. A spawn on a free
-    spot joins at once."""
+    than 0.3): it joins at once, as any spawn does, but stands 0.3 from agent 0, on the
+    line from agent 0 through its spawn point (the nearest clear point, to the
+    placement's overreach), and its first state says so. A spawn on a free spot stands
+    where it was asked for."""
+    from viscover.geometry.placement import OVERREACH
+
     agents = pb.scenario.agents
-    spot = (agents[0][0] + 0.1, agents[0][1])
-    w = World(pb, spawns={4: spot, 5: (7.5, 5.0)})
+    spot = np.array([agents[0][0] + 0.1, agents[0][1]])
+    w = World(pb, spawns={4: tuple(spot), 5: (7.5, 5.0)})
     for k in range(4):
         w.feed(Liveliness(KEYS.alive_agent(k), True))
-    w.feed(Liveliness(KEYS.alive_agent(4), True))
-    assert 4 not in w.core.alive and w.core.spawn_waiting == {4}
     w.feed(Liveliness(KEYS.alive_agent(5), True))
-    assert 5 in w.core.alive  # nobody near (7.5, 5)
-    pos = [tuple(a) for a in agents] + [None, (7.5, 5.0)]
-    tick = 0
-    placed_at = None
-    while placed_at is None and tick < 40:
-        out = []
-        for k in sorted(w.core.alive):
-            # agent 0 walks up, away from the spawn point; the others stand still
-            vel = (0.0, 0.5) if k == 0 else (0.0, 0.0)
-            out += w.cmd(k, tick, pos[k], vel=vel)
-        pos[0] = tuple(w.core.pos[0])
-        tick += 1
-        if (4, tick) in _states(out):
-            placed_at = tick
-        else:
-            assert 4 not in w.core.alive and 4 not in w.core.barrier
-    assert placed_at is not None and 4 in w.core.alive
-    gap = np.hypot(*(w.core.pos[0] - np.asarray(spot)))
-    assert gap >= 0.3  # clear when placed
-    assert w.core.spawn_waits == placed_at - 1  # the ticks it waited, counted
-    assert w.core.summary()["spawn_waits"] == w.core.spawn_waits
+    assert 5 in w.core.alive and w.core.pos[5].tolist() == [7.5, 5.0]
+    w.feed(Liveliness(KEYS.alive_agent(4), True))
+    assert 4 in w.core.alive
+    q = w.core.pos[4]
+    assert np.hypot(*(q - np.asarray(agents[0]))) >= 0.3
+    assert np.hypot(*(q - spot)) <= 0.3 * OVERREACH - 0.1 + 1e-9
+    assert pb.env.contains(*q)
+    out = []
+    for k in [0, 1, 2, 3, 5]:
+        out += w.cmd(k, 0, tuple(w.core.pos[k]))
+    out += w.cmd(4, 0, tuple(q))
+    states = [m.decode(a.payload, m.State) for a in _of(out, Put) if "/state/4/" in a.key
+              or a.key.endswith("/state/4")]
+    assert states and np.allclose(states[-1].position, w.core.pos[4])
+    assert w.core.summary()["spawns_moved"] == 1
+    assert w.core.summary()["spawns_overlapping"] == 0
+
+
+@pytest.mark.parametrize("comm", ["broadcast", "neighbors"])
+def test_a_spawn_onto_a_robot_holds_nobody_up(tmp_path, comm):
+    """The whole run, in memory: agent 5 is spawned at tick 2 within 2R of agent 0
+    (scene_a's robots: R = delta = 0.15). It joins at once, moved clear of every robot,
+    and no agent waits out a tick for it (a spawn held back until its spot cleared made
+    every broadcast agent, which counts each live token as a contact, time out each
+    tick)."""
+    from viscover.tools.launcher import RunOptions, run_distributed
+    from viscover.tools.mcap_io import read_run
+
+    scn = load_scenario("scene_a").scenario
+    x0, y0 = scn.agents[0]
+    mcap = tmp_path / "run.mcap"
+    summary = run_distributed(RunOptions(scenario="scene_a", steps=8, transport="memory",
+                                         comm=comm, spawn=[(2, x0 + 0.05, y0)],
+                                         record=str(mcap), tick_timeout=5.0), timeout=60)
+    assert summary["spawns_moved"] == 1 and summary["spawns_overlapping"] == 0
+    assert all(a["tick_timeouts"] == 0 for a in summary["agents"].values()), summary["agents"]
+    states = [r.json() for r in read_run(mcap).by_kind("state")]
+    first = next(s for s in states if s["agent"] == 5)
+    others = [s for s in states if s["tick"] == first["tick"] and s["agent"] != 5]
+    assert len(others) == 5
+    assert min(np.hypot(*np.subtract(first["position"], s["position"])) for s in others) >= 0.3

@@ -56,6 +56,7 @@ from viscover.bus.events import (Exit, Liveliness, LivelinessGet, LinkPoll, Mess
 from viscover.control.options import Mode
 from viscover.control.robot import RobotModel, agent_problem
 from viscover.geometry.local import coincident_radius
+from viscover.geometry.placement import nearest_clear_point, spot_taken
 from viscover.protocol import messages as m
 from viscover.protocol.codec import PLAIN, Codec
 from viscover.protocol.keys import RunKeys
@@ -143,13 +144,12 @@ class WorldCore:
         self.link = outage.LinkTracker(router_zid, now, routerless=routerless)
         self.departures = outage.Departures(self.link)
         self.alive: set[int] = set()
-        # spawned ids that have not stood on the map yet, and those of them whose token
-        # came while a robot stood within 2R of their spawn point: admitted at the first
-        # tick the point is clear (a robot cannot be put where another one is; two
-        # agents on one point would share one cell and never part)
+        # spawned ids that have not stood on the map yet: one whose token comes while a
+        # robot stands within 2R of its spawn point is put at the nearest clear point
+        # (geometry.placement) and counted
         self._unplaced: set[int] = set(self.spawns)
-        self.spawn_waiting: set[int] = set()
-        self.spawn_waits = 0
+        self.spawns_moved = 0
+        self.spawns_overlapping = 0
         # lockstep joins (module docstring): member -> [since, first tick sent or None];
         # candidate -> first tick sent (or None); ids that let a grace pass
         self.unproven: dict[int, list] = {}
@@ -308,56 +308,61 @@ class WorldCore:
             return
         if up:
             self.departures.returned(k)
-            if k in self._unplaced and k not in self.alive and self._spot_taken(k):
-                if k not in self.spawn_waiting:
-                    log.info("agent %d waits to be placed: a robot stands within %.3g of "
-                             "its spawn point", k, self._spawn_clearance())
-                self.spawn_waiting.add(k)
+            if k in self._unplaced and k not in self.alive:
+                self._place_spawn(k)
+            self._unplaced.discard(k)
+            lockstep = self.cfg.mode is Mode.LOCKSTEP
+            if lockstep and k not in self.alive and k in self.suspects:
+                self._challenge(k)  # silent once already: challenged, not waited for
                 return
-            self._admit(k, now)
+            if lockstep and k not in self.alive:
+                self.unproven[k] = [now, None]
+            if self.cfg.mode is Mode.REALTIME and k not in self.alive:
+                self.cmds.pop(k, None)  # a restarted agent counts its ticks from 0 again
+            if self.phase is not WorldPhase.WAITING and k not in self.alive:
+                self.joins += 1  # tells agents to distrust their completeness radii
+                log.info("agent %d joined (epoch %d)", k, self.joins)
+            self.alive.add(k)
+            self._maybe_begin(now)
         else:
             self.departures.deleted(k, now)  # a departure once the link is seen up
 
-    def _admit(self, k: int, now: float) -> None:
-        """Agent ``k``'s token is up (and, for a spawned one, its spot clear)."""
-        self._unplaced.discard(k)
-        self.spawn_waiting.discard(k)
-        lockstep = self.cfg.mode is Mode.LOCKSTEP
-        if lockstep and k not in self.alive and k in self.suspects:
-            self._challenge(k)  # silent once already: challenged, not waited for
-            return
-        if lockstep and k not in self.alive:
-            self.unproven[k] = [now, None]
-        if self.cfg.mode is Mode.REALTIME and k not in self.alive:
-            self.cmds.pop(k, None)  # a restarted agent counts its ticks from 0 again
-        if self.phase is not WorldPhase.WAITING and k not in self.alive:
-            self.joins += 1  # tells agents to distrust their completeness radii
-            log.info("agent %d joined (epoch %d)", k, self.joins)
-        self.alive.add(k)
-        self._maybe_begin(now)
-
     def _spawn_clearance(self) -> float:
-        """How near a live robot may stand to a spawn point: 2R (bodies touch closer),
+        """How near a live robot may stand to a spawned one: 2R (bodies touch closer),
         for point robots the distance under which two agents count as one."""
         if self._radius > 0:
             return 2.0 * self._radius
         return coincident_radius(self.pb.env.free_bounds)
 
-    def _spot_taken(self, k: int) -> bool:
-        live = [j for j in self.alive if j != k]
-        if not live:
-            return False
-        d = np.hypot(*(self.pos[live] - self.pos[k]).T)
-        return bool(d.min() < self._spawn_clearance())
-
-    def _place_waiting(self, now: float) -> None:
-        """At a tick's start: admit the waiting spawns whose spot has cleared."""
-        for k in sorted(self.spawn_waiting):
-            if self._spot_taken(k):
-                self.spawn_waits += 1
-            else:
-                log.info("agent %d placed: its spawn point is clear", k)
-                self._admit(k, now)
+    def _place_spawn(self, k: int) -> None:
+        """Spawned agent ``k`` first stands on the map: at its spawn point, or, when a
+        robot stands within the clearance of it, at the nearest clear point of the
+        agents' Q_delta (a unicycle facing where its lookahead point fits). No such
+        point at all: at the spawn point, with a warning; both are counted."""
+        live = sorted(j for j in self.alive if j != k)
+        clearance = self._spawn_clearance()
+        if not spot_taken(self.pos[k], self.pos[live], clearance):
+            return
+        spot = nearest_clear_point(self._agent_env, self.pos[k], self.pos[live], clearance)
+        heading = None
+        if spot is not None and self.heading is not None:
+            try:
+                heading = float(initial_headings(self._agent_env, spot[None],
+                                                 self.cfg.robot.lookahead)[0])
+            except ValueError:
+                spot = None  # no heading fits its lookahead point there
+        if spot is None:
+            self.spawns_overlapping += 1
+            log.warning("agent %d spawned at %s overlaps a robot: no point of Q_delta is "
+                        "%.3g clear of every robot", k, self.pos[k].tolist(), clearance)
+            return
+        log.info("agent %d placed at (%.6g, %.6g), %.3g from its spawn point: a robot "
+                 "stood within %.3g of it", k, spot[0], spot[1],
+                 float(np.hypot(*(spot - self.pos[k]))), clearance)
+        self.pos[k] = spot
+        if heading is not None:
+            self.heading[k] = heading
+        self.spawns_moved += 1
 
     # -- joins (lockstep; see the module docstring) -----------------------------------------
     def _proof(self, k: int, tick: int) -> bool:
@@ -406,7 +411,6 @@ class WorldCore:
                     self._publish_states(self.t, self.max_step, only=[k])
 
     def _depart(self, k: int) -> None:
-        self.spawn_waiting.discard(k)
         self.unproven.pop(k, None)
         self.candidates.pop(k, None)
         if k in self.alive:
@@ -496,8 +500,6 @@ class WorldCore:
 
     def _open(self, t: int, now: float) -> None:
         self.t = t
-        if self.spawn_waiting:
-            self._place_waiting(now)
         self.trajectory.append(self.pos.tolist())
         self._measure_clearance()
         if self._sensing:
@@ -789,7 +791,8 @@ class WorldCore:
                 "collisions": self.collisions,
                 "min_separation": self.min_sep if math.isfinite(self.min_sep) else None,
                 "contacts": self.contacts, "contact_events": self.contact_events,
-                "spawn_waits": self.spawn_waits,
+                "spawns_moved": self.spawns_moved,
+                "spawns_overlapping": self.spawns_overlapping,
                 "barrier_acts": self.barrier_acts, "barrier_fallbacks": self.barrier_fallbacks,
                 "uncertified_commands": self.uncertified_cmds,
                 "robot": self.cfg.robot.to_json(),
