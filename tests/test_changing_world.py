@@ -108,13 +108,13 @@ def test_swarm_tracks_a_moving_density_peak(tmp_path):
 
 def test_an_agent_spawned_as_the_run_ends_is_stopped_not_left_waiting(tmp_path):
     """Spawned two ticks before the last one, the agent's process starts after
-    worldsim's "done" (a process takes a second to start) and never hears it: the
-    launcher stops it once worldsim has exited (status 0 from SIGTERM, or the signal if
-    it came before the agent's handler), where it used to wait out its world timeout
-    and exit 3 (4 s here: shorter than the launcher's own 10 s wait, so the old way shows
-    as status 3, not as a kill at the end)."""
+    worldsim's "done" and its last token (a process takes a second to start): it never
+    hears of worldsim, so its world timeout never starts. The launcher stops it once
+    worldsim has exited (status 0 from SIGTERM, or the signal if it came before the
+    agent's handler) and says so in the summary; it used to be left to the launcher's
+    own 10 s wait and the SIGTERM of the clean-up, unreported."""
     d = json.loads((ROOT / "scenarios" / "scene_a.json").read_text())
-    s, _ = _run(tmp_path, d, steps=40, spawn=[(38, 1.0, 1.0)],
-                agent_args={5: ["--world-timeout", "4"]})
+    s, _ = _run(tmp_path, d, steps=40, spawn=[(38, 1.0, 1.0)])
+    assert s["agents_stopped_after_run"] == ["5"], s.get("agents_stopped_after_run")
     assert s["agent_exits"]["5"] in (0, -15), s["agent_exits"]
     assert all(s["agent_exits"][str(i)] == 0 for i in range(5)), s["agent_exits"]

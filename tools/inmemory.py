@@ -317,6 +317,7 @@ class MemoryRun:
         summary["wall_time_s"] = time.monotonic() - self.started
         summary["worldsim_exit"] = self.nodes["world"].exited
         summary["agent_exits"] = {str(i): n.exited for i, n in self.nodes.items() if i != "world"}
+        summary["agents_stopped_after_run"] = []  # every core here ends with the world
         summary["run_id"] = self.run_id
         summary["transport"] = "memory"
         summary["virtual_time_s"] = self.now

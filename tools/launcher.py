@@ -121,6 +121,7 @@ class Launch:
         self.endpoint: str | None = None
         self.world: subprocess.Popen | None = None
         self.agents: dict[int, subprocess.Popen] = {}
+        self.stopped_after_run: list[int] = []  # agents wait_agents had to stop
         self._tmp = tempfile.TemporaryDirectory(prefix="viscover-")  # mode 0700
         self.summary_path = Path(self._tmp.name) / "summary.json"
         self.secrets = make_secrets(opts, self.run_id, n_agents)
@@ -311,9 +312,11 @@ class Launch:
         """Wait for the agents to exit, at most ``timeout`` seconds in all.
 
         With ``stop_after`` (worldsim has exited, so the run is over), agents still up
-        after that many seconds are sent SIGTERM, which stops one cleanly (status 0):
-        one spawned near the end of a run started after worldsim's "done", never heard
-        it, and waited out its world timeout (10 s, then status 3)."""
+        after that many seconds are sent SIGTERM, which stops one cleanly (status 0),
+        and listed in ``stopped_after_run``: one spawned near the end of a run starts
+        after worldsim's "done" and its last token, never hears of worldsim, and so
+        never starts its world timeout; it used to wait for the launcher's own
+        ``timeout`` (10 s) and the SIGTERM of :meth:`stop`."""
         deadline = time.monotonic() + timeout
         if stop_after is not None:
             soon = time.monotonic() + min(stop_after, timeout)
@@ -326,6 +329,7 @@ class Launch:
                 if p.poll() is None:
                     log.info("agent %d still up after the run: stopping it", i)
                     p.send_signal(signal.SIGTERM)
+                    self.stopped_after_run.append(i)
         for p in self.agents.values():
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
@@ -483,6 +487,7 @@ def run_distributed(opts: RunOptions, *, progress: bool = False, n_agents: int |
         summary = launch.summary() or {}
         summary["worldsim_exit"] = code
         summary["agent_exits"] = {str(i): p.returncode for i, p in launch.agents.items()}
+        summary["agents_stopped_after_run"] = [str(i) for i in launch.stopped_after_run]
         summary["run_id"] = launch.run_id
         summary["transport"] = "zenoh"
         return summary
