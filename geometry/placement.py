@@ -47,6 +47,8 @@ def nearest_clear_point(env: Environment, point, others, clearance: float):
     Points ``point`` sees (its visibility polygon in Q_delta) come first: a robot asked
     for in a crowded room is put in that room, not behind a thin wall that happens to be
     nearer. Only when the whole visible region is taken is the rest of Q_delta searched.
+    Both searches look in a disc around ``point`` that doubles until it holds an
+    answer, so a spawn into a large swarm costs what its neighbourhood costs.
 
     Near-optimal, not exact: the discs are kept clear as polygons circumscribing them
     (edges at ``clearance``, vertices at ``OVERREACH`` x ``clearance`` = 1.000075 x from
@@ -71,15 +73,34 @@ def nearest_clear_point(env: Environment, point, others, clearance: float):
     hair = 1e-9 * env.scale
     # a disc's polygon with n vertices on radius R has its edges at R cos(pi / n)
     rad = (clearance + hair) * OVERREACH
-    taken = shapely.union_all(shapely.buffer(shapely.points(pts), rad, quad_segs=QUAD_SEGS))
     here = Point(float(p[0]), float(p[1]))
-    seen = Polygon(visibility_polygon(env, p)).buffer(0)
-    for space in (seen.intersection(env.free), env.free):
-        free = space.difference(taken).buffer(-hair)
-        if free.is_empty:
-            continue
-        q = shapely.ops.nearest_points(free, here)[0]
-        q = np.array([q.x, q.y])
-        if env.contains(q[0], q[1]) and not spot_taken(q, pts, clearance):
-            return q
+    minx, miny, maxx, maxy = env.free.bounds
+    whole = math.hypot(maxx - minx, maxy - miny) + math.hypot(*(p - (minx, miny)))
+    gap = np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1])
+    for seen_only in (True, False):
+        # a window around p, widened until it holds an answer: robots farther than
+        # reach + rad cannot take a point of the window, nor can anything outside it be
+        # nearer than an answer inside its inscribed radius
+        reach = 4.0 * rad
+        while True:
+            last = reach >= whole
+            window = here.buffer(reach, quad_segs=QUAD_SEGS)
+            space = env.free.intersection(window)
+            if seen_only:
+                seen = Polygon(visibility_polygon(env, p, max_range=reach)).buffer(0)
+                space = space.intersection(seen)
+            near = pts[gap < reach + rad]
+            taken = shapely.union_all(shapely.buffer(shapely.points(near), rad,
+                                                     quad_segs=QUAD_SEGS))
+            free = space.difference(taken).buffer(-hair)
+            if not free.is_empty:
+                q = shapely.ops.nearest_points(free, here)[0]
+                q = np.array([q.x, q.y])
+                if last or math.hypot(*(q - p)) <= reach / OVERREACH:
+                    if env.contains(q[0], q[1]) and not spot_taken(q, pts, clearance):
+                        return q
+                    return None  # (never seen: the exact check refuses GEOS's answer)
+            if last:
+                break
+            reach *= 2.0
     return None

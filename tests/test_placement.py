@@ -100,3 +100,20 @@ def test_no_sampled_clear_point_it_sees_is_nearer(seed):
     assert seen.buffer(1e-9).covers(Point(*q))
     assert np.hypot(*(q - spawn)) <= dist[gap >= clearance * OVERREACH + 1e-9].min() + 1e-9
     assert np.hypot(*(q - spawn)) >= dist[gap >= clearance].min() - h * math.sqrt(2)
+
+
+def test_a_spawn_deep_in_a_packed_block_comes_out_at_its_edge():
+    """Robots 0.25 apart fill the square [4, 16]^2 of a 20 x 20 room (no point of it is
+    0.3 clear); a spawn at its centre (a robot's spot) comes out through a side's middle,
+    at the cusp of the discs of the two outer robots beside the centre line: 0.125 off
+    it and sqrt(0.3^2 - 0.125^2) beyond the row (the corners are farther), however far
+    the search had to widen."""
+    env = build_environment([(0, 0), (20, 0), (20, 20), (0, 20)], delta=0.1)
+    xs = np.arange(4.0, 16.0 + 1e-9, 0.25)
+    robots = np.stack(np.meshgrid(xs, xs), axis=-1).reshape(-1, 2)
+    q = nearest_clear_point(env, (10.0, 10.0), robots, 0.3)
+    d = np.hypot(*(q - (10.0, 10.0)))
+    cusp = math.hypot(0.125, 6.0 + math.sqrt(0.3 ** 2 - 0.125 ** 2))
+    assert cusp - 1e-9 <= d <= cusp + 0.3 * (OVERREACH - 1) * 3
+    assert np.hypot(*(robots - q).T).min() >= 0.3
+    assert min(abs(q[0] - 10.0), abs(q[1] - 10.0)) <= 0.13  # through a side's middle
