@@ -57,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mode", choices=[m.value for m in Mode], default="lockstep")
     ap.add_argument("--comm", choices=[c.value for c in Comm], default="neighbors",
                     help="neighbors: only those who need it; broadcast: everyone (baseline)")
-    ap.add_argument("--hz", type=ca.positive_float, default=20.0, help="realtime control rate")
+    ap.add_argument("--hz", type=ca.positive_float, default=None,
+                    help="--mode realtime: control rate (default 20)")
     ap.add_argument("--controller", choices=list(RUNTIME_CONTROLLERS), default="vlvc",
                     help="vlvc: this paper; the others: baselines (see viscover.control.law)")
     ap.add_argument("--map", choices=[m.value for m in MapMode], default="known", dest="map_mode",
@@ -89,11 +90,15 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from viscover.control.cliargs import check_paths, log_level
+    from viscover.control.cliargs import check_paths, log_level, needless
 
     parser = build_parser()
     args = parser.parse_args(argv)
     check_paths(parser, args)
+    why = needless([("--hz", args.hz, args.mode == Mode.REALTIME.value, "--mode realtime")])
+    if why:
+        parser.error(why)
+    args.hz = 20.0 if args.hz is None else args.hz
     logging.basicConfig(level=log_level(args),
                         format=f"%(asctime)s agentd[{args.id}] %(levelname)s %(message)s")
     try:

@@ -411,6 +411,11 @@ class Json5File(InputFile):
         text = Path(s).read_text(encoding="utf-8")
         if self.template:
             text = text.replace("${ROLE}", "agent").replace("${ID}", "0")
+        depth = _max_depth(text, json5=True)
+        if depth > MAX_JSON_DEPTH:
+            # zenoh's parser recurses without a limit: a deep enough file is a segfault
+            _fail(f"{s}: nested {depth} deep (a zenoh config here is at most "
+                  f"{MAX_JSON_DEPTH} deep)")
         import zenoh
 
         try:
@@ -476,25 +481,38 @@ def _no_duplicate_keys(pairs):
     return out
 
 
-def _max_depth(text: str) -> int:
-    """The deepest nesting of [ and { outside strings (no recursion, one pass)."""
+def _max_depth(text: str, *, json5: bool = False) -> int:
+    """The deepest nesting of [ and { outside strings (no recursion, one pass); with
+    ``json5``, outside 'single-quoted' strings and // and /* */ comments too."""
     depth = best = 0
-    in_str = esc = False
-    for ch in text:
-        if in_str:
+    quote = None  # the open string's quote
+    esc = False
+    i, n = 0, len(text)
+    while i < n:
+        ch = text[i]
+        if quote is not None:
             if esc:
                 esc = False
             elif ch == "\\":
                 esc = True
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = True
+            elif ch == quote:
+                quote = None
+        elif ch == '"' or (json5 and ch == "'"):
+            quote = ch
+        elif json5 and ch == "/" and text.startswith("//", i):
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+            continue
+        elif json5 and ch == "/" and text.startswith("/*", i):
+            j = text.find("*/", i + 2)
+            i = n if j < 0 else j + 2
+            continue
         elif ch in "[{":
             depth += 1
             best = max(best, depth)
         elif ch in "]}":
             depth -= 1
+        i += 1
     return best
 
 

@@ -150,11 +150,15 @@ def check_spawns(env, spawns: list[Spawn], *, agents=(), steps: int | None = Non
 
 
 def check_retires(retires: list[Retire], n_agents: int, *,
-                  joins: dict[int, int] | None = None) -> None:
+                  joins: dict[int, int] | None = None, steps: int | None = None) -> None:
     """Every retired id is an agent of the run (the scenario's or a spawned one), retired
-    once, and after it joined (``joins``: spawned id -> the tick it joins at)."""
+    once, and after it joined (``joins``: spawned id -> the tick it joins at); with
+    ``steps``, not after the run's last tick (it would never retire)."""
     seen = set()
     for r in retires:
+        if steps is not None and r.tick > steps:
+            raise OptionError(f"--retire {r.tick}:{r.agent}: tick {r.tick} is after the run's "
+                              f"last tick ({steps}): the agent would never retire")
         if r.agent >= n_agents:
             raise OptionError(f"--retire {r.tick}:{r.agent}: no agent {r.agent} in this run "
                               f"(ids 0..{n_agents - 1})")
@@ -167,10 +171,11 @@ def check_retires(retires: list[Retire], n_agents: int, *,
                               f"{joined} (its --spawn); retire it after that")
 
 
-def load_density_schedule(path, *, env=None) -> DensitySchedule:
+def load_density_schedule(path, *, env=None, steps: int | None = None) -> DensitySchedule:
     """Read and validate a density schedule file (the same JSON rules as a scenario's:
     ``cliargs.read_json``). With ``env`` (the run's Environment) a change whose density
-    weighs nothing on Q_delta is refused too, as a scenario's is."""
+    weighs nothing on Q_delta is refused too, as a scenario's is; with ``steps``, a
+    change after the run's last tick (it would never happen)."""
     try:
         data = read_json(path)
     except UsageError as exc:
@@ -181,6 +186,10 @@ def load_density_schedule(path, *, env=None) -> DensitySchedule:
         err = exc.errors()[0]
         loc = ".".join(str(x) for x in err["loc"]) or "schedule"
         raise OptionError(f"{path}: {loc}: {err['msg']}") from None
+    for k, change in enumerate(schedule.changes):
+        if steps is not None and change.tick > steps:
+            raise OptionError(f"{path}: changes.{k}.tick: {change.tick} is after the run's last "
+                              f"tick ({steps}): the change would never happen")
     if env is not None:
         for k, change in enumerate(schedule.changes):
             if weighs_nothing(env, density_of(change.density)):

@@ -45,11 +45,17 @@ SAFETY = ("none", "barrier")
 DEFAULT_LOOKAHEAD = 0.05
 
 
+#: the robot options' upper bound: coordinates are at most 1e12 (protocol.scenario)
+MAX_ROBOT_VALUE = 1e12
+
+
 def _positive_or_none(name: str, v) -> None:
     if v is None:
         return
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
         raise OptionError(f"{name} must be a finite number > 0, got {v!r}")
+    if v > MAX_ROBOT_VALUE:
+        raise OptionError(f"{name} must be at most {MAX_ROBOT_VALUE:g}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -109,6 +115,8 @@ def check_robot_model(model: RobotModel) -> RobotModel:
                     ("--delta-margin", model.delta_margin)):
         if not math.isfinite(v) or v < 0:
             raise OptionError(f"{name} must be a finite number >= 0, got {v!r}")
+        if v > MAX_ROBOT_VALUE:
+            raise OptionError(f"{name} must be at most {MAX_ROBOT_VALUE:g}, got {v!r}")
     return model
 
 
@@ -150,8 +158,8 @@ class NetFaults:
 def check_faults(f: NetFaults) -> NetFaults:
     if not (0.0 <= f.loss < 1.0):
         raise OptionError(f"--loss must be in [0, 1), got {f.loss!r}")
-    if not math.isfinite(f.delay) or f.delay < 0:
-        raise OptionError(f"--delay must be >= 0, got {f.delay!r}")
+    if not math.isfinite(f.delay) or f.delay < 0 or f.delay > MAX_DELAY_S:
+        raise OptionError(f"--delay must be in [0, {MAX_DELAY_S:g}] s, got {f.delay!r}")
     return f
 
 
@@ -167,7 +175,11 @@ def lossy_tick_timeout(faults: NetFaults, dt: float) -> float | None:
     return float(faults.delay + dt)
 
 
-def parse_delay(text: str, *, dt: float) -> float:
+#: --delay's upper bound, seconds
+MAX_DELAY_S = 3600.0
+
+
+def parse_delay(text: str, *, dt: float, bounded: bool = True) -> float:
     """``--delay``: ``150ms`` (milliseconds) or ``2t`` (ticks of the scenario's dt) -> s.
 
     >>> parse_delay("150ms", dt=0.1), parse_delay("2t", dt=0.1), parse_delay("0", dt=0.1)
@@ -177,8 +189,10 @@ def parse_delay(text: str, *, dt: float) -> float:
     try:
         if s.endswith("ms"):
             v = float(s[:-2]) / 1000.0
-        elif s.endswith("ticks") or s.endswith("t"):
-            v = float(s.rstrip("ticks").rstrip("t")) * dt
+        elif s.endswith("ticks"):
+            v = float(s[:-5]) * dt
+        elif s.endswith("t"):
+            v = float(s[:-1]) * dt
         elif float(s) == 0.0:
             v = 0.0
         else:
@@ -187,6 +201,9 @@ def parse_delay(text: str, *, dt: float) -> float:
         raise OptionError(f"--delay: expected MSms or TICKSt, got {text!r}") from None
     if not math.isfinite(v) or v < 0:
         raise OptionError(f"--delay must be >= 0, got {text!r}")
+    if bounded and v > MAX_DELAY_S:
+        raise OptionError(f"--delay must be at most {MAX_DELAY_S:g} s (a message later than "
+                          f"that is lost: --loss), got {text!r}")
     return round(v, 12)
 
 
@@ -212,6 +229,34 @@ def agent_problem(problem, margin: float):
     return Problem(scenario=problem.scenario, env=new, density=problem.density)
 
 
+def check_robot_on_map(plan, problem, robot: "RobotModel", extra=()) -> None:
+    """What the robot options mean on this map, checked before a run: a point robot's
+    start (and each ``extra`` point, e.g. spawn points) must lie in the Q it plans in,
+    ``plan.env`` (Q contracted by delta + --delta-margin), or it holds still for the
+    whole run; a localization error of more than a tenth of the map puts the estimates
+    anywhere (outside Q they hold still, and the run looks converged). Raises
+    OptionError naming the option. (A unicycle's start is its axle centre, which needs
+    only Q_delta; its lookahead point gets a heading that fits, or a refusal.)"""
+    size = problem.env.scale
+    if robot.position_noise > 0.1 * size:
+        raise OptionError(f"--position-noise {robot.position_noise:g}: more than a tenth of "
+                          f"the map's size ({size:.3g}); no robot localizes that badly and "
+                          "still covers anything")
+    if robot.unicycle or robot.agent_margin <= 0 or plan is problem:
+        return
+    env = plan.env
+    pts = [(f"agent {i}'s start", p) for i, p in enumerate(problem.scenario.agents)]
+    pts += [(name, p) for name, p in extra]
+    for name, (x, y) in pts:
+        if env.contains(float(x), float(y)) or env.distance_to_free([[x, y]])[0] <= env.tol:
+            continue
+        room = float(problem.env.clearance([[x, y]])[0]) - problem.env.delta
+        raise OptionError(f"--delta-margin {robot.delta_margin:g}: {name} ({x:g}, {y:g}) is "
+                          f"outside Q contracted by delta + {robot.agent_margin:g}, where the "
+                          f"agents plan (it would never move); it allows a margin below "
+                          f"{max(room, 0.0):.3g}")
+
+
 # -- command-line options (one format, parsed here, as control.options does) -------------
 def _delay(text):
     """``--delay`` as argparse reads it: its form and sign now (the ticks are converted
@@ -219,7 +264,7 @@ def _delay(text):
     import argparse
 
     try:
-        parse_delay(text, dt=1.0)
+        parse_delay(text, dt=1.0, bounded=False)  # (the bound needs the scenario's dt)
     except OptionError as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("--delay: ")) from None
     return text

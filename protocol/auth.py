@@ -301,6 +301,8 @@ def load_keyring(path, *, run: str | None = None, me=None) -> Keyring:
         doc = json.loads(text)
     except ValueError:
         raise KeyFileError(f"{path}: not JSON") from None
+    except RecursionError:  # json recurses per level: a key file is 3 deep
+        raise KeyFileError(f"{path}: not a viscover key file (nested too deeply)") from None
     if not isinstance(doc, dict):
         raise KeyFileError(f"{path}: not a viscover key file")
     try:

@@ -45,6 +45,9 @@ Point = tuple[Real, Real]
 #: The largest density value a scenario may ask for: phi times a cell's area and its
 #: squared extent must stay finite (coordinates are at most 1e12).
 MAX_DENSITY = 1e100
+#: The largest penalty distance D: D^2 times the mass of what no agent covers (area <=
+#: 1e24, density <= 1e100) must stay finite in H_vis.
+MAX_PENALTY = 1e80
 
 
 #: Bidirectional overrides and isolates: printed, they reorder the text around them.
@@ -128,6 +131,14 @@ class Scenario(BaseModel):
                                         "(8: 1.0048 delta; 1: 1.41 delta)")] = 8
     tolerance: Annotated[Real, Field(gt=0, description="convergence: max |c - p|")] = 1e-3
     max_steps: Annotated[Count, Field(ge=1)] = 1000
+
+    @field_validator("penalty_D")
+    @classmethod
+    def _finite_penalty(cls, d):
+        if d is not None and d > MAX_PENALTY:
+            raise ValueError(f"at most {MAX_PENALTY:g} (D^2 times an uncovered mass must stay "
+                             f"finite in H_vis), got {d:g}")
+        return d
 
     @field_validator("agents")
     @classmethod

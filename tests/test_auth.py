@@ -186,6 +186,9 @@ def test_key_files_are_private_and_fit_one_process(tmp_path):
     with pytest.raises(KeyFileError) as exc:
         load_keyring(tmp_path / "bad.json")
     assert "malformed" in str(exc.value)
+    (tmp_path / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(KeyFileError, match="nested too deeply"):  # not a RecursionError
+        load_keyring(tmp_path / "deep.json")
     # worldsim's file holds the master; an agent's only its own pair keys
     w = json.loads(sec.write("w", tmp_path / "kw.json").read_text())
     a = json.loads(path.read_text())

@@ -135,7 +135,7 @@ def _bad_values(action, files) -> list[tuple[str, str]]:
         return out
     if isinstance(t, ca.Json5File):
         return [("not JSON5", str(f["bad_json5"])), ("missing", str(f["missing"] / "z.json5")),
-                ("a folder", str(f["dir"]))]
+                ("a folder", str(f["dir"])), ("nested 1,000 deep", str(f["deep"]))]
     if isinstance(t, ca.InputFile):
         out = [("missing", str(f["missing"] / "in.json")), ("a folder", str(f["dir"]))]
         if t.text:
@@ -324,6 +324,17 @@ SEMANTIC = [
     ("--positions with 5 agents for scene_b's 4", ["cells", SCEN, "--positions", "{p5}"], "5 positions"),
     ("--positions with 5 agents, grad", ["grad", SCEN, "--positions", "{p5}"], "5 positions"),
     ("--retire an unknown agent", ["run", SCEN, "--retire", "3:99"], "--retire"),
+    ("--retire after the run's last tick", ["run", SCEN, "--steps", "6", "--retire", "7:0"],
+     "never retire"),
+    ("--delay of 3 'tticks'", ["run", SCEN, "--loss", "0.1", "--delay", "3tticks"], "--delay"),
+    ("--delay of 1e300 ticks", ["run", SCEN, "--loss", "0.1", "--delay", "1e300t"], "--delay"),
+    ("--delta-margin past an agent's start", ["simulate", SCEN, "--delta-margin", "3"],
+     "--delta-margin"),
+    ("--delta-margin past an agent's start, run", ["run", SCEN, "--transport", "memory",
+                                                   "--delta-margin", "3"], "--delta-margin"),
+    ("--position-noise the size of the map", ["simulate", SCEN, "--position-noise", "5"],
+     "--position-noise"),
+    ("--vmax 1e308", ["simulate", SCEN, "--vmax", "1e308"], "--vmax"),
     ("--retire a spawned agent before it joins", ["run", SCEN, "--spawn", "5:1,1", "--retire",
                                                   "2:4"], "--retire"),
     ("--spawn outside Q_delta", ["run", SCEN, "--spawn", "3:1000,1000"], "--spawn"),
@@ -499,6 +510,13 @@ def _subprocess_sample(files):
          "--zenoh-config"),
         ("worldsim run id", [*py, "viscover.worldsim.daemon", "--scenario", SCEN, "--run",
                              "a/b", "--insecure"], "--run"),
+        ("agentd --hz in lockstep", [*py, "viscover.agentd.daemon", "--id", "0", "--scenario",
+                                     SCEN, "--insecure", "--hz", "5"], "--mode realtime"),
+        ("worldsim --time-scale in lockstep", [*py, "viscover.worldsim.daemon", "--scenario",
+                                               SCEN, "--insecure", "--time-scale", "2"],
+         "--mode realtime"),
+        ("zenoh config nested", [*py, "viscover", "router", "--router-config",
+                                 str(files["deep"])], "nested"),
         ("worldsim record onto the scenario", [*py, "viscover.worldsim.daemon", "--scenario",
                                                SCEN, "--record", SCEN, "--insecure"],
          "never overwritten"),

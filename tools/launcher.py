@@ -166,7 +166,8 @@ class Launch:
     def agent_command(self, i: int) -> list[str]:
         o = self.opts
         return [sys.executable, "-m", "viscover.agentd.daemon", "--id", str(i), "--scenario", o.scenario,
-                "--run", self.run_id, "--mode", o.mode, "--comm", o.comm, "--hz", str(o.hz),
+                "--run", self.run_id, "--mode", o.mode, "--comm", o.comm,
+                *(["--hz", str(o.hz)] if o.mode == "realtime" else []),
                 "--log-level", o.log_level, "--controller", o.controller, "--map", o.map_mode,
                 "--spawned", str(len(o.spawn)), *self._key_args(i),
                 *self._zenoh_args("agent", i), *self._router_timeout_args(),
@@ -198,8 +199,10 @@ class Launch:
         o = self.opts
         cmd = [sys.executable, "-m", "viscover.worldsim.daemon", "--scenario", o.scenario,
                "--run", self.run_id, "--mode", o.mode, "--summary", str(self.summary_path),
-               "--start-timeout", str(o.start_timeout), "--hz", str(o.world_hz),
-               "--time-scale", str(o.time_scale), "--log-level", o.log_level,
+               "--start-timeout", str(o.start_timeout),
+               *(["--hz", str(o.world_hz), "--time-scale", str(o.time_scale)]
+                 if o.mode == "realtime" else []),
+               "--log-level", o.log_level,
                *self._key_args("w"), *self._zenoh_args("world"), *self._router_timeout_args(),
                *robot_cli_args(o.robot, role="world")]
         if o.steps is not None:

@@ -313,8 +313,9 @@ def add_commands(sub) -> None:
                    help="serve the run to Foxglove over WebSocket (foxglove-sdk) on HOST:PORT "
                         "(default host 127.0.0.1; 0.0.0.0 exposes it to the network): waits "
                         "for a client, plays, then holds the last tick until Ctrl-C")
-    r.add_argument("--speed", type=ca.positive_float, default=None,
-                   help="--publish, --foxglove: time scale, > 0 (2 = twice as fast)")
+    r.add_argument("--speed", type=ca.Number(minimum=1e-3, maximum=1e6), default=None,
+                   help="--publish, --foxglove: time scale, 0.001..1e6 (2 = twice as fast; "
+                        "0.001 plays a 1 s run in about 17 minutes)")
     r.add_argument("--connect", action="append", metavar="ENDPOINT", type=ca.Endpoint(),
                    help="--publish: router to publish to (default: an embedded one)")
     r.add_argument("--wait", type=ca.Number(minimum=0, maximum=86400), default=None,

@@ -65,7 +65,7 @@ def _spawns(items, pb, steps=None):
     return [(s.tick, *s.position) for s in spawns]
 
 
-def _retires(items, pb, spawns):
+def _retires(items, pb, spawns, steps=None):
     from viscover.control.options import OptionError, check_retires, parse_retires
     from viscover.tools.fileio import CliError
 
@@ -73,20 +73,20 @@ def _retires(items, pb, spawns):
     try:
         retires = parse_retires(items)
         check_retires(retires, n0 + len(spawns),
-                      joins={n0 + k: tick for k, (tick, _, _) in enumerate(spawns)})
+                      joins={n0 + k: tick for k, (tick, _, _) in enumerate(spawns)}, steps=steps)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     return [(r.tick, r.agent) for r in retires]
 
 
-def _schedule(path, pb):
+def _schedule(path, pb, steps=None):
     if not path:
         return None
     from viscover.control.options import OptionError, load_density_schedule
     from viscover.tools.fileio import CliError
 
     try:
-        load_density_schedule(path, env=pb.env)
+        load_density_schedule(path, env=pb.env, steps=steps)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     return str(Path(path).resolve())
@@ -176,21 +176,23 @@ def cmd_run(args) -> int:
     if args.listen == "tls" and not args.router_config:
         raise CliError("--listen tls needs --router-config with the router's TLS keys "
                        "(see README, Security)")
-    spawns = _spawns(args.spawn, pb, args.steps)
+    last = pb.scenario.max_steps if args.steps is None else args.steps  # the run's last tick
+    spawns = _spawns(args.spawn, pb, last)
     from viscover.control.options import OptionError
-    from viscover.control.robot import faults_from_args, robot_model_from_args
+    from viscover.control.robot import (agent_problem, check_robot_on_map, faults_from_args,
+                                        robot_model_from_args)
     from viscover.scenarios import resolve
 
     try:
         robot = robot_model_from_args(args)
         faults = faults_from_args(args, dt=pb.scenario.dt)
-        if robot.unicycle or robot.agent_margin:
-            from viscover.control.robot import agent_problem
+        plan = agent_problem(pb, robot.agent_margin)  # pb itself when there is no margin
+        check_robot_on_map(plan, pb, robot, [(f"the spawn at tick {t}", (x, y))
+                                             for t, x, y in spawns])
+        if robot.unicycle:
             from viscover.worldsim.dynamics import initial_headings
 
-            plan = agent_problem(pb, robot.agent_margin)
-            if robot.unicycle:
-                initial_headings(plan.env, np.asarray(pb.scenario.agents, float), robot.lookahead)
+            initial_headings(plan.env, np.asarray(pb.scenario.agents, float), robot.lookahead)
     except (OptionError, ValueError) as exc:
         raise CliError(str(exc)) from None
 
@@ -200,8 +202,8 @@ def cmd_run(args) -> int:
                       time_scale=args.time_scale, zenoh_config=_path(args.zenoh_config),
                       router_config=_path(args.router_config), listen_scheme=args.listen,
                       log_level=args.agent_log_level, controller=args.controller,
-                      spawn=spawns, retire=_retires(args.retire, pb, spawns),
-                      density_schedule=_schedule(args.density_schedule, pb), map_mode=args.map,
+                      spawn=spawns, retire=_retires(args.retire, pb, spawns, last),
+                      density_schedule=_schedule(args.density_schedule, pb, last), map_mode=args.map,
                       sensor=args.sensor, beams=args.beams, sensor_range=args.sensor_range,
                       transport=args.transport, workers=args.workers,
                       foxglove_view=args.foxglove, insecure=args.insecure,

@@ -125,12 +125,13 @@ def cmd_simulate(args) -> int:
     from viscover.worldsim.simulate import simulate
 
     from viscover.control.options import OptionError
-    from viscover.control.robot import robot_model_from_args
+    from viscover.control.robot import agent_problem, check_robot_on_map, robot_model_from_args
     from viscover.tools.fileio import CliError
 
     pb = _load(args.scenario)
     try:
         robot = robot_model_from_args(args)
+        check_robot_on_map(agent_problem(pb, robot.agent_margin), pb, robot)
     except OptionError as exc:
         raise CliError(str(exc)) from None
     steps = args.steps if args.steps is not None else pb.scenario.max_steps

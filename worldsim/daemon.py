@@ -60,10 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write the run summary here")
     ap.add_argument("--start-timeout", type=ca.positive_float, default=60.0,
                     help="seconds to wait for all agents to come up")
-    ap.add_argument("--hz", type=ca.positive_float, default=50.0,
-                    help="realtime integration rate")
-    ap.add_argument("--time-scale", type=ca.positive_float, default=1.0,
-                    help="realtime: simulated seconds per wall-clock second")
+    ap.add_argument("--hz", type=ca.positive_float, default=None,
+                    help="--mode realtime: integration rate (default 50)")
+    ap.add_argument("--time-scale", type=ca.positive_float, default=None,
+                    help="--mode realtime: simulated seconds per wall-clock second (default 1)")
     ap.add_argument("--no-foxglove", action="store_true",
                     help="record no Foxglove scene (/viscover/scene, /viscover/agents, "
                          "/viscover/environment) in the MCAP")
@@ -109,11 +109,18 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from viscover.control.cliargs import check_paths, log_level
+    from viscover.control.cliargs import check_paths, log_level, needless
 
     parser = build_parser()
     args = parser.parse_args(argv)
     check_paths(parser, args)  # --record/--summary onto the scenario or each other
+    realtime = args.mode == Mode.REALTIME.value
+    why = needless([("--hz", args.hz, realtime, "--mode realtime"),
+                    ("--time-scale", args.time_scale, realtime, "--mode realtime")])
+    if why:
+        parser.error(why)
+    args.hz = 50.0 if args.hz is None else args.hz
+    args.time_scale = 1.0 if args.time_scale is None else args.time_scale
     logging.basicConfig(level=log_level(args), format="%(asctime)s worldsim %(levelname)s %(message)s")
     try:
         pb = load_scenario(args.scenario)
