@@ -202,12 +202,63 @@ def _panels(npan: np.ndarray):
     return piece, start, 1.0 / count
 
 
+#: A component is "flat" across a region when exp's exponent varies by at most this
+#: along any segment from the origin to a boundary node (see _gaussian_green_flat).
+_FLAT_SPREAD = 1.0
+
+
 def _gaussian_green(x, y, w, mean, var, peak):
     """oint F dy for mass, first moments and polar moment of Gaussian components.
 
     ``mean``, ``var`` (k, 2) and ``peak`` (k,): the components, relative to the origin of
     the node coordinates. Returns the sums over the components (mass, (fx, fy), polar).
+
+    F's x-antiderivative is anchored at -inf or +inf (erfc, :func:`_gaussian_green_erfc`)
+    for components that vary across the region, and at the origin (inside the cell)
+    for those that are flat across it (:func:`_gaussian_green_flat`): anchored at
+    infinity, a component 1,000 times wider than the cell gave an antiderivative 1,000
+    times the cell's, whose sum around the boundary cancels to leave the moments (the
+    polar moment lost 5e-9 of itself at sigma = 250 x the cell, all of it at 1e5 x).
     """
+    ext = float(np.abs(x).max(initial=0.0))
+    spread = ext * (ext + 2.0 * np.abs(mean[:, 0])) / (2.0 * var[:, 0])
+    flat = spread <= _FLAT_SPREAD
+    if not flat.any():
+        return _gaussian_green_erfc(x, y, w, mean, var, peak)
+    mass, first, polar = _gaussian_green_flat(x, y, w, mean[flat], var[flat], peak[flat])
+    if not flat.all():
+        gm, gf, gp = _gaussian_green_erfc(x, y, w, mean[~flat], var[~flat], peak[~flat])
+        mass, first, polar = mass + gm, first + gf, polar + gp
+    return mass, first, polar
+
+
+def _gaussian_green_flat(x, y, w, mean, var, peak):
+    """_gaussian_green with F anchored at the origin: A_m(x) = int_0^x s^m e(s) ds
+    (e the component's x-factor), by 12-point Gauss-Legendre on [0, x] for each
+    boundary node. Along [0, x] the exponent of e varies by at most _FLAT_SPREAD, so the
+    rule's error (a degree-23 polynomial fit of exp of a quadratic of that spread) is
+    below 1e-17 relative, and A_m is no larger than the cell itself: no cancellation."""
+    mx, my = mean[:, 0], mean[:, 1]
+    vx, vy = var[:, 0], var[:, 1]
+    s = x[:, None] * _GL_S                                    # (n, 12) inner nodes
+    u = s[:, :, None] - mx                                    # (n, 12, k)
+    e = np.exp(u * u * (-0.5 / vx)) * _GL_W[:, None]          # weighted e(s)
+    a0 = x[:, None] * e.sum(1)                                # int_0^x e
+    se = s[:, :, None] * e
+    a1 = x[:, None] * se.sum(1)                               # int_0^x s e
+    a2 = x[:, None] * (s[:, :, None] * se).sum(1)             # int_0^x s^2 e
+    dy = y[:, None] - my
+    g = np.exp(dy * dy * (-0.5 / vy)) * np.outer(w, peak)     # (n, k)
+    ga0 = g * a0
+    mass = float(ga0.sum())
+    fx = float((g * a1).sum())
+    fy = float(y @ ga0.sum(1))
+    polar = float((g * a2).sum()) + float((y * y) @ ga0.sum(1))
+    return mass, np.array([fx, fy]), polar
+
+
+def _gaussian_green_erfc(x, y, w, mean, var, peak):
+    """_gaussian_green with F anchored at -inf or +inf, on the region's side."""
     erfc = _erfc()
     if len(peak) == 1:
         return _gaussian_green_one(erfc, x, y, w, *mean[0].tolist(), *var[0].tolist(),

@@ -121,6 +121,57 @@ def test_gaussian_rectangle_closed_form(mean, var, peak):
     assert mom.centroid(o) == pytest.approx(first / mass, rel=1e-9)
 
 
+def _rect_gauss_quadrature(x0, x1, y0, y1, m, v, h):
+    """The same integrals by 60-point Gauss-Legendre along each axis (no antiderivative,
+    so no cancellation however wide the Gaussian): moments relative to the origin."""
+    t, wt = np.polynomial.legendre.leggauss(60)
+
+    def prim(a, b, mu, var):
+        s = 0.5 * (b - a) * t + 0.5 * (a + b)
+        e = 0.5 * (b - a) * wt * np.exp(-(s - mu) ** 2 / (2 * var))
+        return e.sum(), s @ e, (s * s) @ e
+    X0, X1, X2 = prim(x0, x1, m[0], v[0])
+    Y0, Y1, Y2 = prim(y0, y1, m[1], v[1])
+    return h * X0 * Y0, h * np.array([X1 * Y0, X0 * Y1]), h * (X2 * Y0 + X0 * Y2)
+
+
+@pytest.mark.parametrize("sigma", [3.0, 30.0, 300.0, 1e4, 1e6, 1e10, 1e50])
+@pytest.mark.parametrize("offset", [0.0, 0.7, 3.0])
+def test_a_gaussian_far_wider_than_the_cell_keeps_every_moment(sigma, offset):
+    """A 3.5 x 4.5 rectangle, a Gaussian of sigma 3 to 1e50 whose mean lies ``offset``
+    sigmas away (x and y differ): mass, first and polar moments within 1e-12 of the
+    quadrature. (Anchored at infinity, the polar moment was 5e-9 off at sigma = 1e3 and
+    meaningless, even negative in H_vis, from 1e6 on.)"""
+    x0, x1, y0, y1 = 0.5, 4.0, -1.0, 3.5
+    mean = (2.0 + offset * sigma, 1.0 - 0.6 * offset * sigma)
+    var = (sigma ** 2, 1.3 * sigma ** 2)
+    ring = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    mom = region_moments(Density.gaussian_mixture(0.0, [(mean, var, 2.0)]), np.zeros(2),
+                         ring, np.roll(ring, -1, axis=0))
+    mass, first, polar = _rect_gauss_quadrature(x0, x1, y0, y1, mean, var, 2.0)
+    assert mom.mass == pytest.approx(mass, rel=1e-12)
+    assert mom.first == pytest.approx(first, rel=1e-12)
+    assert mom.polar == pytest.approx(polar, rel=1e-12)
+
+
+def test_a_flat_gaussian_cell_is_the_uniform_cell_times_its_peak():
+    """Range-limited cells (arcs) under a Gaussian of sigma 1e9 centred on the map: flat
+    to 1e-16 there, so every cell's moments are the peak times the uniform ones (the
+    closed-form fan formulas, another code path) to 1e-12."""
+    env = build_environment([(0, 0), (10, 0), (10, 10), (0, 10)], [[(4, 4), (6, 4), (5, 6)]],
+                            delta=0.1)
+    agents = np.array([[1.0, 1.0], [5.0, 8.0], [8.0, 2.0], [2.5, 6.0]])
+    flat = Density.gaussian_mixture(0.0, [((5.0, 5.0), (1e18, 1e18), 3.0)])
+    for i, p in enumerate(agents):
+        others = np.delete(agents, i, 0)
+        for r in (None, 2.0):
+            c = compute_cell(env, p, others, density=flat, sensing_range=r)
+            u = compute_cell(env, p, others, sensing_range=r)
+            assert c.mass == pytest.approx(3.0 * u.area, rel=1e-12)
+            assert c.polar_moment == pytest.approx(3.0 * u.polar_moment, rel=1e-12)
+            assert np.hypot(*(c.centroid - u.centroid)) <= 1e-12 * env.scale
+
+
 def test_disc_cells_closed_form():
     env = build_environment([(-10, -10), (10, -10), (10, 10), (-10, 10)], delta=0.1)
     p = np.array([0.5, -0.25])
