@@ -179,9 +179,11 @@ class ChoiceList:
 
     def __call__(self, text):
         items = str(text).split(",")
-        for it in items:
+        for k, it in enumerate(items):
             if it not in self.choices:
                 _fail(f"unknown name {it!r} (known: {', '.join(self.choices)})")
+            if it in items[:k]:
+                _fail(f"{it!r} is given twice (it would run twice)")
         return str(text)
 
 

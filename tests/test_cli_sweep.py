@@ -117,7 +117,7 @@ def _bad_values(action, files) -> list[tuple[str, str]]:
         return [("not integers", "abc"), ("a zero count", "0"), ("an empty item", "4,,8"),
                 ("negative", "-4")]
     if isinstance(t, ca.ChoiceList):
-        return [("unknown name", "no_such_scene")]
+        return [("unknown name", "no_such_scene"), ("a name twice", f"{t.choices[0]},{t.choices[0]}")]
     if isinstance(t, ca.OutputFile):
         suffix = t.suffixes[0] if t.suffixes else ".json"
         out = [("a folder", str(f["dir"])), ("in a missing folder", str(f["missing"] / f"x{suffix}")),
@@ -130,6 +130,8 @@ def _bad_values(action, files) -> list[tuple[str, str]]:
         return out
     if isinstance(t, ca.OutputDir):
         out = [("a regular file", str(f["file"])), ("under a regular file", str(f["file"] / "d"))]
+        if not t.parents:
+            out.append(("in a missing folder", str(f["missing"] / "d")))
         if t.empty:
             out.append(("a folder that is not empty", str(f["dir"])))
         return out

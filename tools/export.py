@@ -263,6 +263,7 @@ def add_commands(sub) -> None:
                                    "(MCAP storage, CDR) with the agents' poses, their VLVCs as "
                                    "markers and the environment, for ros2 bag, RViz, Foxglove.")
     e.add_argument("mcap", metavar="RUN.mcap", type=ca.InputFile(what="MCAP"))
-    e.add_argument("--rosbag2", metavar="DIR", type=ca.OutputDir(empty=True),
-                   help="the bag folder to create (must not exist, or be empty)")
+    e.add_argument("--rosbag2", metavar="DIR", type=ca.OutputDir(parents=False, empty=True),
+                   help="the bag folder to create (must not exist, or be empty; its parent "
+                        "must exist)")
     e.set_defaults(func=cmd_export)
