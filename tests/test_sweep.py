@@ -284,7 +284,7 @@ def test_summary_gap_is_paired_per_start():
 
 @pytest.mark.parametrize("argv, says", [
     (["--controllers", "vlvc,bogus"], "--controllers: unknown name 'bogus'"),
-    (["--controllers", "vlvc,vlvc"], "--controllers: a controller is named twice"),
+    (["--controllers", "vlvc,vlvc"], "--controllers: 'vlvc' is given twice"),
     (["--start", "middle"], "--start: invalid choice: 'middle'"),
     (["--starts", "0"], "--starts: must be an integer >= 1"),
     (["--starts", "-3"], "--starts: must be an integer >= 1"),

@@ -3,6 +3,12 @@
 Everything is computed from the raw records of the MCAP (topics and payloads), so it
 works on any run, recorded anywhere, finished or truncated. Payloads are validated with
 the wire models; invalid ones are counted, not trusted.
+
+Agents come and go (``run --spawn``, ``--retire``, a crash): the MCAP's metadata holds
+only the scenario, so the run's agents are the scenario's plus every id of the run's
+traffic (worldsim records only ids of its roster), and an agent exists at tick t exactly
+when worldsim sent it that tick's state (:meth:`Run.live`). Everything per tick (H_vis,
+paths, the broadcast baseline N - 1) counts only the agents live at that tick.
 """
 
 from __future__ import annotations
@@ -18,7 +24,8 @@ from viscover.protocol import messages as m
 from viscover.tools.mcap_io import RunLog, read_run
 from viscover.control.problem import Problem, parse_scenario
 
-__all__ = ["Run", "load_run", "summary", "commload", "verify", "H_series"]
+__all__ = ["Run", "load_run", "summary", "commload", "verify", "H_series", "H_vis",
+           "plot_paths"]
 
 _KINDS = {"state": m.State, "cmd": m.Command, "pos": m.Position, "stats": m.Stats,
           "disc": m.DiscoveryRecord, "tick": m.TickSummary, "world": m.World}
@@ -37,12 +44,43 @@ class Run:
     invalid: int = 0
 
     @property
+    def ids(self) -> list[int]:
+        """Every agent of the run: the scenario's, and any id its traffic names (spawned
+        agents are in no metadata; the recorder keeps only ids of the run's roster)."""
+        seen = set(range(len(self.problem.scenario.agents)))
+        for by_agent in self.states.values():
+            seen.update(by_agent)
+        for by_agent in self.cmds.values():
+            seen.update(by_agent)
+        for _, frm, to, _, _ in self.pos:
+            seen.update((frm, to))
+        seen.update(self.stats)
+        seen.update(d.sender for d in self.disc)
+        return sorted(seen)
+
+    @property
     def n(self) -> int:
-        return len(self.problem.scenario.agents)
+        """The number of agents of the run, spawned ones included (see :attr:`ids`)."""
+        return len(self.ids)
+
+    @property
+    def spawned(self) -> list[int]:
+        """Agents beyond the scenario's: worldsim spawned them during the run."""
+        n0 = len(self.problem.scenario.agents)
+        return [i for i in self.ids if i >= n0]
 
     @property
     def ticks(self) -> list[int]:
         return sorted(self.states)
+
+    def live(self, t: int) -> list[int]:
+        """The agents live at tick ``t``: those worldsim sent the tick's state to (a
+        spawned agent before its first tick, a retired one after it left, are not)."""
+        return sorted(self.states.get(t, {}))
+
+    def live_ticks(self, i: int) -> list[int]:
+        """The ticks at which agent ``i`` was live."""
+        return [t for t in self.ticks if i in self.states[t]]
 
     def positions(self, t: int) -> dict[int, np.ndarray]:
         return {i: np.asarray(s.position, float) for i, s in self.states[t].items()}
@@ -101,20 +139,53 @@ def load_run(path) -> Run:
 
 
 def H_series(run: Run, ticks) -> list[float]:
-    """H_vis at the given ticks, computed centrally from the recorded positions."""
+    """H_vis at the given ticks, computed centrally from the recorded positions of the
+    agents live at each (:meth:`Run.live`)."""
+    from viscover.geometry.objective import free_space_mass
+
+    total = free_space_mass(run.problem.env, run.problem.density)
+    return [H_vis(run.problem, run.positions(t), total_mass=total) for t in ticks]
+
+
+def H_vis(pb: Problem, positions: dict[int, np.ndarray], *,
+          total_mass: float | None = None) -> float:
+    """H_vis of the agents at ``positions`` ({id: position}: only those on the map, since
+    an agent that is not there covers nothing and shrinks nobody's cell)."""
     from viscover.geometry.objective import coverage_cost, free_space_mass
     from viscover.worldsim.simulate import step_all
 
-    pb = run.problem
-    total = free_space_mass(pb.env, pb.density)
-    out = []
-    for t in ticks:
-        pos = run.positions(t)
-        ids = sorted(pos)
-        cmds = step_all(pb, np.array([pos[i] for i in ids]), hold_outside=True)
-        out.append(coverage_cost([c.cell for c in cmds if c is not None], penalty=pb.penalty,
-                                 total_mass=total))
-    return out
+    if total_mass is None:
+        total_mass = free_space_mass(pb.env, pb.density)
+    ids = sorted(positions)
+    pts = np.array([positions[i] for i in ids], float).reshape(-1, 2)
+    cmds = step_all(pb, pts, hold_outside=True) if len(ids) else []
+    return coverage_cost([c.cell for c in cmds if c is not None], penalty=pb.penalty,
+                         total_mass=total_mass)
+
+
+def plot_paths(frames: list[dict[int, np.ndarray]],
+               first: list[int]) -> tuple[list[int], np.ndarray]:
+    """Agents' paths shaped for ``tools.plot.plot_run``, which draws column j of a
+    (T, N, 2) array as one path, marks its first row as the start and its last as the
+    end, and colours it as the j-th of the cells it is given.
+
+    ``frames``: per tick, {id: position} of the agents live then; ``first``: the ids whose
+    final cells go to ``plot_run``, in that order (so that each path has its cell's
+    colour). Returns (ids in column order, array). An agent's column holds its position
+    at the ticks it was live; before its first tick its first position, after its last
+    its last (zero-length segments: a spawned agent starts where it appeared, a retired
+    one ends where it left), and NaN in a gap between two stays (no line across it).
+    """
+    every = sorted({i for f in frames for i in f})
+    order = [i for i in first if i in every] + [i for i in every if i not in first]
+    traj = np.full((len(frames), len(order), 2), np.nan)
+    for j, i in enumerate(order):
+        at = [k for k, f in enumerate(frames) if i in f]
+        for k in at:
+            traj[k, j] = frames[k][i]
+        traj[:at[0], j] = traj[at[0], j]
+        traj[at[-1] + 1:, j] = traj[at[-1], j]
+    return order, traj
 
 
 def recorder_counts(run: Run) -> dict[str, int] | None:
@@ -145,8 +216,9 @@ def _file_report(run: Run) -> dict:
 def summary(run: Run) -> dict:
     pb = run.problem
     ticks = run.ticks
+    who = {"agents": run.n, "spawned": run.spawned}
     if not ticks:
-        return {"scenario": pb.scenario.name, "run_id": run.log.run_id, "agents": run.n,
+        return {"scenario": pb.scenario.name, "run_id": run.log.run_id, **who,
                 "ticks": 0, **_file_report(run), "recorder": recorder_counts(run)}
     last = ticks[-1]
     errs = [math.dist(c.centroid, c.position) for c in run.cmds.get(last, {}).values()]
@@ -159,14 +231,17 @@ def summary(run: Run) -> dict:
     for t, frm, to, nbytes, _ in run.pos:
         sent[frm] += 1
         recv[to] += 1
+    live = run.live(last)
     return {
-        "scenario": pb.scenario.name, "run_id": run.log.run_id, "agents": run.n,
+        "scenario": pb.scenario.name, "run_id": run.log.run_id, **who,
+        "live_at_end": live,
+        "left": [i for i in run.ids if i not in live and any(i in run.states[t] for t in ticks)],
         "ticks": last, "wall_time_s": run.wall_time,
         "converged": bool(max_err is not None and max_err < pb.scenario.tolerance),
         "final_max_error": max_err, "H_vis_first": H[0], "H_vis_last": H[1],
         "violations": violations,
         "final_positions": {str(i): list(s.position) for i, s in sorted(run.states[last].items())},
-        "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in range(run.n)},
+        "position_messages": {str(i): {"sent": sent[i], "received": recv[i]} for i in run.ids},
         **_file_report(run),
         "recorder": recorder_counts(run),
         **clearance(run),
@@ -190,17 +265,22 @@ def clearance(run: Run) -> dict:
 
 
 def commload(run: Run) -> dict:
-    """Per-agent load per tick from the raw traffic, cross-checked with the agents' counters."""
-    n = run.n
+    """Per-agent load per tick from the raw traffic, cross-checked with the agents' counters.
+
+    The broadcast baseline is N - 1 peers per tick with N the agents live at *that* tick
+    (:meth:`Run.live`): with spawns and retirements a run has more agents in all than at
+    any one tick, and an agent counts only the ticks it was live. ``vs_broadcast`` is an
+    agent's peers per tick over that tick's N - 1, averaged over its ticks."""
+    ids = run.ids
     ticks = run.ticks
-    per_tick = {i: defaultdict(lambda: [0, 0, 0, 0, set()]) for i in range(n)}  # sm sb rm rb peers
+    per_tick = {i: defaultdict(lambda: [0, 0, 0, 0, set()]) for i in ids}  # sm sb rm rb peers
     for t, frm, to, nbytes, _ in run.pos:
-        if 0 <= frm < n:
+        if frm in per_tick:
             c = per_tick[frm][t]
             c[0] += 1
             c[1] += nbytes
             c[4].add(to)
-        if 0 <= to < n:
+        if to in per_tick:
             c = per_tick[to][t]
             c[2] += 1
             c[3] += nbytes
@@ -210,19 +290,26 @@ def commload(run: Run) -> dict:
     for d in run.disc:
         queries[d.sender] += len(d.tiles)
         discoveries[d.sender] += 1
+    others = {t: len(run.states[t]) - 1 for t in ticks}  # N - 1 at each tick
     agents = {}
-    for i in range(n):
-        live = [t for t in ticks if i in run.states[t]]
+    for i in ids:
+        live = run.live_ticks(i)
         rows = [per_tick[i][t] for t in live] or [[0, 0, 0, 0, set()]]
 
         def stat(k):
             v = [r[k] for r in rows]
             return {"mean": float(np.mean(v)), "max": int(max(v))}
+        baseline = [others[t] for t in live]
+        shares = [len(per_tick[i][t][4]) / others[t] for t in live if others[t] > 0]
         agents[str(i)] = {
-            "ticks": len(live), "sent_msgs": stat(0), "sent_bytes": stat(1),
+            "ticks": len(live), "first_tick": live[0] if live else None,
+            "last_tick": live[-1] if live else None,
+            "sent_msgs": stat(0), "sent_bytes": stat(1),
             "recv_msgs": stat(2), "recv_bytes": stat(3),
             "peers": {"mean": float(np.mean([len(r[4]) for r in rows])),
                       "max": int(max(len(r[4]) for r in rows))},
+            "broadcast_peers": float(np.mean(baseline)) if baseline else 0.0,
+            "vs_broadcast": float(np.mean(shares)) if shares else None,
             "discoveries": discoveries[i], "discovery_queries": queries[i],
             "queries_per_tick": queries[i] / max(1, len(live)),
             "vlvc_degree": float(np.mean([len(run.cmds[t][i].neighbors) for t in live
@@ -244,31 +331,87 @@ def commload(run: Run) -> dict:
     degrees = [len(c.neighbors) for t in ticks for c in run.cmds.get(t, {}).values()]
     msgs = len(run.pos) / agent_ticks if agent_ticks else 0.0
     degree = float(np.mean(degrees)) if degrees else 0.0
-    return {"agents": agents, "broadcast_peers": n - 1, "counters_checked": len(run.stats),
+    # the baseline over all agent-ticks: N - 1 of each tick, once per agent live then
+    baseline = (sum(len(run.states[t]) * others[t] for t in ticks) / agent_ticks
+                if agent_ticks else 0.0)
+    return {"agents": agents, "broadcast_peers": baseline,
+            "broadcast_peers_max": max(others.values(), default=0),
+            "broadcast_baseline": "N - 1 peers, N the agents live at each tick",
+            "counters_checked": len(run.stats),
             "disagreements": disagreements, "truncated": run.log.truncated,
             "pos_msgs_per_agent_tick": msgs, "mean_vlvc_degree": degree,
             "ratio_to_degree": msgs / degree if degree > 0 else None,
             "queries_per_agent_tick": sum(queries.values()) / agent_ticks if agent_ticks else 0.0}
 
 
+def _sources(run: Run):
+    """What the records say an agent could know at a tick: {(tick, agent): {peer:
+    position}} from the position messages and its own discovery replies; the widest
+    discovery radius per (tick, querier); and where each agent was at each tick (its
+    command's position, which is what its messages and queries carry; else its state)."""
+    direct: dict[tuple[int, int], dict[int, np.ndarray]] = defaultdict(dict)
+    for t, frm, to, nbytes, msg in run.pos:
+        direct[(t, to)][frm] = np.asarray(msg.position, float)
+    for d in run.disc:  # a reply overwrites a position message (_on_query_done)
+        for k, p in zip(d.found, d.positions):
+            direct[(d.tick, d.sender)][k] = np.asarray(p, float)
+    asked: dict[tuple[int, int], float] = {}
+    for d in run.disc:
+        asked[(d.tick, d.sender)] = max(asked.get((d.tick, d.sender), 0.0), d.radius)
+    here = {}
+    for t, by_agent in run.states.items():
+        for i, st in by_agent.items():
+            here[(t, i)] = np.asarray(st.position, float)
+    for t, by_agent in run.cmds.items():
+        for i, c in by_agent.items():
+            here[(t, i)] = np.asarray(c.position, float)
+    return direct, asked, here
+
+
 def verify(run: Run) -> dict:
-    """Recompute each agent's cell from what *it* received (as recorded); compare centroids."""
+    """Recompute each agent's cell from what *it* knew (as recorded); compare centroids.
+
+    An agent learns a peer's position for tick t three ways (``agentd.core``): a position
+    message of tick t (``_exchange_done``), a reply to its own discovery query
+    (``_on_query_done``), and a peer's discovery query of tick t that it answered while
+    its own tick t was open (``_answer``: the query carries the querier's position). The
+    first two are in the records as they are; of the third, the querier's
+    DiscoveryRecord (its radius) and its command (its position at t). Which of them the
+    agent had when its cell went out depends on timing (a query answered after its
+    command, a position message after its exchange closed, came too late), and its
+    command lists whom it knew (``known``). So the cell is recomputed from exactly those
+    peers, each at the position the records give it: a faithful run deviates by 0, and
+    a centroid that does not follow from the agent's own inputs shows. A listed peer the
+    records cannot place is ``unexplained`` (a log cut short, or a position the agent was
+    never sent). A command without ``known`` (an older recording) is checked against
+    every position message and reply it received.
+    """
     from viscover.control.law import control
 
     pb = run.problem
     scn = pb.scenario
-    received = defaultdict(dict)  # (tick, agent) -> {peer: position}
-    for t, frm, to, nbytes, msg in run.pos:
-        received[(t, to)][frm] = np.asarray(msg.position, float)
-    for d in run.disc:
-        for k, p in zip(d.found, d.positions):
-            received[(d.tick, d.sender)][k] = np.asarray(p, float)
+    direct, asked, here = _sources(run)
     worst = 0.0
     worst_at = None
     checked = 0
+    unexplained = []
     for t, by_agent in sorted(run.cmds.items()):
-        for i, c in by_agent.items():
-            known = received.get((t, i), {})
+        for i, c in sorted(by_agent.items()):
+            have = direct.get((t, i), {})
+            if "known" not in c.model_fields_set:
+                known = have
+            else:
+                known = {}
+                p = np.asarray(c.position, float)
+                for k in c.known:
+                    q = here.get((t, k))
+                    if k in have:
+                        known[k] = have[k]
+                    elif q is not None and (t, k) in asked and \
+                            float(np.hypot(*(q - p))) <= asked[(t, k)]:
+                        known[k] = q  # k asked, and i answered it in time
+                    else:
+                        unexplained.append({"tick": t, "agent": i, "peer": k})
             nb = np.array([known[k] for k in sorted(known)]).reshape(-1, 2)
             try:
                 cmd = control(pb.env, c.position, nb, density=pb.density, gain=scn.gain, dt=scn.dt,
@@ -280,7 +423,8 @@ def verify(run: Run) -> dict:
             if dev > worst:
                 worst, worst_at = dev, (t, i)
     return {"checked": checked, "max_centroid_deviation": worst,
-            "worst": {"tick": worst_at[0], "agent": worst_at[1]} if worst_at else None}
+            "worst": {"tick": worst_at[0], "agent": worst_at[1]} if worst_at else None,
+            "unexplained": unexplained}
 
 
 def dumps(obj) -> str:

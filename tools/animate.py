@@ -34,13 +34,16 @@ def animate_run(run, path, *, max_frames: int = 60, fps: int = 10, progress=None
         frames.append(ticks[-1])
     fig, ax = plt.subplots(figsize=(8, 8 * _aspect(run)))
     draw_environment(ax, run.problem.env)
-    patches, dots, trails = [], [], []
-    for i in range(run.n):
+    # every agent of the run, spawned ones too; each is drawn only while it is live (a
+    # retired agent's dot and trail go with it, as in the Foxglove scene)
+    ids = run.ids
+    patches, dots, trails = [], {}, {}
+    for i in ids:
         color = _COLORS[(2 * i) % len(_COLORS)]
-        dots.append(ax.plot([], [], "o", color=color, mec="black", ms=7, zorder=6)[0])
-        trails.append(ax.plot([], [], "-", color=color, lw=1.2, zorder=5)[0])
+        dots[i] = ax.plot([], [], "o", color=color, mec="black", ms=7, zorder=6)[0]
+        trails[i] = ax.plot([], [], "-", color=color, lw=1.2, zorder=5)[0]
     title = ax.set_title("")
-    history = {i: [] for i in range(run.n)}
+    history = {i: [] for i in ids}
 
     def draw(k):
         t = frames[k]
@@ -61,8 +64,10 @@ def animate_run(run, path, *, max_frames: int = 60, fps: int = 10, progress=None
                                       alpha=0.35, zorder=3)
                     ax.add_patch(patch)
                     patches.append(patch)
-        for i in set(range(run.n)) - set(pos):
+        for i in set(ids) - set(pos):
             dots[i].set_data([], [])
+            trails[i].set_data([], [])
+            history[i].clear()
         title.set_text(f"{run.problem.scenario.name}: tick {t}")
         if progress:
             progress(k + 1, len(frames))

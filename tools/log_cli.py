@@ -38,8 +38,6 @@ def _bar(total, desc):
 
 def cmd_replay(args) -> int:
     from viscover.tools import analysis
-    from viscover.tools.fileio import atomic_output
-
     from viscover.tools.fileio import CliError
 
     if args.publish and args.foxglove:
@@ -66,25 +64,13 @@ def cmd_replay(args) -> int:
         print(analysis.dumps(rep))
     else:
         _print_summary(rep)
+    if (args.plot or args.animate) and not run.ticks:
+        raise CliError(f"{args.mcap}: the run has no tick to "
+                       + ("plot" if args.plot else "animate"))
+    outputs = []
     if args.plot:
-        from viscover.tools.plot import plot_run
-        from viscover.worldsim.simulate import step_all
-        import numpy as np
-
-        ticks = run.ticks
-        traj = [[run.positions(t).get(i, run.positions(ticks[0])[i]) for i in range(run.n)]
-                for t in ticks]
-        stride = max(1, len(ticks) // 150)
-        sel = ticks[::stride]
-        H = analysis.H_series(run, sel)
-        last = run.positions(ticks[-1])
-        ids = sorted(last)
-        cells = [c.cell for c in step_all(run.problem, np.array([last[i] for i in ids]),
-                                          hold_outside=True) if c]
-        atomic_output(args.plot, lambda tmp: plot_run(
-            run.problem.env, traj, cells, H, tmp, title=f"{rep['scenario']} (replay)",
-            sensing_range=run.problem.scenario.sensing_range))
-        print(f"wrote {args.plot}")
+        outputs.append((args.plot, _replay_plot(run, rep)))
+    bar = None
     if args.animate:
         from viscover.tools.animate import animate_run
 
@@ -95,17 +81,62 @@ def cmd_replay(args) -> int:
                 bar.total = n
                 bar.n = k
                 bar.refresh()
-        try:
-            atomic_output(args.animate, lambda tmp: animate_run(run, tmp, progress=prog))
-        finally:
-            if bar is not None:
-                bar.close()
-        print(f"wrote {args.animate}")
+        outputs.append((args.animate, lambda tmp: animate_run(run, tmp, progress=prog)))
+    try:
+        _write_all(outputs)
+    finally:
+        if bar is not None:
+            bar.close()
+    for path, _ in outputs:
+        print(f"wrote {path}")
     return 0
 
 
+def _write_all(outputs) -> None:
+    """Write every ``(path, writer)`` or none: each is rendered to a temporary file beside
+    its path and the renames come only after the last one rendered, so a command whose
+    animation fails leaves no plot of it behind either."""
+    from viscover.tools.fileio import atomic_output
+
+    if not outputs:
+        return
+    (path, writer), rest = outputs[0], outputs[1:]
+
+    def both(tmp):
+        writer(tmp)
+        _write_all(rest)
+    atomic_output(path, both)
+
+
+def _replay_plot(run, rep):
+    """The writer of the replay's PNG: every agent's path over the ticks it was live (a
+    spawned agent from where it appeared, a retired one up to where it left), the final
+    cells of the agents live at the end, H_vis of the agents live at each tick."""
+    from viscover.tools import analysis
+    from viscover.tools.plot import plot_run
+    from viscover.worldsim.simulate import step_all
+    import numpy as np
+
+    ticks = run.ticks
+    stride = max(1, len(ticks) // 150)
+    H = analysis.H_series(run, ticks[::stride])
+    last = run.positions(ticks[-1])
+    ids = sorted(last)
+    final = step_all(run.problem, np.array([last[i] for i in ids]), hold_outside=True)
+    shown = [(i, c.cell) for i, c in zip(ids, final) if c]
+    _, traj = analysis.plot_paths([run.positions(t) for t in ticks], [i for i, _ in shown])
+    return lambda tmp: plot_run(run.problem.env, traj, [c for _, c in shown], H, tmp,
+                                title=f"{rep['scenario']} (replay)",
+                                sensing_range=run.problem.scenario.sensing_range)
+
+
 def _print_summary(rep):
-    print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents")
+    spawned = rep.get("spawned") or []
+    left = rep.get("left") or []
+    print(f"run {rep.get('run_id', '?')}: scenario {rep['scenario']}, {rep['agents']} agents"
+          + (f" ({len(spawned)} spawned during the run: {', '.join(map(str, spawned))})"
+             if spawned else "")
+          + (f"; gone before the end: {', '.join(map(str, left))}" if left else ""))
     print(f"  ticks        {rep['ticks']} in {rep.get('wall_time_s', 0):.1f} s"
           + ("  (TRUNCATED log)" if rep.get("truncated") else "")
           + ("  (DAMAGED file)" if rep.get("damaged") else ""))
@@ -134,8 +165,10 @@ def _print_summary(rep):
               f"{rc.get('duplicates', 0)} copies")
     if "verify" in rep:
         v = rep["verify"]
-        print(f"  verify       {v['checked']} cells recomputed from what each agent received: "
-              f"max centroid deviation {v['max_centroid_deviation']:.3g}")
+        print(f"  verify       {v['checked']} cells recomputed from what each agent knew: "
+              f"max centroid deviation {v['max_centroid_deviation']:.3g}"
+              + (f"; {len(v['unexplained'])} known peers the records do not place, e.g. "
+                 f"{v['unexplained'][0]}" if v.get("unexplained") else ""))
 
 
 def _publish(run, args) -> int:
@@ -231,17 +264,18 @@ def cmd_commload(args) -> int:
     if args.json:
         print(analysis.dumps(rep))
     else:
-        n1 = rep["broadcast_peers"]
-        print(f"communication load per agent per tick (position messages), broadcast baseline "
-              f"= {n1} peers")
+        print("communication load per agent per tick (position messages), against the "
+              "broadcast baseline N-1 (N = the agents live at that tick; "
+              f"{rep['broadcast_peers']:.2f} peers on average)")
         print(f"{'agent':>5} {'sent mean/max':>14} {'bytes mean':>10} {'recv mean/max':>14} "
-              f"{'peers':>7} {'vs N-1':>7} {'degree':>7} {'queries/tick':>12}")
+              f"{'peers':>7} {'vs N-1':>7} {'degree':>7} {'queries/tick':>12} {'ticks':>7}")
         for i, a in rep["agents"].items():
+            share = a["vs_broadcast"]
             print(f"{i:>5} {a['sent_msgs']['mean']:>8.2f}/{a['sent_msgs']['max']:<5} "
                   f"{a['sent_bytes']['mean']:>10.0f} {a['recv_msgs']['mean']:>8.2f}/"
                   f"{a['recv_msgs']['max']:<5} {a['peers']['mean']:>7.2f} "
-                  f"{a['peers']['mean'] / max(n1, 1):>6.0%} {a['vlvc_degree']:>7.2f} "
-                  f"{a['queries_per_tick']:>12.2f}")
+                  f"{'-' if share is None else format(share, '.0%'):>7} {a['vlvc_degree']:>7.2f} "
+                  f"{a['queries_per_tick']:>12.2f} {_span(a):>7}")
         ratio = rep["ratio_to_degree"]
         print(f"position messages per agent per tick {rep['pos_msgs_per_agent_tick']:.2f}, mean "
               f"VLVC degree {rep['mean_vlvc_degree']:.2f}: "
@@ -258,6 +292,11 @@ def cmd_commload(args) -> int:
     return 0
 
 
+def _span(a) -> str:
+    """The ticks an agent was live, first-last (a spawned or retired one: not all)."""
+    return "-" if a["first_tick"] is None else f"{a['first_tick']}-{a['last_tick']}"
+
+
 def _plot_load(run, rep, path):
     import matplotlib
 
@@ -272,7 +311,8 @@ def _plot_load(run, rep, path):
     a1.bar(x - 0.2, [rep["agents"][i]["sent_msgs"]["mean"] for i in ids], 0.4, label="sent")
     a1.bar(x + 0.2, [rep["agents"][i]["recv_msgs"]["mean"] for i in ids], 0.4, label="received")
     a1.plot(x, [rep["agents"][i]["vlvc_degree"] for i in ids], "k.", label="VLVC degree")
-    a1.axhline(rep["broadcast_peers"], color="crimson", ls="--", label="broadcast (N-1)")
+    a1.plot(x, [rep["agents"][i]["broadcast_peers"] for i in ids], "_", color="crimson", ms=20,
+            mew=2, label="broadcast (N-1 while live)")
     a1.set_xticks(x, ids)
     a1.set_xlabel("agent")
     a1.set_ylabel("position messages per tick")
@@ -280,7 +320,8 @@ def _plot_load(run, rep, path):
     per = Counter(t for t, *_ in run.pos)
     ticks = run.ticks
     a2.plot(ticks, [per[t] / max(1, len(run.states[t])) for t in ticks], label="per agent")
-    a2.axhline(rep["broadcast_peers"], color="crimson", ls="--", label="broadcast (N-1)")
+    a2.step(ticks, [len(run.states[t]) - 1 for t in ticks], where="mid", color="crimson",
+            ls="--", label="broadcast (N-1, N live)")
     a2.set_xlabel("tick")
     a2.set_ylabel("position messages per agent")
     a2.set_title("load over time")

@@ -12,35 +12,48 @@ import numpy as np
 __all__ = ["add_commands"]
 
 
-def _final_cells(pb, positions):
-    from viscover.worldsim.simulate import step_all
+def _plot(pb, summary, path, live=None):
+    """The run's PNG: paths, final cells and H_vis per tick, from worldsim's summary.
 
-    pos = np.asarray(positions, float)
-    return [c.cell for c in step_all(pb, pos, hold_outside=True) if c is not None]
-
-
-def _plot(pb, summary, path):
-    from viscover.geometry.objective import coverage_cost, free_space_mass
+    Each tick counts only the agents live at it, as ``viscover replay`` does: worldsim's
+    trajectory holds every agent of the roster at every tick (a spawned one at its spawn
+    point before it came, a retired one where it left), but an agent that is not on the
+    map covers nothing and shrinks nobody's cell. ``live`` (per tick of the trajectory,
+    the ids worldsim sent that tick's state to; default ``summary["live_per_tick"]``)
+    says who; without it every agent counts at every tick, which is right only for a run
+    in which nobody came or went. Returns the H_vis curve drawn."""
+    from viscover.geometry.objective import free_space_mass
+    from viscover.tools.analysis import H_vis, plot_paths
     from viscover.tools.fileio import atomic_output
     from viscover.tools.plot import plot_run
     from viscover.worldsim.simulate import step_all
 
     traj = summary["trajectory"]
+    if live is None:
+        live = summary.get("live_per_tick")
+    if live is None or len(live) != len(traj):
+        live = [range(len(row)) for row in traj]
+    frames = [{i: np.asarray(row[i], float) for i in ids if i < len(row)}
+              for row, ids in zip(traj, live)]
     total = free_space_mass(pb.env, pb.density)
-    H = []
-    stride = max(1, len(traj) // 200)
-    idx = list(range(0, len(traj), stride))
-    if idx[-1] != len(traj) - 1:
-        idx.append(len(traj) - 1)
-    for t in idx:
-        cells = [c.cell for c in step_all(pb, np.asarray(traj[t]), hold_outside=True) if c]
-        H.append(coverage_cost(cells, penalty=pb.penalty, total_mass=total))
-    cells = _final_cells(pb, summary["final_positions"])
+    stride = max(1, len(frames) // 200)
+    idx = list(range(0, len(frames), stride))
+    if idx[-1] != len(frames) - 1:
+        idx.append(len(frames) - 1)
+    H = [H_vis(pb, frames[t], total_mass=total) for t in idx]
+    end = summary["final_positions"]  # the final cells: of the agents still live
+    ids = sorted(i for i in frames[-1] if i < len(end))
+    final = step_all(pb, np.array([end[i] for i in ids], float).reshape(-1, 2),
+                     hold_outside=True) if ids else []
+    shown = [(i, c.cell) for i, c in zip(ids, final) if c is not None]
+    _, paths = plot_paths(frames, [i for i, _ in shown])
     atomic_output(path, lambda tmp: plot_run(
-        pb.env, traj, cells, H, tmp,
-        title=f"{pb.scenario.name} over zenoh: {summary['ticks']} ticks, "
+        pb.env, paths, [c for _, c in shown], H, tmp,
+        title=f"{pb.scenario.name} over {summary.get('transport', 'zenoh')}: "
+              f"{summary['ticks']} ticks, "
               f"{'converged' if summary['converged'] else 'not converged'}",
         sensing_range=pb.scenario.sensing_range))
+    return H
 
 
 def _path(p):
@@ -225,7 +238,8 @@ def cmd_run(args) -> int:
         return 130
     if not summary.get("final_positions"):
         raise CliError(f"run failed: worldsim exited with status {summary.get('worldsim_exit')}")
-    out = {k: v for k, v in summary.items() if k != "trajectory" or args.trajectory}
+    per_tick = ("trajectory", "live_per_tick")  # --trajectory: the positions, who was live
+    out = {k: v for k, v in summary.items() if k not in per_tick or args.trajectory}
     if args.json_out:
         atomic_write_json(args.json_out, out)
     if args.plot:
@@ -294,7 +308,8 @@ def cmd_demo(args) -> int:
         return 130
     if not summary.get("final_positions"):
         raise CliError(f"demo run failed (worldsim exit {summary.get('worldsim_exit')})")
-    atomic_write_json(summary_json, {k: v for k, v in summary.items() if k != "trajectory"})
+    atomic_write_json(summary_json, {k: v for k, v in summary.items()
+                                     if k not in ("trajectory", "live_per_tick")})
     _plot(pb, summary, png)
     made = [mcap, png, summary_json]
     try:

@@ -780,10 +780,8 @@ def cmd_sweep(args) -> int:
     from viscover.geometry.checks import InputError
     from viscover.tools.fileio import CliError, atomic_write_json
 
-    # the options' values were checked when parsed (control.cliargs); what is left:
+    # the options' values were checked when parsed (control.cliargs, names twice too)
     ctls = args.controllers.split(",")
-    if len(set(ctls)) != len(ctls):
-        raise CliError("--controllers: a controller is named twice")
     k, steps, seed, workers = args.starts, args.steps, args.seed, args.workers
     pb = _load(args.scenario)
     if steps is None:

@@ -183,6 +183,7 @@ class WorldCore:
         self._requests = 0
         self.stats: dict[int, m.Stats] = {}
         self.trajectory: list[list[list[float]]] = []
+        self._live: dict[int, set[int]] = {}  # tick -> the agents sent its state
         self.ticks = 0
         self.t = -1
         self.max_step = 0.0
@@ -737,7 +738,9 @@ class WorldCore:
             self.density_spec = self.schedule[tick]
             self._put(self.keys.density(), m.DensityUpdate(tick=tick, density=self.density_spec,
                                                            stamp_ns=now))
-        for i in sorted(self.alive | set(self.candidates)) if only is None else only:
+        ids = sorted(self.alive | set(self.candidates)) if only is None else only
+        self._live.setdefault(tick, set()).update(ids)
+        for i in ids:
             u = self.unproven.get(i)
             if u is not None and u[1] is None:
                 u[1] = tick
@@ -803,4 +806,5 @@ class WorldCore:
                 "router_outages": self.outages,
                 "router_gave_up": self.router_gave_up,
                 "live_agents": self.final_live if self.final_live is not None else sorted(self.alive),
-                "wall_time_s": wall, "agents": agents, "trajectory": self.trajectory}
+                "wall_time_s": wall, "agents": agents, "trajectory": self.trajectory,
+                "live_per_tick": [sorted(self._live.get(t, ())) for t in range(len(self.trajectory))]}
