@@ -128,10 +128,13 @@ def test_scene_state_emits_each_tick_one_tick_late():
     (f1,) = st.feed(f"{k}/state/0", _state(0, 3, (2.5, 1)), 10)  # a state two ticks on
     assert f1.tick == 1 and f1.cells[0] == f0.cells[0] and f1.trails[0] == [(1.0, 1.0), (1.5, 1.0)]
     assert st.feed(f"{k}/cmd/1", _cmd(1, 1, (2, 2)), 10) == [] and st.late == 1
-    f2, f3 = st.feed(f"{k}/world", m.encode(m.World(status="done", tick=3)), 11)
+    # the run's end: the frames before its last tick; the last waits for its commands
+    (f2,) = st.feed(f"{k}/world", m.encode(m.World(status="done", tick=3)), 11)
     # trail=2 keeps the newest two as they came; three points are below 2 * 2: no thinning
     assert f2.gone == [1] and f2.trails[0] == [(1.0, 1.0), (1.5, 1.0), (2.0, 1.0)]
-    assert f3.tick == 3 and f3.gone == []
+    (f3,) = st.feed(f"{k}/cmd/0", _cmd(0, 3, (3, 1)), 11)  # seen after the end, as measured
+    assert f3.tick == 3 and f3.gone == [] and f3.centroids == {0: (3.0, 1.0)}
+    assert st.late == 1 and st.flush() == []
     schema = fv.schemas()[fv.SCENE_TOPIC]
     update = _classes(bytes(schema.data), schema.name).FromString(fv.scene_update(f2).encode())
     assert [d.id for d in update.deletions] == ["agent/1"]
@@ -139,6 +142,18 @@ def test_scene_state_emits_each_tick_one_tick_late():
     assert st.feed(f"{k}/state/0", b"{not json", 12) == [] and st.skipped == 2
     with pytest.raises(ValueError):
         fv.SceneState(trail=0)
+
+
+def test_scene_state_flushes_a_last_tick_that_never_completes():
+    """An agent that sends nothing for the last tick: the frame comes out at flush."""
+    st = fv.SceneState()
+    k = "viscover/r"
+    for i in (0, 1):
+        st.feed(f"{k}/state/{i}", _state(i, 0, (i + 1, 1)), 5)
+    st.feed(f"{k}/cmd/0", _cmd(0, 0, (1, 1)), 6)
+    assert st.feed(f"{k}/world", m.encode(m.World(status="done", tick=0)), 7) == []
+    (f0,) = st.flush()
+    assert f0.tick == 0 and set(f0.positions) == {0, 1} and set(f0.cells) == {0}
 
 
 def test_parse_hostport():

@@ -131,10 +131,14 @@ class SceneState:
     """Turns a run's bus records into :class:`Frame` s, one per tick (sans-I/O).
 
     A tick's frame is emitted one tick late: when worldsim's summary of the *next* tick
-    arrives, or a state two ticks on, or at the run's end (``world`` done) or
-    :meth:`flush`. The lag is there because an observer does not see the bus in
-    worldsim's order: a command of tick t was measured arriving after worldsim's summary
-    of tick t (two subscribers, two callback threads), never after the next one.
+    arrives, or a state two ticks on, or :meth:`flush`. The lag is there because an
+    observer does not see the bus in worldsim's order: a command of tick t was measured
+    arriving after worldsim's summary of tick t (two subscribers, two callback threads),
+    never after the next one (worldsim needs tick t+1's commands for that summary, and
+    they come after tick t's on the same link). The last tick has no next one, and its
+    commands were seen arriving after the run's end (``world`` done, 2 ms later on a
+    loaded machine): at the end the frames before the last tick are emitted, and the
+    last one when every agent in it has its command for it, or at :meth:`flush`.
     Records of a tick already emitted are dropped (``late``); records that do not decode
     are skipped (``skipped``). A command of tick t describes the cell at tick t's
     positions; an agent without a command at t shows its latest earlier one (realtime
@@ -153,6 +157,7 @@ class SceneState:
         self._trails: dict[int, Trail] = {}
         self._shown: set[int] = set()
         self.last_tick = -1  # the last tick emitted
+        self._done = False  # the run's end was seen: the last frame waits for its commands
         self.skipped = 0
         self.late = 0
         self.frames = 0
@@ -169,7 +174,10 @@ class SceneState:
             self.skipped += 1
             return []
         if kind == "world":
-            return self.flush() if msg.status == "done" else []
+            if msg.status != "done":
+                return []
+            self._done = True
+            return self._close_before(max(self._states, default=0)) + self._close_complete()
         if kind == "tick":
             return self._close_before(msg.tick)
         if msg.tick <= self.last_tick:
@@ -182,7 +190,7 @@ class SceneState:
             return self._close_before(msg.tick - 1)
         if kind == "cmd":
             self._cmds.setdefault(msg.tick, {})[msg.sender] = msg
-            return []
+            return self._close_complete() if self._done else []
         try:  # pos/<to>/<from>
             to, sender = int(parts[3]), int(parts[4])
         except (IndexError, ValueError):
@@ -197,6 +205,16 @@ class SceneState:
     def flush(self) -> list[Frame]:
         """Every tick still open, as frames (the end of a run or of a recording)."""
         return self._close_before(max(self._states, default=-1) + 1)
+
+    def _close_complete(self) -> list[Frame]:
+        """The oldest open frames whose every agent has its command for that tick."""
+        out: list[Frame] = []
+        while self._states:
+            t = min(self._states)
+            if set(self._states[t]) - set(self._cmds.get(t, ())):
+                break
+            out += self._close_before(t + 1)
+        return out
 
     def _close_before(self, tick: int) -> list[Frame]:
         out = [self._frame(t) for t in sorted(k for k in self._states if k < tick)]
