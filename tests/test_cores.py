@@ -433,6 +433,53 @@ def test_a_spawn_onto_a_robot_is_placed_at_the_nearest_clear_point(pb):
     assert w.core.summary()["spawns_overlapping"] == 0
 
 
+def test_an_agent_back_onto_a_robot_is_placed_clear_of_it(pb):
+    """Agent 3 leaves; while it is away nobody keeps clear of its robot, and agent 2 is
+    driven onto its spot. When agent 3 comes back (a restart), it would share agent 2's
+    cell and never part from it: it is placed at the nearest clear point, 2R from agent
+    2, and its next state says so. An agent back onto a free spot stays where it was."""
+    from viscover.geometry.placement import OVERREACH
+
+    w = World(pb)
+    for k in range(4):
+        w.feed(Liveliness(KEYS.alive_agent(k), True))
+    agents = np.asarray(pb.scenario.agents, float)
+    for k in range(3):
+        w.cmd(k, 0, tuple(agents[k]))
+    w.feed(Liveliness(KEYS.alive_agent(3), False), at=1.0)
+    w.feed(LinkPoll("R"), at=1.0 + 2 * SETTLE)
+    w.feed(Timer())
+    assert w.core.alive == {0, 1, 2} and w.core.t == 1
+    spot = agents[3]
+    w.cmd(0, 1, tuple(agents[0]))
+    w.cmd(1, 1, tuple(agents[1]))
+    w.core.pos[2] = spot + (0.05, 0.0)  # where a command of agent 2 could have brought it
+    w.cmd(2, 1, tuple(w.core.pos[2]))
+    assert w.core.t == 2
+    w.feed(Liveliness(KEYS.alive_agent(3), True), at=2.0)
+    q = w.core.pos[3]
+    clearance = 2 * pb.scenario.delta
+    assert np.hypot(*(q - w.core.pos[2])) >= clearance
+    assert np.hypot(*(q - spot)) <= clearance * OVERREACH - 0.05 + 1e-9
+    assert pb.env.contains(*q)
+    out = []
+    for k in range(3):
+        out += w.cmd(k, 2, tuple(w.core.pos[k]))
+    states = [m.decode(a.payload, m.State) for a in _of(out, Put) if "/state/" in a.key]
+    mine = [st for st in states if st.agent == 3]
+    assert mine and np.allclose(mine[-1].position, q)
+    summary = w.core.summary()
+    assert summary["rejoins_moved"] == 1 and summary["rejoins_overlapping"] == 0
+    assert summary["spawns_moved"] == 0
+    # away and back with nobody on its spot: it stays
+    w.feed(Liveliness(KEYS.alive_agent(1), False), at=3.0)
+    w.feed(LinkPoll("R"), at=3.0 + 2 * SETTLE)
+    w.feed(Timer())
+    before = w.core.pos[1].copy()
+    w.feed(Liveliness(KEYS.alive_agent(1), True), at=4.0)
+    assert w.core.pos[1].tolist() == before.tolist() and w.core.rejoins_moved == 1
+
+
 @pytest.mark.parametrize("comm", ["broadcast", "neighbors"])
 def test_a_spawn_onto_a_robot_holds_nobody_up(tmp_path, comm):
     """The whole run, in memory: agent 5 is spawned at tick 2 within 2R of agent 0

@@ -150,6 +150,8 @@ class WorldCore:
         self._unplaced: set[int] = set(self.spawns)
         self.spawns_moved = 0
         self.spawns_overlapping = 0
+        self.rejoins_moved = 0        # came back (or late) onto a robot: placed clear of it
+        self.rejoins_overlapping = 0
         # lockstep joins (module docstring): member -> [since, first tick sent or None];
         # candidate -> first tick sent (or None); ids that let a grace pass
         self.unproven: dict[int, list] = {}
@@ -309,8 +311,12 @@ class WorldCore:
             return
         if up:
             self.departures.returned(k)
-            if k in self._unplaced and k not in self.alive:
-                self._place_spawn(k)
+            # a spawn, a latecomer or an agent back from the dead: while it was not alive
+            # nobody kept clear of its robot, so another may stand on it now
+            spawn = k in self._unplaced
+            if k not in self.alive and k not in self.candidates and \
+                    (spawn or self.phase is WorldPhase.RUNNING):
+                self._place_joiner(k, spawn=spawn)
             self._unplaced.discard(k)
             lockstep = self.cfg.mode is Mode.LOCKSTEP
             if lockstep and k not in self.alive and k in self.suspects:
@@ -335,15 +341,18 @@ class WorldCore:
             return 2.0 * self._radius
         return coincident_radius(self.pb.env.free_bounds)
 
-    def _place_spawn(self, k: int) -> None:
-        """Spawned agent ``k`` first stands on the map: at its spawn point, or, when a
-        robot stands within the clearance of it, at the nearest clear point of the
-        agents' Q_delta (a unicycle facing where its lookahead point fits). No such
-        point at all: at the spawn point, with a warning; both are counted."""
+    def _place_joiner(self, k: int, *, spawn: bool) -> None:
+        """Agent ``k`` joins the live ones: a spawn stands at its spawn point, an agent
+        that comes back (restarted, or back from a partition) or comes late where its
+        robot stood, unless a live robot stands within the clearance of that spot; then
+        at the nearest clear point of the agents' Q_delta (a unicycle facing where its
+        lookahead point fits). No such point at all: where it was, with a warning.
+        Counted apart for spawns (``spawns_*``) and the others (``rejoins_*``)."""
         live = sorted(j for j in self.alive if j != k)
         clearance = self._spawn_clearance()
         if not spot_taken(self.pos[k], self.pos[live], clearance):
             return
+        what = "spawned" if spawn else "back"
         spot = nearest_clear_point(self._agent_env, self.pos[k], self.pos[live], clearance)
         heading = None
         if spot is not None and self.heading is not None:
@@ -353,17 +362,23 @@ class WorldCore:
             except ValueError:
                 spot = None  # no heading fits its lookahead point there
         if spot is None:
-            self.spawns_overlapping += 1
-            log.warning("agent %d spawned at %s overlaps a robot: no point of Q_delta is "
-                        "%.3g clear of every robot", k, self.pos[k].tolist(), clearance)
+            if spawn:
+                self.spawns_overlapping += 1
+            else:
+                self.rejoins_overlapping += 1
+            log.warning("agent %d %s at %s overlaps a robot: no point of Q_delta is "
+                        "%.3g clear of every robot", k, what, self.pos[k].tolist(), clearance)
             return
-        log.info("agent %d placed at (%.6g, %.6g), %.3g from its spawn point: a robot "
-                 "stood within %.3g of it", k, spot[0], spot[1],
+        log.info("agent %d %s: placed at (%.6g, %.6g), %.3g from where it was: a robot "
+                 "stood within %.3g of it", k, what, spot[0], spot[1],
                  float(np.hypot(*(spot - self.pos[k]))), clearance)
         self.pos[k] = spot
         if heading is not None:
             self.heading[k] = heading
-        self.spawns_moved += 1
+        if spawn:
+            self.spawns_moved += 1
+        else:
+            self.rejoins_moved += 1
 
     # -- joins (lockstep; see the module docstring) -----------------------------------------
     def _proof(self, k: int, tick: int) -> bool:
@@ -796,6 +811,8 @@ class WorldCore:
                 "contacts": self.contacts, "contact_events": self.contact_events,
                 "spawns_moved": self.spawns_moved,
                 "spawns_overlapping": self.spawns_overlapping,
+                "rejoins_moved": self.rejoins_moved,
+                "rejoins_overlapping": self.rejoins_overlapping,
                 "barrier_acts": self.barrier_acts, "barrier_fallbacks": self.barrier_fallbacks,
                 "uncertified_commands": self.uncertified_cmds,
                 "robot": self.cfg.robot.to_json(),
