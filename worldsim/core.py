@@ -334,8 +334,8 @@ class WorldCore:
         else:
             self.departures.deleted(k, now)  # a departure once the link is seen up
 
-    def _spawn_clearance(self) -> float:
-        """How near a live robot may stand to a spawned one: 2R (bodies touch closer),
+    def _join_clearance(self) -> float:
+        """How near a live robot may stand to one that joins: 2R (bodies touch closer),
         for point robots the distance under which two agents count as one."""
         if self._radius > 0:
             return 2.0 * self._radius
@@ -349,7 +349,7 @@ class WorldCore:
         lookahead point fits). No such point at all: where it was, with a warning.
         Counted apart for spawns (``spawns_*``) and the others (``rejoins_*``)."""
         live = sorted(j for j in self.alive if j != k)
-        clearance = self._spawn_clearance()
+        clearance = self._join_clearance()
         if not spot_taken(self.pos[k], self.pos[live], clearance):
             return
         what = "spawned" if spawn else "back"
